@@ -1,0 +1,168 @@
+"""Batched, seeded scene sampling: start, goal and obstacle layouts for many episodes at once.
+
+Every spawn is certified: the robot starts at rest, far enough from every obstacle and wall that
+all predictive barriers are non-negative. Rejection sampling uses a fixed number of candidates
+per slot (vectorised, no loop over envs): the first valid candidate wins, and a slot with no
+valid candidate is masked off (multi-scene slots 0-2 are placed so that cannot happen to them).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping
+from dataclasses import dataclass
+
+import torch
+from torch import Tensor
+
+SCENES: tuple[str, ...] = ("open", "single", "multi", "dynamic")
+SCENE_IDS: dict[str, int] = {name: i for i, name in enumerate(SCENES)}
+
+_CANDIDATES = 16
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """Geometry shared by the scenes of one environment family."""
+
+    dim: int = 2
+    arena_half_width: float = 3.0
+    spawn_half_width: float = 2.4
+    robot_radius: float = 0.1
+    max_obstacles: int = 6
+    min_goal_distance: float = 2.0
+    static_radius: tuple[float, float] = (0.2, 0.45)
+    moving_radius: tuple[float, float] = (0.15, 0.3)
+    moving_speed: tuple[float, float] = (0.2, 0.6)
+    #: extra clearance between a static obstacle's surface and the start or goal
+    clearance: float = 0.3
+    #: extra clearance between a moving obstacle and the start
+    moving_clearance: float = 1.2
+
+
+@dataclass(frozen=True)
+class Layout:
+    """Sampled episode layouts for n envs. Radii are physical (robot radius not added)."""
+
+    start: Tensor  # (n, D)
+    goal: Tensor  # (n, D)
+    obstacle_position: Tensor  # (n, M, D)
+    obstacle_velocity: Tensor  # (n, M, D)
+    obstacle_radius: Tensor  # (n, M)
+    obstacle_mask: Tensor  # (n, M)
+
+
+def scene_weights(scene: str | Mapping[str, float]) -> Tensor:
+    """Normalised weights over ``SCENES`` from a scene name or a curriculum dict."""
+    if isinstance(scene, str):
+        if scene not in SCENE_IDS:
+            raise ValueError(f"scene must be one of {SCENES} or a dict of weights, got {scene!r}")
+        weights = torch.zeros(len(SCENES), dtype=torch.float64)
+        weights[SCENE_IDS[scene]] = 1.0
+        return weights
+    unknown = set(scene) - set(SCENES)
+    if unknown:
+        raise ValueError(f"scene weights name unknown scenes {sorted(unknown)}; known: {SCENES}")
+    weights = torch.tensor([float(scene.get(name, 0.0)) for name in SCENES], dtype=torch.float64)
+    if not bool(torch.isfinite(weights).all()) or bool((weights < 0).any()) or weights.sum() <= 0:
+        raise ValueError(f"scene weights must be finite, >= 0 and not all zero, got {dict(scene)}")
+    return weights / weights.sum()
+
+
+def sample_scene_ids(weights: Tensor, n: int, generator: torch.Generator) -> Tensor:
+    """(n,) scene ids drawn from ``weights`` (on the generator's device)."""
+    device = generator.device
+    if int((weights > 0).sum()) == 1:
+        return torch.full((n,), int(weights.argmax()), dtype=torch.long, device=device)
+    return torch.multinomial(weights.to(device), n, replacement=True, generator=generator)
+
+
+def sample_layouts(
+    scene_ids: Tensor, cfg: SceneConfig, generator: torch.Generator, dtype: torch.dtype
+) -> Layout:
+    """Sample one layout per env for the given scene ids; every scene's draws are made for all
+    n envs and selected per env, so the random stream does not depend on the scene mix."""
+    n, d, m = scene_ids.shape[0], cfg.dim, cfg.max_obstacles
+    device = scene_ids.device
+
+    def uniform(*shape: int, low: float = 0.0, high: float = 1.0) -> Tensor:
+        u = torch.rand(*shape, generator=generator, device=device, dtype=dtype)
+        return low + (high - low) * u
+
+    half = cfg.spawn_half_width
+    start = uniform(n, d, low=-half, high=half)
+    goal_cands = uniform(n, _CANDIDATES, d, low=-half, high=half)
+    goal_dist = torch.linalg.vector_norm(goal_cands - start.unsqueeze(1), dim=-1)
+    goal_ok = goal_dist >= cfg.min_goal_distance
+    pick = torch.where(goal_ok.any(-1), _first_true(goal_ok), goal_dist.argmax(-1))
+    goal = goal_cands[torch.arange(n, device=device), pick]
+
+    # Slot 0 of single and multi: near the start-goal line, 40-60 % along, small lateral offset.
+    # Along-line distance >= 0.4 * 2.0 m from start and goal exceeds the largest clearance radius.
+    line = goal - start
+    along = uniform(n, 1, low=0.4, high=0.6)
+    perp = _perpendicular(line)
+    offset = uniform(n, 1, low=-0.25, high=0.25)
+    near_line = start + along * line + offset * perp
+
+    static_r = uniform(n, m, low=cfg.static_radius[0], high=cfg.static_radius[1])
+    moving_r = uniform(n, m, low=cfg.moving_radius[0], high=cfg.moving_radius[1])
+    arena = cfg.arena_half_width - 0.3
+    cands = uniform(n, m, _CANDIDATES, d, low=-arena, high=arena)
+    heading = torch.randn(n, m, d, generator=generator, device=device, dtype=dtype)
+    heading = heading / torch.linalg.vector_norm(heading, dim=-1, keepdim=True).clamp_min(1e-6)
+    speed = uniform(n, m, 1, low=cfg.moving_speed[0], high=cfg.moving_speed[1])
+    multi_count = torch.randint(3, m + 1, (n, 1), generator=generator, device=device)
+    moving_count = torch.randint(1, 4, (n, 1), generator=generator, device=device)
+    static_count = torch.randint(0, 3, (n, 1), generator=generator, device=device)
+
+    slot = torch.arange(m, device=device).unsqueeze(0)
+    static_pos, static_ok = _place(cands, static_r, start, goal, cfg, cfg.clearance)
+    moving_pos, moving_ok = _place(cands, moving_r, start, goal, cfg, cfg.moving_clearance)
+
+    sid = scene_ids.unsqueeze(1)
+    is_single, is_multi, is_dyn = sid == 1, sid == 2, sid == 3
+    first_slot = (slot == 0) & (is_single | is_multi)
+    pos = torch.where(first_slot.unsqueeze(-1), near_line.unsqueeze(1), static_pos)
+    moving = is_dyn & (slot < moving_count)
+    pos = torch.where((is_dyn & (slot < 3)).unsqueeze(-1), moving_pos, pos)
+    radius = torch.where(is_dyn & (slot < 3), moving_r, static_r)
+    mask = (
+        (is_single & (slot == 0))
+        | (is_multi & (slot < multi_count) & ((slot == 0) | static_ok))
+        | (moving & moving_ok)
+        | (is_dyn & (slot >= 3) & (slot < 3 + static_count) & static_ok)
+    )
+    velocity = torch.where(moving.unsqueeze(-1), heading * speed, torch.zeros_like(heading))
+    velocity = torch.where(mask.unsqueeze(-1), velocity, torch.zeros_like(velocity))
+    pos = torch.where(mask.unsqueeze(-1), pos, torch.zeros_like(pos))
+    radius = torch.where(mask, radius, torch.zeros_like(radius))
+    return Layout(start, goal, pos, velocity, radius, mask)
+
+
+def _first_true(flags: Tensor) -> Tensor:
+    """Index of the first True along the last dim (0 where none)."""
+    return flags.to(torch.int8).argmax(-1)
+
+
+def _perpendicular(v: Tensor) -> Tensor:
+    """A unit vector perpendicular to each row of v (2-D: rotate; 3-D: cross with an axis)."""
+    if v.shape[-1] == 2:
+        perp = torch.stack([-v[:, 1], v[:, 0]], dim=-1)
+    else:
+        axis = torch.zeros_like(v)
+        axis[:, 2] = 1.0
+        perp = torch.linalg.cross(v, axis)
+    return perp / torch.linalg.vector_norm(perp, dim=-1, keepdim=True).clamp_min(1e-6)
+
+
+def _place(
+    cands: Tensor, radius: Tensor, start: Tensor, goal: Tensor, cfg: SceneConfig, start_gap: float
+) -> tuple[Tensor, Tensor]:
+    """First candidate per slot clear of start (by ``start_gap``) and goal; (n, M, D), (n, M)."""
+    clear_r = (radius + cfg.robot_radius).unsqueeze(-1)
+    d_start = torch.linalg.vector_norm(cands - start[:, None, None], dim=-1)
+    d_goal = torch.linalg.vector_norm(cands - goal[:, None, None], dim=-1)
+    ok = (d_start >= clear_r + start_gap) & (d_goal >= clear_r + cfg.clearance)
+    first = _first_true(ok)
+    chosen = torch.gather(cands, 2, first[..., None, None].expand(-1, -1, 1, cands.shape[-1]))
+    return chosen.squeeze(2), ok.any(-1)

@@ -1,0 +1,214 @@
+"""The two barrier families of the dual-barrier CBF and their linearisation.
+
+For an obstacle with clearance radius R at relative position r (robot minus obstacle) and
+relative velocity w:
+
+* ``h_hard = ||r||^2 - R^2`` -- physical non-collision;
+* ``h_soft = dist(0, r + B(w)) - R - eps`` -- the distance between the obstacle centre and the
+  braking box ``B(w)``, the set of displacements the backup braking action can still make.
+
+The backup action (``dynamics.braking_action``) brakes each axis independently at the actuator
+limit ``a`` and never reverses, so per axis the displacement is monotone, in the direction of
+``w_i`` and at most ``b_i = w_i^2 / (2a) + |w_i| dt / 2`` (the discrete-time braking distance;
+the last, partial step adds at most ``|w_i| dt / 2``). ``B(w)`` is the box spanned by 0 and
+``sign(w_i) b_i`` per axis; the whole braking path (in continuous time too) lies in ``p + B(w)``.
+One braking step moves by ``delta`` with ``delta_i + b_i' <= b_i`` per axis, so
+``delta + B(w') ⊆ B(w)``: ``h_soft`` never decreases under braking, the certified set
+``{h_soft >= 0}`` is invariant and a safe action always exists there. ``0 ∈ B(w)`` gives
+``||r|| >= R + eps + h_soft``: ``h_soft >= 0`` implies ``h_hard > 0``. The margin
+``D(w) = ||r|| - dist(0, r + B(w))`` is the velocity-dependent predictive margin: zero at rest
+and when moving away, up to the braking distance when closing in. ``eps`` (1 mm) keeps
+``h_hard > 0`` strictly while ``h_soft`` is within float32 rounding of zero.
+
+Arena walls are keep-in barriers of the same two kinds, per axis and side:
+``h_hard = distance to the wall``, ``h_soft = distance - b(speed toward the wall) - eps``.
+
+All functions here work on structure-of-arrays views (one (N, M) tensor per coordinate) and are
+pure tensor code, so ``torch.compile`` can fuse them; rows are ordered
+``[obstacles (M), upper walls (D), lower walls (D)]`` for each barrier kind.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+from parallelcbf_core.dynamics import double_integrator_step
+from parallelcbf_core.types import SafetyState
+
+#: Numerical buffer (metres) added to every predictive margin.
+MARGIN_EPS = 1e-3
+
+
+def braking_distance(speed: Tensor, accel_limit: float, dt: float) -> Tensor:
+    """Upper bound on the discrete-time braking distance of one axis moving at ``speed >= 0``."""
+    return speed * speed / (2.0 * accel_limit) + speed * (0.5 * dt)
+
+
+def braking_offset(r: Tensor, w: Tensor, accel_limit: float, dt: float) -> Tensor:
+    """Per axis, the braking displacement (within ``B(w)``) closest to the obstacle: ``-r``
+    clamped to the interval between 0 and ``sign(w) b(|w|)``."""
+    reach = torch.sign(w) * braking_distance(w.abs(), accel_limit, dt)
+    return torch.minimum(torch.maximum(-r, torch.clamp(reach, max=0.0)), torch.clamp(reach, min=0.0))
+
+
+def barrier_rows(
+    position: Tensor,
+    velocity: Tensor,
+    obstacle_position: Tensor,
+    obstacle_velocity: Tensor,
+    obstacle_radius: Tensor,
+    obstacle_mask: Tensor,
+    arena_low: Tensor,
+    arena_high: Tensor,
+    accel_limit: float,
+    dt: float,
+) -> tuple[Tensor, Tensor]:
+    """``(h_hard, h_soft)``, each (N, M + 2D); padding slots are ``+inf`` (never binding).
+
+    Shapes: position, velocity, arena bounds (N, D); obstacles (N, M, D); radius, mask (N, M).
+    """
+    dim = position.shape[1]
+    dist_sq = torch.zeros_like(obstacle_radius)
+    gap_sq = torch.zeros_like(obstacle_radius)
+    for i in range(dim):
+        r = position[:, i : i + 1] - obstacle_position[..., i]
+        q = r + braking_offset(r, velocity[:, i : i + 1] - obstacle_velocity[..., i], accel_limit, dt)
+        dist_sq = dist_sq + r * r
+        gap_sq = gap_sq + q * q
+    inf = torch.full_like(dist_sq, torch.inf)
+    obs_hard = torch.where(obstacle_mask, dist_sq - obstacle_radius * obstacle_radius, inf)
+    obs_soft = torch.where(
+        obstacle_mask, torch.sqrt(gap_sq) - obstacle_radius - MARGIN_EPS, inf
+    )
+
+    to_high = arena_high - position
+    to_low = position - arena_low
+    up = torch.clamp(velocity, min=0.0)
+    down = torch.clamp(-velocity, min=0.0)
+    wall_soft_high = to_high - braking_distance(up, accel_limit, dt) - MARGIN_EPS
+    wall_soft_low = to_low - braking_distance(down, accel_limit, dt) - MARGIN_EPS
+    h_hard = torch.cat([obs_hard, to_high, to_low], dim=1)
+    h_soft = torch.cat([obs_soft, wall_soft_high, wall_soft_low], dim=1)
+    return h_hard, h_soft
+
+
+def evaluate_step(
+    position: Tensor,
+    velocity: Tensor,
+    obstacle_position: Tensor,
+    obstacle_velocity: Tensor,
+    obstacle_radius: Tensor,
+    obstacle_mask: Tensor,
+    arena_low: Tensor,
+    arena_high: Tensor,
+    action: Tensor,
+    accel_limit: float,
+    dt: float,
+    gamma: float,
+) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+    """Exact one-step check of ``action`` against every barrier.
+
+    Returns (N,) tensors ``(cbf_ok, certified_ok, h_hard_next, h_soft_next)``:
+
+    * ``cbf_ok``: the exact discrete-time CBF condition ``h' >= (1 - gamma) h`` holds everywhere
+      (the QP's constraints, unlinearised) -- a nominal action passing it needs no QP;
+    * ``certified_ok``: the verification rule ``h' >= min(h, 0)`` holds everywhere;
+    * the next state's minima over obstacles and walls.
+    """
+    args = (obstacle_velocity, obstacle_radius, obstacle_mask, arena_low, arena_high)
+    hard0, soft0 = barrier_rows(position, velocity, obstacle_position, *args, accel_limit, dt)
+    p1, v1 = double_integrator_step(position, velocity, action, dt)
+    o1 = obstacle_position + obstacle_velocity * dt
+    hard1, soft1 = barrier_rows(p1, v1, o1, *args, accel_limit, dt)
+    keep = 1.0 - gamma
+    cbf_ok = ((hard1 >= keep * hard0).all(1) & (soft1 >= keep * soft0).all(1)) & (
+        action.abs() <= accel_limit
+    ).all(1)
+    certified_ok = (hard1 >= torch.clamp(hard0, max=0.0)).all(1) & (
+        soft1 >= torch.clamp(soft0, max=0.0)
+    ).all(1)
+    return cbf_ok, certified_ok, hard1.amin(1), soft1.amin(1)
+
+
+def linearised_constraints(
+    position: Tensor,
+    velocity: Tensor,
+    obstacle_position: Tensor,
+    obstacle_velocity: Tensor,
+    obstacle_radius: Tensor,
+    obstacle_mask: Tensor,
+    arena_low: Tensor,
+    arena_high: Tensor,
+    u_lin: Tensor,
+    accel_limit: float,
+    dt: float,
+    gamma: float,
+) -> tuple[Tensor, Tensor]:
+    """``(G, b)`` with ``G u >= b`` the CBF conditions ``h(x'(u)) >= (1 - gamma) h(x)``
+    linearised in u at ``u_lin``: G is (N, K, D), b is (N, K), ``K = 2 (M + 2 D)`` in the row
+    order of ``barrier_rows`` (hard rows, then soft rows). Padding rows: ``G = 0, b = -inf``."""
+    a, half_dt2 = accel_limit, 0.5 * dt * dt
+    dim = position.shape[1]
+    args = (obstacle_velocity, obstacle_radius, obstacle_mask, arena_low, arena_high)
+    hard0, soft0 = barrier_rows(position, velocity, obstacle_position, *args, a, dt)
+    p1, v1 = double_integrator_step(position, velocity, u_lin, dt)
+    o1 = obstacle_position + obstacle_velocity * dt
+    hard1, soft1 = barrier_rows(p1, v1, o1, *args, a, dt)
+
+    rel = [p1[:, i : i + 1] - o1[..., i] for i in range(dim)]
+    rel_vel = [v1[:, i : i + 1] - obstacle_velocity[..., i] for i in range(dim)]
+    offset = [braking_offset(r, w, a, dt) for r, w in zip(rel, rel_vel, strict=True)]
+    gap = [r + o for r, o in zip(rel, offset, strict=True)]
+    gap_norm = torch.sqrt(sum(q * q for q in gap)).clamp_min(1e-12)  # type: ignore[arg-type]
+    eye = torch.eye(dim, dtype=position.dtype, device=position.device)
+    n = position.shape[0]
+    up = (v1 > 0).to(position.dtype)
+    down = (v1 < 0).to(position.dtype)
+    # d/du of the wall barriers: hard is -/+ dt^2/2 along the axis; soft adds the margin slope.
+    high_hard = -half_dt2 * eye
+    high_soft = -(half_dt2 + up * (v1 / a + 0.5 * dt) * dt)
+    low_soft = half_dt2 + down * (-v1 / a + 0.5 * dt) * dt
+    columns = []
+    for i in range(dim):
+        obs_hard_g = (dt * dt) * rel[i]
+        # The gap moves with r (dt^2/2) unless the offset tracks -r; at the moving end of the
+        # braking box it also grows with the braking distance, d b / d u = dt (|w|/a + dt/2).
+        w = rel_vel[i]
+        at_reach = (offset[i] != 0) & (offset[i] != -rel[i])
+        slope = half_dt2 + torch.where(at_reach, dt * (w.abs() / a + 0.5 * dt), 0.0)
+        obs_soft_g = gap[i] / gap_norm * slope
+        wall_hard_g = torch.cat([high_hard[i].expand(n, dim), -high_hard[i].expand(n, dim)], 1)
+        wall_soft_g = torch.cat([high_soft * eye[i], low_soft * eye[i]], 1)
+        columns.append(torch.cat([obs_hard_g, wall_hard_g, obs_soft_g, wall_soft_g], dim=1))
+    G = torch.stack(columns, dim=-1)
+    h0 = torch.cat([hard0, soft0], dim=1)
+    h1 = torch.cat([hard1, soft1], dim=1)
+    # Tighten by a few float ulps of h so that rounding in the exact next-state check cannot
+    # reject the QP's boundary solution (which would force a needless fallback).
+    tighten = torch.finfo(h1.dtype).eps * 64.0 * (1.0 + h1.abs())
+    b = (1.0 - gamma) * h0 - h1 + tighten + (G * u_lin.unsqueeze(1)).sum(-1)
+    mask = obstacle_mask
+    walls = torch.ones_like(hard0[:, mask.shape[1] :], dtype=torch.bool)
+    real = torch.cat([mask, walls, mask, walls], dim=1)
+    G = torch.where(real.unsqueeze(-1), G, torch.zeros_like(G))
+    b = torch.where(real, b, torch.full_like(b, -torch.inf))
+    return G, b
+
+
+def barrier_minima(state: SafetyState) -> dict[str, Tensor]:
+    """``h_hard`` and ``h_soft`` of a state: (N,) minima over obstacles and walls."""
+    n, d = state.position.shape
+    h_hard, h_soft = barrier_rows(
+        state.position,
+        state.velocity,
+        state.obstacle_position,
+        state.obstacle_velocity,
+        state.obstacle_radius,
+        state.obstacle_mask,
+        state.arena_low.expand(n, d),
+        state.arena_high.expand(n, d),
+        state.accel_limit,
+        state.dt,
+    )
+    return {"h_hard": h_hard.amin(1), "h_soft": h_soft.amin(1)}

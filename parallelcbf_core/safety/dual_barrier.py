@@ -1,0 +1,154 @@
+"""DualBarrierCBF: the reference safety filter, safe by construction in discrete time.
+
+Per call, for a batch of N envs with M obstacle slots:
+
+1. Check the nominal action against the exact discrete-time CBF conditions
+   ``h(x_{k+1}) >= (1 - gamma) h(x_k)`` for both barriers of every obstacle and wall and the
+   actuator box. Where they hold, the nominal action is executed unchanged: it is what the QP
+   would return.
+2. Elsewhere, linearise the conditions at the box-clipped nominal action (``2 (M + 2D)``
+   half-spaces in u) and solve ``min ½||u - u_nom||²`` under them and the box, exactly
+   (``qp.solve_box_qp``, batched torch) or with per-env OSQP (``backend="osqp"``).
+3. Verify the exact next state of the QP's action: every barrier must satisfy
+   ``h(x_{k+1}) >= min(h(x_k), 0)`` (certified stays certified; an uncertified barrier must not
+   get worse). Envs that fail are re-linearised at the QP action and solved again
+   (``refinements`` times).
+4. Where the QP is infeasible, verification still fails or the nominal action is not finite,
+   execute the backup braking action (``dynamics.braking_action``) and flag ``fallback``.
+
+Braking never decreases a static-obstacle or wall ``h_soft`` (see ``barriers``), so from the
+certified set the executed action always keeps every ``h_soft >= 0`` and hence ``h_hard > 0``.
+Dynamic obstacles use relative position and velocity under the obstacles' known constant
+velocity; no braking guarantee is claimed for them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any, Literal
+
+import torch
+from torch import Tensor
+
+from parallelcbf_core.dynamics import braking_action
+from parallelcbf_core.safety.barriers import (
+    barrier_minima,
+    evaluate_step,
+    linearised_constraints,
+)
+from parallelcbf_core.safety.base import SafetyFilter
+from parallelcbf_core.safety.osqp_backend import OSQPBatchSolver
+from parallelcbf_core.safety.qp import solve_box_qp
+from parallelcbf_core.safety.validation import validate_inputs
+from parallelcbf_core.types import SafetyFilterResult, SafetyState
+
+Backend = Literal["torch", "osqp"]
+_COMPILED: dict[str, Callable[..., Any]] = {}
+
+
+def _compiled(name: str, fn: Callable[..., Any]) -> Callable[..., Any]:
+    """One shared ``torch.compile`` of ``fn`` per process (dynamic shapes: any N, M)."""
+    if name not in _COMPILED:
+        _COMPILED[name] = torch.compile(fn, dynamic=True)
+    return _COMPILED[name]
+
+
+class DualBarrierCBF(SafetyFilter):
+    """Hard barrier ``||r||² - R²`` plus predictive barrier ``||r|| - R - D(v)``, QP-filtered.
+
+    Args:
+        gamma: class-K rate of the discrete-time condition, in (0, 1]; smaller is smoother.
+        backend: ``"torch"`` (batched, CPU or CUDA) or ``"osqp"`` (per env, the oracle).
+        refinements: re-linearise-and-solve passes for envs whose QP action fails verification.
+        compile: fuse the dense barrier arithmetic with ``torch.compile`` (several times faster
+            at large N; the first call in a process compiles for tens of seconds).
+    """
+
+    def __init__(
+        self,
+        gamma: float = 0.25,
+        backend: Backend = "torch",
+        refinements: int = 2,
+        compile: bool = False,
+    ):
+        if not 0.0 < gamma <= 1.0:
+            raise ValueError(f"gamma must be in (0, 1], got {gamma!r}")
+        if backend not in ("torch", "osqp"):
+            raise ValueError(f"backend must be 'torch' or 'osqp', got {backend!r}")
+        if refinements < 0:
+            raise ValueError(f"refinements must be >= 0, got {refinements!r}")
+        self.gamma = gamma
+        self.backend: Backend = backend
+        self.refinements = refinements
+        self.compile = compile
+        self._osqp = OSQPBatchSolver() if backend == "osqp" else None
+        self._evaluate: Callable[..., Any] = (
+            _compiled("evaluate", evaluate_step) if compile else evaluate_step
+        )
+        self._linearise: Callable[..., Any] = (
+            _compiled("linearise", linearised_constraints) if compile else linearised_constraints
+        )
+
+    def filter_action(
+        self, observation: Tensor | None, nominal_action: Tensor, safety_state: SafetyState
+    ) -> SafetyFilterResult:
+        validate_inputs(nominal_action, safety_state)
+        st = safety_state
+        n, d = st.position.shape
+        a = st.accel_limit
+        fields = (
+            st.position,
+            st.velocity,
+            st.obstacle_position,
+            st.obstacle_velocity,
+            st.obstacle_radius,
+            st.obstacle_mask,
+            st.arena_low.expand(n, d),
+            st.arena_high.expand(n, d),
+        )
+        nominal = nominal_action.to(st.position.dtype)
+        finite = torch.isfinite(nominal).all(1)
+        target = torch.where(finite.unsqueeze(1), nominal, torch.zeros_like(nominal))
+        action = torch.clamp(target, -a, a)
+        cbf_ok, _, h_hard, h_soft = self._evaluate(*fields, target, a, st.dt, self.gamma)
+        accepted = cbf_ok & finite
+
+        pending = (~accepted & finite).nonzero().squeeze(1)
+        for _ in range(self.refinements + 1):
+            if pending.numel() == 0:
+                break
+            sub = tuple(f[pending] for f in fields)
+            G, b = self._linearise(*sub, action[pending], a, st.dt, self.gamma)
+            u, qp_ok = self._solve(target[pending], G, b, a)
+            _, ok, hh, hs = self._evaluate(*sub, u, a, st.dt, self.gamma)
+            ok = ok & qp_ok
+            action[pending] = torch.where(qp_ok.unsqueeze(1), u, action[pending])
+            accepted[pending] = ok
+            h_hard[pending], h_soft[pending] = hh, hs
+            pending = pending[qp_ok & ~ok]
+
+        fallback = ~accepted
+        backup = fallback.nonzero().squeeze(1)
+        if backup.numel():
+            sub = tuple(f[backup] for f in fields)
+            brake = braking_action(st.velocity[backup], a, st.dt)
+            action[backup] = brake
+            _, _, h_hard[backup], h_soft[backup] = self._evaluate(*sub, brake, a, st.dt, 1.0)
+        intervened = (action != nominal).any(1) | ~finite
+        return SafetyFilterResult(
+            action=action,
+            nominal_action=nominal_action,
+            intervened=intervened,
+            fallback=fallback,
+            barriers={"h_hard": h_hard, "h_soft": h_soft},
+        )
+
+    def _solve(self, target: Tensor, G: Tensor, b: Tensor, a: float) -> tuple[Tensor, Tensor]:
+        if self._osqp is not None:
+            return self._osqp.solve(target, G, b, a)
+        return solve_box_qp(target, G, b, a)
+
+    @staticmethod
+    def barriers(safety_state: SafetyState) -> dict[str, Tensor]:
+        """``h_hard`` / ``h_soft`` minima of a state: the quantities the guarantee is about."""
+        return barrier_minima(safety_state)

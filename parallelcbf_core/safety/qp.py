@@ -1,0 +1,151 @@
+"""Exact batched solve of the filter's small QP, in torch (CPU or CUDA).
+
+    minimise ½||u - u0||²  subject to  G u >= b  and  |u_i| <= a      (u in R^D, D = 2 or 3)
+
+The feasible set P is a polytope and the solution is the Euclidean projection of u0 onto it.
+Projection onto a superset that lands inside P is the projection onto P, so the solver tries,
+per env and in increasing cost: u0 itself; its projection onto each single half-space; onto each
+pair of boundary planes (and, for D = 3, each triple), keeping only candidates whose KKT
+multipliers are non-negative. The first stage that yields a feasible candidate gives the exact
+optimum; an env with no feasible candidate after every stage has an infeasible QP. Each stage
+runs only on the envs still unsolved, in chunks that bound memory, with no loop over envs.
+
+Constraints that every point of the actuator box satisfies (``min_box g.u >= b``) can never be
+active or violated, so they are dropped before enumeration: with far-away obstacles most are.
+"""
+
+from __future__ import annotations
+
+from itertools import combinations
+
+import torch
+from torch import Tensor
+
+#: Feasibility tolerance in action units (m/s^2), after each constraint row is normalised.
+FEAS_TOL = 1e-5
+#: Candidate budget per chunk: envs x candidates x constraints stays below this many elements.
+_CHUNK_ELEMENTS = 1 << 24
+
+
+def solve_box_qp(u0: Tensor, G: Tensor, b: Tensor, accel_limit: float) -> tuple[Tensor, Tensor]:
+    """Solve the batch of QPs exactly.
+
+    Args:
+        u0: (N, D) finite target point (the nominal action).
+        G: (N, K, D) constraint normals; rows of zeros with ``b = -inf`` are ignored.
+        b: (N, K) right-hand sides.
+        accel_limit: the actuator box half-width ``a``.
+
+    Returns:
+        ``(u, feasible)``: (N, D) optimum (u0 where infeasible) and (N,) bool.
+    """
+    n, _, d = G.shape
+    norm = torch.linalg.vector_norm(G, dim=-1)
+    safe_norm = torch.where(norm > 0, norm, torch.ones_like(norm))
+    g_hat = G / safe_norm.unsqueeze(-1)
+    # A zero row is satisfied iff b <= 0: redundant (-inf) or impossible (+inf).
+    b_hat = torch.where(norm > 0, b / safe_norm, torch.where(b <= 0, -torch.inf, torch.inf))
+
+    u = u0.clone()
+    feasible = _feasible(u0.unsqueeze(1), g_hat, b_hat, accel_limit).squeeze(1)
+    todo = (~feasible).nonzero().squeeze(-1)
+    if todo.numel() == 0:
+        return u, feasible
+
+    g_s, b_s, active = _compact(g_hat[todo], b_hat[todo], accel_limit, d)
+    u0_s = u0[todo]
+    eye = torch.eye(d, dtype=G.dtype, device=G.device)
+    box_g = torch.cat([eye, -eye]).expand(todo.numel(), 2 * d, d)
+    box_b = torch.full((todo.numel(), 2 * d), -accel_limit, dtype=G.dtype, device=G.device)
+    g_all = torch.cat([g_s, box_g], dim=1)
+    b_all = torch.cat([b_s, box_b], dim=1)
+    active_all = torch.cat([active, torch.ones_like(box_b, dtype=torch.bool)], dim=1)
+
+    c = g_all.shape[1]
+    solved = torch.zeros(todo.numel(), dtype=torch.bool, device=G.device)
+    u_s = u0_s.clone()
+    for size in range(1, d + 1):
+        subsets = torch.tensor(list(combinations(range(c), size)), device=G.device)
+        remaining = (~solved).nonzero().squeeze(-1)
+        if remaining.numel() == 0 or subsets.numel() == 0:
+            break
+        chunk = max(1, _CHUNK_ELEMENTS // (subsets.shape[0] * c))
+        for start in range(0, remaining.numel(), chunk):
+            idx = remaining[start : start + chunk]
+            best, found = _best_candidate(
+                u0_s[idx], g_all[idx], b_all[idx], active_all[idx], subsets, accel_limit
+            )
+            u_s[idx] = torch.where(found.unsqueeze(-1), best, u_s[idx])
+            solved[idx] = found
+    u[todo] = u_s
+    feasible[todo] = solved
+    return u, feasible
+
+
+def _feasible(cand: Tensor, g_hat: Tensor, b_hat: Tensor, accel_limit: float) -> Tensor:
+    """(n, P) bool: candidates (n, P, D) inside the box and every half-space."""
+    in_box = (cand.abs() <= accel_limit + FEAS_TOL).all(-1)
+    lhs = torch.einsum("npd,nkd->npk", cand, g_hat)
+    return in_box & (lhs >= b_hat.unsqueeze(1) - FEAS_TOL).all(-1)
+
+
+def _compact(
+    g_hat: Tensor, b_hat: Tensor, accel_limit: float, d: int
+) -> tuple[Tensor, Tensor, Tensor]:
+    """Drop rows the whole box satisfies; keep the rest first, padded to the batch's max count."""
+    box_min = -accel_limit * g_hat.abs().sum(-1)
+    needed = box_min < b_hat
+    order = torch.argsort((~needed).to(torch.int8), dim=1, stable=True)
+    kmax = int(needed.sum(-1).max().item())
+    order = order[:, :kmax]
+    g_c = torch.gather(g_hat, 1, order.unsqueeze(-1).expand(-1, -1, d))
+    b_c = torch.gather(b_hat, 1, order)
+    active = torch.gather(needed, 1, order)
+    # Padding rows stay in the feasibility check harmlessly as always-true constraints.
+    b_c = torch.where(active, b_c, torch.full_like(b_c, -torch.inf))
+    return g_c, b_c, active
+
+
+def _best_candidate(
+    u0: Tensor, g: Tensor, b: Tensor, active: Tensor, subsets: Tensor, accel_limit: float
+) -> tuple[Tensor, Tensor]:
+    """Project u0 onto the boundary planes of each subset; return the nearest valid candidate."""
+    n, _, d = g.shape
+    p, size = subsets.shape
+    gs = g[:, subsets]  # (n, P, S, D)
+    residual = b[:, subsets] - torch.einsum("npsd,nd->nps", gs, u0)  # (n, P, S)
+    gram = torch.einsum("npsd,nptd->npst", gs, gs)
+    lam, ok = _solve_small(gram, residual)
+    ok = ok & active[:, subsets].all(-1) & (lam >= -FEAS_TOL).all(-1)
+    ok = ok & torch.isfinite(residual).all(-1)
+    cand = u0.unsqueeze(1) + torch.einsum("nps,npsd->npd", lam, gs)
+    ok = ok & _feasible(cand, g, b, accel_limit)
+    dist = ((cand - u0.unsqueeze(1)) ** 2).sum(-1)
+    dist = torch.where(ok, dist, torch.full_like(dist, torch.inf))
+    best = dist.argmin(-1)
+    found = ok.any(-1)
+    chosen = torch.gather(cand, 1, best.view(n, 1, 1).expand(n, 1, d)).squeeze(1)
+    return chosen, found
+
+
+def _solve_small(gram: Tensor, rhs: Tensor) -> tuple[Tensor, Tensor]:
+    """Solve (..., S, S) Gram systems for S in {1, 2, 3} in closed form; flag singular ones."""
+    size = gram.shape[-1]
+    if size == 1:
+        det = gram[..., 0, 0]
+        ok = det > 1e-12
+        return rhs / torch.where(ok, det, torch.ones_like(det)).unsqueeze(-1), ok
+    if size == 2:
+        a, bb, c = gram[..., 0, 0], gram[..., 0, 1], gram[..., 1, 1]
+        det = a * c - bb * bb
+        ok = det > 1e-6  # rows are unit vectors: det = sin^2 of the angle between them
+        inv_det = 1.0 / torch.where(ok, det, torch.ones_like(det))
+        lam0 = (c * rhs[..., 0] - bb * rhs[..., 1]) * inv_det
+        lam1 = (a * rhs[..., 1] - bb * rhs[..., 0]) * inv_det
+        return torch.stack([lam0, lam1], dim=-1), ok
+    det = torch.linalg.det(gram)
+    ok = det > 1e-6
+    safe = torch.where(ok.unsqueeze(-1).unsqueeze(-1), gram, torch.eye(size, dtype=gram.dtype,
+                                                                         device=gram.device))
+    lam = torch.linalg.solve(safe, rhs.unsqueeze(-1)).squeeze(-1)
+    return lam, ok

@@ -1,0 +1,137 @@
+"""SafetyWrapper: puts a SafetyFilter between an algorithm's nominal action and any SafeEnv.
+
+``SafetyWrapper(env, filter)`` over a single env is a ``gymnasium.Wrapper`` (and a ``SafeEnv``);
+over a vector env it is a ``gymnasium.vector.VectorWrapper`` (and a ``SafeVectorEnv``). Either
+way ``step(nominal)`` reads the env's safety state, filters, steps with the filtered action, and
+adds ``info["safety"]`` = {intervened, fallback, h_hard, h_soft, action}. The env is unchanged.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium
+import numpy as np
+import torch
+from gymnasium.vector import VectorEnv, VectorWrapper
+from torch import Tensor
+
+from parallelcbf_core.envs.base import SafetyAPI
+from parallelcbf_core.safety.base import SafetyFilter
+from parallelcbf_core.types import ConstraintViolations, SafetyFilterResult, SafetyState
+
+
+class SafetyWrapper(SafetyAPI):
+    """Factory base: instantiating it returns the single-env or the vector-env wrapper."""
+
+    env: Any
+    safety_filter: SafetyFilter
+
+    def __new__(cls, env: Any, safety_filter: SafetyFilter) -> SafetyWrapper:
+        if cls is SafetyWrapper:
+            if not isinstance(env, SafetyAPI):
+                raise TypeError(
+                    f"SafetyWrapper needs an env with safety_state() (a SafeEnv or SafeVectorEnv),"
+                    f" got {type(env).__name__}"
+                )
+            if not isinstance(safety_filter, SafetyFilter):
+                raise TypeError(
+                    f"safety_filter must be a SafetyFilter, got {type(safety_filter).__name__}"
+                )
+            target = VectorSafetyWrapper if isinstance(env, VectorEnv) else SingleSafetyWrapper
+            return super().__new__(target)
+        return super().__new__(cls)
+
+    def _filter(self, observation: Any, nominal: Any) -> SafetyFilterResult:
+        state = self.env.safety_state()
+        nominal_t = torch.as_tensor(nominal, dtype=state.position.dtype, device=state.position.device)
+        nominal_t = nominal_t.reshape(state.position.shape) if nominal_t.numel() == (
+            state.position.numel()
+        ) else nominal_t
+        obs_t = None if observation is None else torch.as_tensor(observation).reshape(
+            state.num_envs, -1
+        )
+        return self.safety_filter.filter_action(obs_t, nominal_t, state)
+
+    def safety_state(self) -> SafetyState:
+        state: SafetyState = self.env.safety_state()
+        return state
+
+    def safety_metrics(self) -> dict[str, float]:
+        metrics: dict[str, float] = self.env.safety_metrics()
+        return {**metrics, **self._counters}
+
+    def hard_constraint_violations(self) -> ConstraintViolations:
+        violations: ConstraintViolations = self.env.hard_constraint_violations()
+        return violations
+
+    def _count(self, result: SafetyFilterResult) -> None:
+        c = self._counters
+        c["filter_calls"] += result.action.shape[0]
+        c["interventions"] += int(result.intervened.sum())
+        c["fallbacks"] += int(result.fallback.sum())
+        total = max(c["filter_calls"], 1.0)
+        c["intervention_rate"] = c["interventions"] / total
+        c["fallback_rate"] = c["fallbacks"] / total
+
+    @staticmethod
+    def _new_counters() -> dict[str, float]:
+        return {"filter_calls": 0.0, "interventions": 0.0, "fallbacks": 0.0,
+                "intervention_rate": 0.0, "fallback_rate": 0.0}
+
+
+class VectorSafetyWrapper(SafetyWrapper, VectorWrapper):
+    """The vector-env flavour: tensors in, tensors out."""
+
+    def __init__(self, env: VectorEnv, safety_filter: SafetyFilter):
+        VectorWrapper.__init__(self, env)
+        self.safety_filter = safety_filter
+        self._obs: Any = None
+        self._counters = self._new_counters()
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
+        obs, info = self.env.reset(**kwargs)
+        self._obs = obs
+        return obs, info
+
+    def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
+        result = self._filter(self._obs, actions)
+        obs, reward, terminated, truncated, info = self.env.step(result.action)
+        self._obs = obs
+        self._count(result)
+        info["safety"] = {
+            "action": result.action,
+            "intervened": result.intervened,
+            "fallback": result.fallback,
+            **result.barriers,
+        }
+        return obs, reward, terminated, truncated, info
+
+
+class SingleSafetyWrapper(SafetyWrapper, gymnasium.Wrapper[Any, Any, Any, Any]):
+    """The single-env flavour: numpy in and out, scalars in ``info["safety"]``."""
+
+    def __init__(self, env: gymnasium.Env[Any, Any], safety_filter: SafetyFilter):
+        gymnasium.Wrapper.__init__(self, env)
+        self.safety_filter = safety_filter
+        self._obs: Any = None
+        self._counters = self._new_counters()
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
+        obs, info = self.env.reset(**kwargs)
+        self._obs = obs
+        return obs, info
+
+    def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
+        result = self._filter(self._obs, action)
+        executed: Tensor = result.action[0]
+        obs, reward, terminated, truncated, info = self.env.step(executed.cpu().numpy())
+        self._obs = obs
+        self._count(result)
+        info["safety"] = {
+            "action": np.asarray(executed.cpu().numpy()),
+            "intervened": bool(result.intervened[0]),
+            "fallback": bool(result.fallback[0]),
+            **{k: float(v[0]) for k, v in result.barriers.items()},
+        }
+        return obs, reward, terminated, truncated, info

@@ -1,0 +1,74 @@
+"""Public data types shared by environments, safety filters and algorithms.
+
+Every batched quantity is a torch tensor with the batch first, on the env's device. A single
+(unbatched) environment is the batch of one at this edge.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from enum import IntEnum
+
+import torch
+from torch import Tensor
+
+
+class TerminationReason(IntEnum):
+    """Why an episode ended. Kept separate on purpose: the seed conflated collision and exit."""
+
+    RUNNING = 0
+    SUCCESS = 1
+    COLLISION = 2
+    OUT_OF_ARENA = 3
+    TIMEOUT = 4
+
+
+@dataclass(frozen=True)
+class SafetyState:
+    """Everything a safety filter needs to know about a batch of robots and their obstacles.
+
+    ``obstacle_radius`` is the clearance radius R: obstacle radius plus robot radius, so the robot
+    centre must stay at distance >= R from the obstacle centre. Padding slots are masked out.
+    """
+
+    position: Tensor  # (N, D)
+    velocity: Tensor  # (N, D)
+    obstacle_position: Tensor  # (N, M, D)
+    obstacle_velocity: Tensor  # (N, M, D), zeros for static obstacles
+    obstacle_radius: Tensor  # (N, M)
+    obstacle_mask: Tensor  # (N, M) bool, False = padding slot
+    arena_low: Tensor  # (D,) or (N, D): keep-in box for the robot centre
+    arena_high: Tensor  # (D,) or (N, D)
+    accel_limit: float  # actuator box |a_i| <= accel_limit
+    dt: float
+
+    @property
+    def num_envs(self) -> int:
+        return int(self.position.shape[0])
+
+    @property
+    def dim(self) -> int:
+        return int(self.position.shape[1])
+
+
+@dataclass(frozen=True)
+class SafetyFilterResult:
+    """What a safety filter decided for one batch of nominal actions."""
+
+    action: Tensor  # (N, D) the action to execute
+    nominal_action: Tensor  # (N, D) as given
+    intervened: Tensor  # (N,) bool: action differs from nominal
+    fallback: Tensor  # (N,) bool: the backup (braking) action was used
+    barriers: dict[str, Tensor]  # at least "h_hard" and "h_soft": (N,) minima at the next state
+
+
+@dataclass(frozen=True)
+class ConstraintViolations:
+    """Hard-constraint violations of the current state, one flag per env."""
+
+    collision: Tensor  # (N,) bool
+    out_of_arena: Tensor  # (N,) bool
+
+    @property
+    def any(self) -> Tensor:
+        return torch.logical_or(self.collision, self.out_of_arena)
