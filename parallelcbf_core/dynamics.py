@@ -31,8 +31,6 @@ def braking_action(velocity: Tensor, accel_limit: float, dt: float) -> Tensor:
     return torch.clamp(-velocity / dt, -accel_limit, accel_limit)
 
 
-def step_obstacles(
-    obstacle_position: Tensor, obstacle_velocity: Tensor, dt: float
-) -> Tensor:
+def step_obstacles(obstacle_position: Tensor, obstacle_velocity: Tensor, dt: float) -> Tensor:
     """Constant-velocity prediction of the obstacles over one step (what the filter assumes)."""
     return obstacle_position + obstacle_velocity * dt

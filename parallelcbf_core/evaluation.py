@@ -21,7 +21,7 @@ from parallelcbf_core.algorithms.nominal import (
 from parallelcbf_core.envs.toy2d import Scene, Toy2DAvoidanceVecEnv
 from parallelcbf_core.safety.base import SafetyFilter
 from parallelcbf_core.safety.dual_barrier import DualBarrierCBF
-from parallelcbf_core.safety.wrapper import SafetyWrapper
+from parallelcbf_core.safety.wrapper import VectorSafetyWrapper
 from parallelcbf_core.types import SafetyState, TerminationReason
 
 Policy = Callable[[Tensor, SafetyState, torch.Generator], Tensor]
@@ -72,7 +72,7 @@ def filtered_rollout(
     if policy not in POLICIES:
         raise ValueError(f"policy must be one of {sorted(POLICIES)}, got {policy!r}")
     env = Toy2DAvoidanceVecEnv(num_envs, scene=scene, seed=seed, device=device)
-    wrapped = SafetyWrapper(env, safety_filter or DualBarrierCBF())
+    wrapped = VectorSafetyWrapper(env, safety_filter or DualBarrierCBF())
     generator = torch.Generator(device=env.device)
     generator.manual_seed(seed + 1)
     obs, _ = wrapped.reset(seed=seed)

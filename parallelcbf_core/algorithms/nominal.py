@@ -22,7 +22,9 @@ def full_strength(direction: Tensor, accel_limit: float) -> Tensor:
 def random_actions(state: SafetyState, generator: torch.Generator | None = None) -> Tensor:
     """Uniform in the actuator box."""
     u = torch.rand(
-        state.position.shape, generator=generator, dtype=state.position.dtype,
+        state.position.shape,
+        generator=generator,
+        dtype=state.position.dtype,
         device=state.position.device,
     )
     return (2.0 * u - 1.0) * state.accel_limit

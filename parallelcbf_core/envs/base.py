@@ -25,7 +25,7 @@ class SafetyAPI(ABC):
 
     @abstractmethod
     def safety_metrics(self) -> dict[str, float]:
-        """Running counts and rates: episodes, successes, collisions, out-of-arena, barrier minima."""
+        """Running counts and rates: episodes, successes, collisions, exits, barrier minima."""
 
     @abstractmethod
     def hard_constraint_violations(self) -> ConstraintViolations:

@@ -141,18 +141,20 @@ def sample_layouts(
 
 def _first_true(flags: Tensor) -> Tensor:
     """Index of the first True along the last dim (0 where none)."""
-    return flags.to(torch.int8).argmax(-1)
+    first: Tensor = flags.to(torch.int8).argmax(-1)
+    return first
 
 
 def _perpendicular(v: Tensor) -> Tensor:
     """A unit vector perpendicular to each row of v (2-D: rotate; 3-D: cross with an axis)."""
     if v.shape[-1] == 2:
-        perp = torch.stack([-v[:, 1], v[:, 0]], dim=-1)
+        perp: Tensor = torch.stack([-v[:, 1], v[:, 0]], dim=-1)
     else:
         axis = torch.zeros_like(v)
         axis[:, 2] = 1.0
         perp = torch.linalg.cross(v, axis)
-    return perp / torch.linalg.vector_norm(perp, dim=-1, keepdim=True).clamp_min(1e-6)
+    unit: Tensor = perp / torch.linalg.vector_norm(perp, dim=-1, keepdim=True).clamp_min(1e-6)
+    return unit
 
 
 def _place(

@@ -166,8 +166,12 @@ class Toy2DWorld:
             self.obstacle_mask, self.obstacle_radius + self.config.robot_radius, 0.0
         )
         slots = torch.cat(
-            [rel * self.obstacle_mask.unsqueeze(-1), self.obstacle_velocity,
-             clearance.unsqueeze(-1), self.obstacle_mask.unsqueeze(-1).to(self.dtype)],
+            [
+                rel * self.obstacle_mask.unsqueeze(-1),
+                self.obstacle_velocity,
+                clearance.unsqueeze(-1),
+                self.obstacle_mask.unsqueeze(-1).to(self.dtype),
+            ],
             dim=-1,
         )
         return torch.cat(
@@ -207,7 +211,9 @@ def _as_action(action: Any, world: Toy2DWorld) -> Tensor:
     tensor = torch.as_tensor(action, dtype=world.dtype, device=world.device)
     expected = (world.num_envs, world.dim)
     if tuple(tensor.shape) != expected:
-        tensor = tensor.reshape(expected) if tensor.numel() == world.num_envs * world.dim else tensor
+        tensor = (
+            tensor.reshape(expected) if tensor.numel() == world.num_envs * world.dim else tensor
+        )
     if tuple(tensor.shape) != expected:
         raise ValueError(f"action must have shape {expected}, got {tuple(tensor.shape)}")
     # A non-finite command cannot be executed: the actuator holds still (zero acceleration).
@@ -228,7 +234,10 @@ class Toy2DAvoidanceVecEnv(SafeVectorEnv):
     ``info["final_obs"]`` holds its last observation (``info["_final_obs"]`` the mask).
     """
 
-    metadata = {"autoreset_mode": AutoresetMode.SAME_STEP, "render_modes": []}
+    metadata: dict[str, Any] = {  # noqa: RUF012 (gymnasium declares it per instance)
+        "autoreset_mode": AutoresetMode.SAME_STEP,
+        "render_modes": [],
+    }
 
     def __init__(
         self,
@@ -265,9 +274,11 @@ class Toy2DAvoidanceVecEnv(SafeVectorEnv):
         world = self.world
         scene = world.scene_id.clone()
         reward, reason = world.advance(_as_action(actions, world))
-        terminated = (reason == TerminationReason.SUCCESS) | (
-            reason == TerminationReason.COLLISION
-        ) | (reason == TerminationReason.OUT_OF_ARENA)
+        terminated = (
+            (reason == TerminationReason.SUCCESS)
+            | (reason == TerminationReason.COLLISION)
+            | (reason == TerminationReason.OUT_OF_ARENA)
+        )
         truncated = reason == TerminationReason.TIMEOUT
         done = terminated | truncated
         info: dict[str, Any] = {"termination_reason": reason, "scene": scene}
@@ -298,7 +309,7 @@ class Toy2DAvoidanceEnv(SafeEnv):
     ``safety_state()`` is the batch of one, as for the vector env.
     """
 
-    metadata = {"render_modes": []}
+    metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 (gymnasium: per instance)
 
     def __init__(
         self, scene: Scene = "single", seed: int | None = None, device: str | torch.device = "cpu"
@@ -328,7 +339,9 @@ class Toy2DAvoidanceEnv(SafeEnv):
         if code is not TerminationReason.RUNNING:
             self.world.record(reason)
         terminated = code in (
-            TerminationReason.SUCCESS, TerminationReason.COLLISION, TerminationReason.OUT_OF_ARENA
+            TerminationReason.SUCCESS,
+            TerminationReason.COLLISION,
+            TerminationReason.OUT_OF_ARENA,
         )
         info = {"termination_reason": code, "scene": scene}
         return self._obs(), float(reward[0]), terminated, code is TerminationReason.TIMEOUT, info

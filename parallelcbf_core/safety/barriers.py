@@ -49,7 +49,9 @@ def braking_offset(r: Tensor, w: Tensor, accel_limit: float, dt: float) -> Tenso
     """Per axis, the braking displacement (within ``B(w)``) closest to the obstacle: ``-r``
     clamped to the interval between 0 and ``sign(w) b(|w|)``."""
     reach = torch.sign(w) * braking_distance(w.abs(), accel_limit, dt)
-    return torch.minimum(torch.maximum(-r, torch.clamp(reach, max=0.0)), torch.clamp(reach, min=0.0))
+    return torch.minimum(
+        torch.maximum(-r, torch.clamp(reach, max=0.0)), torch.clamp(reach, min=0.0)
+    )
 
 
 def barrier_rows(
@@ -73,14 +75,14 @@ def barrier_rows(
     gap_sq = torch.zeros_like(obstacle_radius)
     for i in range(dim):
         r = position[:, i : i + 1] - obstacle_position[..., i]
-        q = r + braking_offset(r, velocity[:, i : i + 1] - obstacle_velocity[..., i], accel_limit, dt)
+        q = r + braking_offset(
+            r, velocity[:, i : i + 1] - obstacle_velocity[..., i], accel_limit, dt
+        )
         dist_sq = dist_sq + r * r
         gap_sq = gap_sq + q * q
     inf = torch.full_like(dist_sq, torch.inf)
     obs_hard = torch.where(obstacle_mask, dist_sq - obstacle_radius * obstacle_radius, inf)
-    obs_soft = torch.where(
-        obstacle_mask, torch.sqrt(gap_sq) - obstacle_radius - MARGIN_EPS, inf
-    )
+    obs_soft = torch.where(obstacle_mask, torch.sqrt(gap_sq) - obstacle_radius - MARGIN_EPS, inf)
 
     to_high = arena_high - position
     to_low = position - arena_low

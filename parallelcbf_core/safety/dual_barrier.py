@@ -120,6 +120,7 @@ class DualBarrierCBF(SafetyFilter):
             sub = tuple(f[pending] for f in fields)
             G, b = self._linearise(*sub, action[pending], a, st.dt, self.gamma)
             u, qp_ok = self._solve(target[pending], G, b, a)
+            u = torch.clamp(u, -a, a)  # the solvers' box tolerance must not reach the actuator
             _, ok, hh, hs = self._evaluate(*sub, u, a, st.dt, self.gamma)
             ok = ok & qp_ok
             action[pending] = torch.where(qp_ok.unsqueeze(1), u, action[pending])

@@ -17,12 +17,13 @@ from torch import Tensor
 _INF = 1e30
 _SETTINGS: dict[str, Any] = {
     "verbose": False,
-    "eps_abs": 1e-9,
-    "eps_rel": 1e-9,
+    "eps_abs": 1e-7,
+    "eps_rel": 1e-7,
     "eps_prim_inf": 1e-7,
     "eps_dual_inf": 1e-7,
-    "polish": True,
-    "max_iter": 20000,
+    "polishing": True,
+    "max_iter": 50000,
+    "polish_refine_iter": 10,
 }
 
 
@@ -40,7 +41,14 @@ class OSQPBatchSolver:
             self._solvers, self._shape = [], (k, d, accel_limit)
         u0_np = u0.detach().cpu().double().numpy()
         g_np = G.detach().cpu().double().numpy()
-        b_np = np.clip(b.detach().cpu().double().numpy(), -_INF, _INF)
+        b_np = b.detach().cpu().double().numpy()
+        # Unit rows: the same QP, better conditioned for OSQP's tolerances.
+        norm = np.linalg.norm(g_np, axis=-1)
+        scale = np.where(norm > 0, norm, 1.0)
+        g_np = g_np / scale[..., None]
+        with np.errstate(invalid="ignore"):
+            b_np = np.where(norm > 0, b_np / scale, np.where(b_np <= 0, -np.inf, np.inf))
+        b_np = np.clip(b_np, -_INF, _INF)
         box = np.full(d, accel_limit)
         upper = np.concatenate([np.full(k, _INF), box])
         out = np.empty((n, d))
@@ -58,7 +66,7 @@ class OSQPBatchSolver:
             else:
                 solver = self._solvers[i]
                 solver.update(q=-u0_np[i], l=lower, u=upper, Ax=ax)
-            result = solver.solve()
+            result = solver.solve(raise_error=False)
             ok[i] = result.info.status == "solved"
             out[i] = result.x if ok[i] else u0_np[i]
         return (

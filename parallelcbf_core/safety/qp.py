@@ -5,9 +5,12 @@
 The feasible set P is a polytope and the solution is the Euclidean projection of u0 onto it.
 Projection onto a superset that lands inside P is the projection onto P, so the solver tries,
 per env and in increasing cost: u0 itself; its projection onto each single half-space; onto each
-pair of boundary planes (and, for D = 3, each triple), keeping only candidates whose KKT
-multipliers are non-negative. The first stage that yields a feasible candidate gives the exact
-optimum; an env with no feasible candidate after every stage has an infeasible QP. Each stage
+pair of boundary planes (and, for D = 3, each triple). Below full rank a candidate counts only
+if its KKT multipliers are non-negative: then it is the projection onto a superset of P, and if
+feasible the optimum. At full rank (vertices) the nearest feasible vertex is the optimum, since
+every feasible point is at least as far as the optimum and the optimum is a vertex of any two
+(three) of its active constraints -- no multiplier test, so degenerate vertices where many
+constraints meet are handled. An env with no feasible candidate has an infeasible QP. Each stage
 runs only on the envs still unsolved, in chunks that bound memory, with no loop over envs.
 
 Constraints that every point of the actuator box satisfies (``min_box g.u >= b``) can never be
@@ -21,8 +24,9 @@ from itertools import combinations
 import torch
 from torch import Tensor
 
-#: Feasibility tolerance in action units (m/s^2), after each constraint row is normalised.
-FEAS_TOL = 1e-5
+#: Feasibility tolerance in action units (m/s^2), after each constraint row is normalised,
+#: by input dtype: a few ulps of the data the instance was computed in.
+FEAS_TOL = {torch.float32: 1e-6, torch.float64: 1e-10}
 #: Candidate budget per chunk: envs x candidates x constraints stays below this many elements.
 _CHUNK_ELEMENTS = 1 << 24
 
@@ -37,9 +41,21 @@ def solve_box_qp(u0: Tensor, G: Tensor, b: Tensor, accel_limit: float) -> tuple[
         accel_limit: the actuator box half-width ``a``.
 
     Returns:
-        ``(u, feasible)``: (N, D) optimum (u0 where infeasible) and (N,) bool.
+        ``(u, feasible)``: (N, D) optimum (u0 where infeasible) and (N,) bool, in u0's dtype.
+
+    The solve runs in float64 whatever the input dtype: nearly parallel constraints make thin
+    wedges whose vertices float32 cannot place reliably.
     """
-    n, _, d = G.shape
+    out_dtype = u0.dtype
+    tol = FEAS_TOL.get(out_dtype, 1e-4)
+    u, feasible = _solve(u0.double(), G.double(), b.double(), accel_limit, tol)
+    return u.to(out_dtype), feasible
+
+
+def _solve(
+    u0: Tensor, G: Tensor, b: Tensor, accel_limit: float, tol: float
+) -> tuple[Tensor, Tensor]:
+    _n, _, d = G.shape
     norm = torch.linalg.vector_norm(G, dim=-1)
     safe_norm = torch.where(norm > 0, norm, torch.ones_like(norm))
     g_hat = G / safe_norm.unsqueeze(-1)
@@ -47,7 +63,7 @@ def solve_box_qp(u0: Tensor, G: Tensor, b: Tensor, accel_limit: float) -> tuple[
     b_hat = torch.where(norm > 0, b / safe_norm, torch.where(b <= 0, -torch.inf, torch.inf))
 
     u = u0.clone()
-    feasible = _feasible(u0.unsqueeze(1), g_hat, b_hat, accel_limit).squeeze(1)
+    feasible = _feasible(u0.unsqueeze(1), g_hat, b_hat, accel_limit, tol).squeeze(1)
     todo = (~feasible).nonzero().squeeze(-1)
     if todo.numel() == 0:
         return u, feasible
@@ -73,7 +89,7 @@ def solve_box_qp(u0: Tensor, G: Tensor, b: Tensor, accel_limit: float) -> tuple[
         for start in range(0, remaining.numel(), chunk):
             idx = remaining[start : start + chunk]
             best, found = _best_candidate(
-                u0_s[idx], g_all[idx], b_all[idx], active_all[idx], subsets, accel_limit
+                u0_s[idx], g_all[idx], b_all[idx], active_all[idx], subsets, accel_limit, tol
             )
             u_s[idx] = torch.where(found.unsqueeze(-1), best, u_s[idx])
             solved[idx] = found
@@ -82,11 +98,11 @@ def solve_box_qp(u0: Tensor, G: Tensor, b: Tensor, accel_limit: float) -> tuple[
     return u, feasible
 
 
-def _feasible(cand: Tensor, g_hat: Tensor, b_hat: Tensor, accel_limit: float) -> Tensor:
+def _feasible(cand: Tensor, g_hat: Tensor, b_hat: Tensor, accel_limit: float, tol: float) -> Tensor:
     """(n, P) bool: candidates (n, P, D) inside the box and every half-space."""
-    in_box = (cand.abs() <= accel_limit + FEAS_TOL).all(-1)
+    in_box = (cand.abs() <= accel_limit + tol).all(-1)
     lhs = torch.einsum("npd,nkd->npk", cand, g_hat)
-    return in_box & (lhs >= b_hat.unsqueeze(1) - FEAS_TOL).all(-1)
+    return in_box & (lhs >= b_hat.unsqueeze(1) - tol).all(-1)
 
 
 def _compact(
@@ -107,19 +123,29 @@ def _compact(
 
 
 def _best_candidate(
-    u0: Tensor, g: Tensor, b: Tensor, active: Tensor, subsets: Tensor, accel_limit: float
+    u0: Tensor,
+    g: Tensor,
+    b: Tensor,
+    active: Tensor,
+    subsets: Tensor,
+    accel_limit: float,
+    tol: float,
 ) -> tuple[Tensor, Tensor]:
     """Project u0 onto the boundary planes of each subset; return the nearest valid candidate."""
     n, _, d = g.shape
-    p, size = subsets.shape
+    _p, size = subsets.shape
     gs = g[:, subsets]  # (n, P, S, D)
     residual = b[:, subsets] - torch.einsum("npsd,nd->nps", gs, u0)  # (n, P, S)
     gram = torch.einsum("npsd,nptd->npst", gs, gs)
     lam, ok = _solve_small(gram, residual)
-    ok = ok & active[:, subsets].all(-1) & (lam >= -FEAS_TOL).all(-1)
+    ok = ok & active[:, subsets].all(-1)
+    if size < d:
+        # Not a vertex: only a KKT point of the subset (lambda >= 0) is the projection onto
+        # the subset's intersection, hence, if feasible, onto the polytope.
+        ok = ok & (lam >= -tol).all(-1)
     ok = ok & torch.isfinite(residual).all(-1)
     cand = u0.unsqueeze(1) + torch.einsum("nps,npsd->npd", lam, gs)
-    ok = ok & _feasible(cand, g, b, accel_limit)
+    ok = ok & _feasible(cand, g, b, accel_limit, tol)
     dist = ((cand - u0.unsqueeze(1)) ** 2).sum(-1)
     dist = torch.where(ok, dist, torch.full_like(dist, torch.inf))
     best = dist.argmin(-1)
@@ -138,14 +164,15 @@ def _solve_small(gram: Tensor, rhs: Tensor) -> tuple[Tensor, Tensor]:
     if size == 2:
         a, bb, c = gram[..., 0, 0], gram[..., 0, 1], gram[..., 1, 1]
         det = a * c - bb * bb
-        ok = det > 1e-6  # rows are unit vectors: det = sin^2 of the angle between them
+        ok = det > 64 * torch.finfo(det.dtype).eps  # unit rows: det = sin^2 of their angle
         inv_det = 1.0 / torch.where(ok, det, torch.ones_like(det))
         lam0 = (c * rhs[..., 0] - bb * rhs[..., 1]) * inv_det
         lam1 = (a * rhs[..., 1] - bb * rhs[..., 0]) * inv_det
         return torch.stack([lam0, lam1], dim=-1), ok
     det = torch.linalg.det(gram)
     ok = det > 1e-6
-    safe = torch.where(ok.unsqueeze(-1).unsqueeze(-1), gram, torch.eye(size, dtype=gram.dtype,
-                                                                         device=gram.device))
+    safe = torch.where(
+        ok.unsqueeze(-1).unsqueeze(-1), gram, torch.eye(size, dtype=gram.dtype, device=gram.device)
+    )
     lam = torch.linalg.solve(safe, rhs.unsqueeze(-1)).squeeze(-1)
     return lam, ok

@@ -53,8 +53,10 @@ def random_certified_states(
     low = torch.full((dim,), -half, dtype=dtype, device=device)
     high = torch.full((dim,), half, dtype=dtype, device=device)
     position = (rand(n, dim) * 2 - 1) * (half - 0.05)
-    top_speed = max_speed if max_speed is not None else float(
-        max_wall_speed(torch.tensor(2 * half), accel_limit, dt)
+    top_speed = (
+        max_speed
+        if max_speed is not None
+        else float(max_wall_speed(torch.tensor(2 * half), accel_limit, dt))
     )
     direction = torch.randn(n, dim, generator=g, dtype=dtype, device=device)
     direction = direction / torch.linalg.vector_norm(direction, dim=-1, keepdim=True).clamp_min(
@@ -104,7 +106,7 @@ def _distance_for_slack(
     convex set containing the ray's origin), so bisection is exact up to its bracket; the upper
     end of the bracket is returned, which keeps ``h_soft >= slack``.
     """
-    n, m, dim = ray.shape
+    _n, _m, dim = ray.shape
     speed = torch.linalg.vector_norm(velocity, dim=-1, keepdim=True)
     lo = torch.zeros_like(radius)
     hi = radius + braking_distance(speed, accel_limit, dt) * math.sqrt(dim) + slack + 1.0
@@ -126,12 +128,20 @@ def _soft_along_ray(
     accel_limit: float,
     dt: float,
 ) -> Tensor:
-    n, m, dim = ray.shape
+    n, m, _dim = ray.shape
     obstacle = position.unsqueeze(1) + ray * distance.unsqueeze(-1)
     mask = torch.ones(n, m, dtype=torch.bool, device=ray.device)
     far = torch.full_like(position, 1e6)
     _, soft = barrier_rows(
-        position, velocity, obstacle, torch.zeros_like(obstacle), radius, mask, -far, far,
-        accel_limit, dt,
+        position,
+        velocity,
+        obstacle,
+        torch.zeros_like(obstacle),
+        radius,
+        mask,
+        -far,
+        far,
+        accel_limit,
+        dt,
     )
     return soft[:, :m]

@@ -20,7 +20,13 @@ def validate_inputs(nominal_action: Tensor, state: SafetyState) -> None:
             f"got {tuple(position.shape)}"
         )
     n, d = position.shape
-    m = state.obstacle_position.shape[1] if state.obstacle_position.dim() == 3 else -1
+    obstacles = _tensor("safety_state.obstacle_position", state.obstacle_position)
+    if obstacles.dim() != 3:
+        raise ValueError(
+            f"safety_state.obstacle_position must have shape (N, M, D) = ({n}, M, {d}), "
+            f"got {tuple(obstacles.shape)}"
+        )
+    m = obstacles.shape[1]
     expected = {
         "safety_state.velocity": (state.velocity, (n, d)),
         "safety_state.obstacle_position": (state.obstacle_position, (n, m, d)),
@@ -29,7 +35,7 @@ def validate_inputs(nominal_action: Tensor, state: SafetyState) -> None:
     }
     for name, (value, shape) in expected.items():
         _tensor(name, value)
-        if tuple(value.shape) != shape or m < 0:
+        if tuple(value.shape) != shape:
             raise ValueError(f"{name} must have shape {shape}, got {tuple(value.shape)}")
         if value.dtype != position.dtype:
             raise ValueError(f"{name} must have dtype {position.dtype}, got {value.dtype}")
@@ -43,7 +49,8 @@ def validate_inputs(nominal_action: Tensor, state: SafetyState) -> None:
         value = _tensor(f"safety_state.{name}", getattr(state, name))
         if tuple(value.shape) not in ((d,), (n, d)):
             raise ValueError(
-                f"safety_state.{name} must have shape ({d},) or ({n}, {d}), got {tuple(value.shape)}"
+                f"safety_state.{name} must have shape ({d},) or ({n}, {d}), "
+                f"got {tuple(value.shape)}"
             )
     for name in ("accel_limit", "dt"):
         scalar = getattr(state, name)
@@ -52,8 +59,15 @@ def validate_inputs(nominal_action: Tensor, state: SafetyState) -> None:
     nominal = _tensor("nominal_action", nominal_action)
     if tuple(nominal.shape) != (n, d):
         raise ValueError(f"nominal_action must have shape {(n, d)}, got {tuple(nominal.shape)}")
-    for name in ("position", "velocity", "obstacle_position", "obstacle_velocity",
-                 "obstacle_radius", "arena_low", "arena_high"):
+    for name in (
+        "position",
+        "velocity",
+        "obstacle_position",
+        "obstacle_velocity",
+        "obstacle_radius",
+        "arena_low",
+        "arena_high",
+    ):
         value = getattr(state, name)
         if not bool(torch.isfinite(value).all()):
             raise ValueError(f"safety_state.{name} must be finite (found NaN or inf)")

@@ -26,6 +26,7 @@ class SafetyWrapper(SafetyAPI):
 
     env: Any
     safety_filter: SafetyFilter
+    _counters: dict[str, float]
 
     def __new__(cls, env: Any, safety_filter: SafetyFilter) -> SafetyWrapper:
         if cls is SafetyWrapper:
@@ -44,12 +45,18 @@ class SafetyWrapper(SafetyAPI):
 
     def _filter(self, observation: Any, nominal: Any) -> SafetyFilterResult:
         state = self.env.safety_state()
-        nominal_t = torch.as_tensor(nominal, dtype=state.position.dtype, device=state.position.device)
-        nominal_t = nominal_t.reshape(state.position.shape) if nominal_t.numel() == (
-            state.position.numel()
-        ) else nominal_t
-        obs_t = None if observation is None else torch.as_tensor(observation).reshape(
-            state.num_envs, -1
+        nominal_t = torch.as_tensor(
+            nominal, dtype=state.position.dtype, device=state.position.device
+        )
+        nominal_t = (
+            nominal_t.reshape(state.position.shape)
+            if nominal_t.numel() == (state.position.numel())
+            else nominal_t
+        )
+        obs_t = (
+            None
+            if observation is None
+            else torch.as_tensor(observation).reshape(state.num_envs, -1)
         )
         return self.safety_filter.filter_action(obs_t, nominal_t, state)
 
@@ -76,8 +83,13 @@ class SafetyWrapper(SafetyAPI):
 
     @staticmethod
     def _new_counters() -> dict[str, float]:
-        return {"filter_calls": 0.0, "interventions": 0.0, "fallbacks": 0.0,
-                "intervention_rate": 0.0, "fallback_rate": 0.0}
+        return {
+            "filter_calls": 0.0,
+            "interventions": 0.0,
+            "fallbacks": 0.0,
+            "intervention_rate": 0.0,
+            "fallback_rate": 0.0,
+        }
 
 
 class VectorSafetyWrapper(SafetyWrapper, VectorWrapper):

@@ -1,0 +1,228 @@
+"""Toy2D vector and single environments: API, scenes, termination, autoreset, determinism."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+from gymnasium.utils.env_checker import check_env
+from gymnasium.vector import VectorEnv
+
+from parallelcbf_core.envs import SCENES, SafeEnv, Toy2DAvoidanceEnv, Toy2DAvoidanceVecEnv
+from parallelcbf_core.safety import barrier_minima
+from parallelcbf_core.types import TerminationReason
+
+
+@pytest.mark.parametrize("num_envs", [1, 2, 4, 1024])
+def test_shapes(num_envs: int) -> None:
+    env = Toy2DAvoidanceVecEnv(num_envs, scene="multi", seed=0)
+    assert isinstance(env, VectorEnv)
+    obs, info = env.reset(seed=0)
+    assert obs.shape == (num_envs, 42) and obs.dtype == torch.float32
+    assert env.observation_space.shape == (num_envs, 42)
+    assert env.action_space.shape == (num_envs, 2)
+    obs, reward, terminated, truncated, info = env.step(torch.zeros(num_envs, 2))
+    assert obs.shape == (num_envs, 42)
+    for t in (reward, terminated, truncated, info["termination_reason"]):
+        assert t.shape == (num_envs,)
+    st = env.safety_state()
+    assert st.position.shape == (num_envs, 2) and st.obstacle_position.shape == (num_envs, 6, 2)
+    assert st.obstacle_radius.shape == (num_envs, 6) and st.obstacle_mask.dtype == torch.bool
+    assert torch.equal(st.arena_low, torch.tensor([-3.0, -3.0]))
+    assert torch.equal(st.arena_high, torch.tensor([3.0, 3.0]))
+    assert st.accel_limit == 1.0 and st.dt == 0.05
+
+
+def _trajectory(seed: int, scene: str = "dynamic", steps: int = 250) -> list[torch.Tensor]:
+    env = Toy2DAvoidanceVecEnv(64, scene=scene, seed=123)
+    obs, _ = env.reset(seed=seed)
+    gen = torch.Generator().manual_seed(7)
+    out = [obs]
+    for _ in range(steps):  # past one episode length: autoreset draws are covered too
+        obs, reward, *_ = env.step(torch.rand(64, 2, generator=gen) * 2 - 1)
+        out += [obs, reward]
+    return out
+
+
+def test_reset_seed_is_deterministic_bit_for_bit() -> None:
+    a, b = _trajectory(5), _trajectory(5)
+    assert all(torch.equal(x, y) for x, y in zip(a, b, strict=True))
+    c = _trajectory(6)
+    assert not torch.equal(a[0], c[0])
+
+
+def test_constructor_seed_is_deterministic() -> None:
+    e1 = Toy2DAvoidanceVecEnv(16, scene="multi", seed=3)
+    e2 = Toy2DAvoidanceVecEnv(16, scene="multi", seed=3)
+    assert torch.equal(e1.world.observation(), e2.world.observation())
+
+
+@pytest.mark.parametrize("scene", SCENES)
+def test_every_spawn_is_certified(scene: str) -> None:
+    env = Toy2DAvoidanceVecEnv(4096, scene=scene, seed=11)
+    env.reset(seed=11)
+    st = env.safety_state()
+    # Moving obstacles use relative velocity: the barrier covers them at spawn too.
+    minima = barrier_minima(st)
+    assert bool((minima["h_soft"] >= 0).all())
+    assert bool((st.velocity == 0).all())
+    inside = (st.position > st.arena_low) & (st.position < st.arena_high)
+    assert bool(inside.all())
+
+
+def test_scene_obstacle_counts() -> None:
+    counts = {}
+    for scene in SCENES:
+        env = Toy2DAvoidanceVecEnv(2048, scene=scene, seed=0)
+        st = env.safety_state()
+        counts[scene] = st.obstacle_mask.sum(1)
+        moving = (st.obstacle_velocity.abs().sum(-1) > 0) & st.obstacle_mask
+        if scene == "dynamic":
+            assert bool((moving.sum(1) >= 1).all()) and bool((moving.sum(1) <= 3).all())
+            static = st.obstacle_mask & ~moving
+            assert bool((static.sum(1) <= 2).all())
+        else:
+            assert not bool(moving.any())
+    assert bool((counts["open"] == 0).all())
+    assert bool((counts["single"] == 1).all())
+    assert bool((counts["multi"] >= 3).all()) and bool((counts["multi"] <= 6).all())
+    assert counts["multi"].float().std() > 0  # the count really varies
+
+
+def test_single_obstacle_is_near_the_start_goal_line() -> None:
+    env = Toy2DAvoidanceVecEnv(1024, scene="single", seed=0)
+    w = env.world
+    line = w.goal - w.position
+    rel = w.obstacle_position[:, 0] - w.position
+    along = (rel * line).sum(-1) / (line * line).sum(-1)
+    lateral = (rel - along.unsqueeze(-1) * line).norm(dim=-1)
+    assert bool(((along > 0.39) & (along < 0.61)).all())
+    assert bool((lateral <= 0.26).all())
+    assert bool(((w.goal - w.position).norm(dim=-1) >= 2.0).all())
+
+
+def test_curriculum_weights() -> None:
+    env = Toy2DAvoidanceVecEnv(20000, scene={"open": 0.2, "multi": 0.8}, seed=0)
+    ids = env.world.scene_id
+    frac_multi = float((ids == SCENES.index("multi")).float().mean())
+    assert abs(frac_multi - 0.8) < 0.02
+    assert not bool((ids == SCENES.index("single")).any())
+
+
+def _place(env: Toy2DAvoidanceVecEnv, position: list[float], velocity: list[float]) -> None:
+    env.world.position[0] = torch.tensor(position)
+    env.world.velocity[0] = torch.tensor(velocity)
+
+
+def test_termination_reasons_are_separate() -> None:
+    env = Toy2DAvoidanceVecEnv(1, scene="single", seed=0)
+    env.reset(seed=0)
+    w = env.world
+    # Collision: start inside the obstacle's clearance radius.
+    _place(env, w.obstacle_position[0, 0].tolist(), [0.0, 0.0])
+    *_, info = env.step(torch.zeros(1, 2))
+    assert int(info["termination_reason"][0]) == TerminationReason.COLLISION
+    # Out of arena, far from any obstacle.
+    w.obstacle_mask[0] = False
+    _place(env, [2.999, 0.0], [1.0, 0.0])
+    _, reward, terminated, truncated, info = env.step(torch.ones(1, 2))
+    assert int(info["termination_reason"][0]) == TerminationReason.OUT_OF_ARENA
+    assert bool(terminated[0]) and not bool(truncated[0])
+    assert "final_obs" in info and bool(info["_final_obs"][0])
+    # Success at the goal.
+    w.obstacle_mask[0] = False
+    _place(env, w.goal[0].tolist(), [0.0, 0.0])
+    _, reward, terminated, _, info = env.step(torch.zeros(1, 2))
+    assert int(info["termination_reason"][0]) == TerminationReason.SUCCESS
+    assert float(reward[0]) > 0.9
+
+
+def test_timeout_truncates_and_autoresets() -> None:
+    env = Toy2DAvoidanceVecEnv(8, scene="open", seed=0)
+    env.reset(seed=0)
+    reasons = []
+    for _ in range(200):
+        _, _, terminated, truncated, info = env.step(torch.zeros(8, 2))
+        reasons.append(info["termination_reason"])
+    assert bool((reasons[-1] == TerminationReason.TIMEOUT).all())
+    assert bool(truncated.all()) and not bool(terminated.any())
+    assert bool((torch.stack(reasons[:-1]) == TerminationReason.RUNNING).all())
+    assert bool((env.world.t == 0).all())  # reset in the same step
+    assert env.safety_metrics()["timeout"] == 8
+
+
+def test_autoreset_only_resets_finished_envs() -> None:
+    env = Toy2DAvoidanceVecEnv(2, scene="open", seed=0)
+    env.reset(seed=0)
+    env.world.position[0] = env.world.goal[0]
+    before = env.world.position[1].clone()
+    _, _, terminated, _, info = env.step(torch.zeros(2, 2))
+    assert terminated.tolist() == [True, False]
+    assert torch.allclose(info["final_obs"][0, 4:6], torch.zeros(2), atol=1e-6)
+    assert torch.equal(env.world.position[1], before)  # at rest, zero action: unchanged
+    assert int(env.world.t[0]) == 0 and int(env.world.t[1]) == 1
+
+
+def test_dynamic_obstacles_move_and_bounce() -> None:
+    env = Toy2DAvoidanceVecEnv(256, scene="dynamic", seed=0)
+    env.reset(seed=0)
+    start = env.world.obstacle_position.clone()
+    for _ in range(150):
+        env.step(torch.zeros(256, 2))
+    moving = env.world.obstacle_velocity.abs().sum(-1) > 0
+    moved = (env.world.obstacle_position - start).norm(dim=-1) > 0
+    assert bool(moved[moving].all())
+    # Moving obstacles bounce off the walls: they stay inside by their radius (+ one step).
+    r = env.world.obstacle_radius.unsqueeze(-1)
+    inside = env.world.obstacle_position.abs() <= 3.0 - r + 0.05
+    assert bool(inside[moving].all())
+
+
+def test_bad_input_is_rejected_with_a_clear_error() -> None:
+    with pytest.raises(ValueError, match="scene"):
+        Toy2DAvoidanceVecEnv(4, scene="forest")
+    with pytest.raises(ValueError, match="unknown scenes"):
+        Toy2DAvoidanceVecEnv(4, scene={"open": 1.0, "lava": 1.0})
+    with pytest.raises(ValueError, match="weights"):
+        Toy2DAvoidanceVecEnv(4, scene={"open": -1.0})
+    with pytest.raises(ValueError, match="num_envs"):
+        Toy2DAvoidanceVecEnv(0)
+    env = Toy2DAvoidanceVecEnv(4, seed=0)
+    with pytest.raises(ValueError, match="action"):
+        env.step(torch.zeros(3, 2))
+
+
+def test_non_finite_action_does_not_poison_the_batch() -> None:
+    env = Toy2DAvoidanceVecEnv(3, scene="open", seed=0)
+    env.reset(seed=0)
+    action = torch.tensor([[float("nan"), 0.0], [float("inf"), 1.0], [0.5, 0.5]])
+    obs, reward, *_ = env.step(action)
+    assert bool(torch.isfinite(obs).all()) and bool(torch.isfinite(reward).all())
+
+
+def test_single_env_passes_gymnasium_env_checker() -> None:
+    env = Toy2DAvoidanceEnv(scene="multi", seed=0)
+    assert isinstance(env, SafeEnv)
+    check_env(env, skip_render_check=True)
+
+
+def test_single_env_api() -> None:
+    env = Toy2DAvoidanceEnv(scene="single", seed=0)
+    obs, info = env.reset(seed=4)
+    assert obs.shape == (42,) and obs.dtype == np.float32 and info["scene"] == "single"
+    assert env.safety_state().position.shape == (1, 2)
+    for _ in range(300):
+        obs, reward, terminated, truncated, info = env.step(np.zeros(2, dtype=np.float32))
+        if terminated or truncated:
+            break
+    assert truncated and info["termination_reason"] is TerminationReason.TIMEOUT
+    assert isinstance(reward, float)
+    assert env.hard_constraint_violations().collision.shape == (1,)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_runs_on_cuda() -> None:
+    env = Toy2DAvoidanceVecEnv(256, scene="multi", seed=0, device="cuda")
+    obs, _ = env.reset(seed=0)
+    obs, *_ = env.step(torch.zeros(256, 2, device="cuda"))
+    assert obs.device.type == "cuda"

@@ -1,0 +1,139 @@
+"""The exact batched QP against OSQP: same optimum to 1e-5, same verdict on infeasibility."""
+
+from __future__ import annotations
+
+import os
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from parallelcbf_core.safety.osqp_backend import OSQPBatchSolver
+from parallelcbf_core.safety.qp import solve_box_qp
+
+SCALE = 4 if os.environ.get("CI") else 1
+
+
+def _feasible_instances(
+    n: int, k: int, d: int, gen: torch.Generator, dtype: torch.dtype
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Random half-spaces that all contain a random point of the box (so feasible)."""
+    G = torch.randn(n, k, d, generator=gen, dtype=dtype)
+    G = G * torch.rand(n, k, 1, generator=gen, dtype=dtype).mul(5).exp()  # mixed row scales
+    inside = (torch.rand(n, d, generator=gen, dtype=dtype) * 2 - 1) * 0.9
+    slack = torch.rand(n, k, generator=gen, dtype=dtype) * torch.where(
+        torch.rand(n, k, generator=gen) < 0.5, 0.0, 1.0
+    ).to(dtype)
+    b = torch.einsum("nkd,nd->nk", G, inside) - slack
+    u0 = (torch.rand(n, d, generator=gen, dtype=dtype) * 2 - 1) * 2.5  # often outside the box
+    return u0, G, b
+
+
+@settings(max_examples=25 * SCALE, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    n=st.integers(1, 64),
+    k=st.integers(1, 24),
+    d=st.sampled_from([2, 3]),
+)
+def test_torch_matches_osqp_on_feasible_instances(seed: int, n: int, k: int, d: int) -> None:
+    gen = torch.Generator().manual_seed(seed)
+    u0, G, b = _feasible_instances(n, k, d, gen, torch.float64)
+    u_t, ok_t = solve_box_qp(u0, G, b, 1.0)
+    u_o, ok_o = OSQPBatchSolver().solve(u0, G, b, 1.0)
+    assert bool(ok_t.all())
+    # Many constraints meet at one point here (half the slacks are 0): OSQP's ADMM sometimes
+    # runs out of iterations on such degenerate vertices. Compare wherever it converged.
+    assert float(ok_o.double().mean()) >= 0.8
+    diff = (u_t - u_o)[ok_o].abs()
+    assert diff.numel() == 0 or float(diff.max()) <= 1e-5
+    # Feasible everywhere, and never farther from u0 than OSQP's (possibly unconverged) answer.
+    scale = G.norm(dim=-1)
+    assert bool((torch.einsum("nkd,nd->nk", G, u_t) >= b - 1e-9 * scale).all())
+    assert bool((u_t.abs() <= 1.0 + 1e-9).all())
+    assert bool(((u_t - u0).norm(dim=-1) <= (u_o - u0).norm(dim=-1) + 1e-6).all())
+
+
+def test_float32_agrees_with_float64() -> None:
+    """In float32 the answer is feasible to float32 tolerance and no farther than the exact
+    optimum; where the optimum is well conditioned it is the same point."""
+    gen = torch.Generator().manual_seed(3)
+    u0, G, b = _feasible_instances(4096, 12, 2, gen, torch.float64)
+    u64, ok64 = solve_box_qp(u0, G, b, 1.0)
+    u32, ok32 = solve_box_qp(u0.float(), G.float(), b.float(), 1.0)
+    assert bool(ok64.all()) and bool(ok32.all())
+    unit_g = G / G.norm(dim=-1, keepdim=True)
+    unit_b = b / G.norm(dim=-1)
+    assert bool((torch.einsum("nkd,nd->nk", unit_g, u32.double()) >= unit_b - 2e-5).all())
+    d32, d64 = (u32.double() - u0).norm(dim=-1), (u64 - u0).norm(dim=-1)
+    assert bool((d32 <= d64 + 1e-4).all())
+    close = (u32.double() - u64).abs().amax(-1) <= 1e-3
+    assert float(close.double().mean()) >= 0.99
+
+
+@settings(max_examples=25 * SCALE, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 32), d=st.sampled_from([2, 3]))
+def test_both_agree_on_infeasibility(seed: int, n: int, d: int) -> None:
+    gen = torch.Generator().manual_seed(seed)
+    u0, G, b = _feasible_instances(n, 6, d, gen, torch.float64)
+    # Make every other env infeasible: a pair of opposite half-spaces 0.5 apart, or one that
+    # demands a point outside the box.
+    broken = torch.arange(n) % 2 == 1
+    g = torch.randn(n, d, generator=gen, dtype=torch.float64)
+    g = g / g.norm(dim=-1, keepdim=True)
+    G2 = torch.cat([G, g.unsqueeze(1), -g.unsqueeze(1)], dim=1)
+    b2 = torch.cat(
+        [
+            b,
+            torch.where(broken, 0.25, -10.0).unsqueeze(1),
+            torch.where(broken, 0.25, -10.0).unsqueeze(1),
+        ],
+        dim=1,
+    ).to(torch.float64)
+    _u_t, ok_t = solve_box_qp(u0, G2, b2, 1.0)
+    _u_o, ok_o = OSQPBatchSolver().solve(u0, G2, b2, 1.0)
+    assert ok_t.tolist() == (~broken).tolist()
+    assert ok_o.tolist() == ok_t.tolist()
+    far = torch.zeros(n, 1, d, dtype=torch.float64)
+    far[:, 0, 0] = 1.0
+    out_of_box = torch.full((n, 1), 1.5, dtype=torch.float64)  # u_0 >= 1.5 > box
+    _, ok_box_t = solve_box_qp(u0, far, out_of_box, 1.0)
+    _, ok_box_o = OSQPBatchSolver().solve(u0, far, out_of_box, 1.0)
+    assert not bool(ok_box_t.any()) and not bool(ok_box_o.any())
+
+
+def test_single_constraint_closed_form() -> None:
+    u0 = torch.tensor([[0.5, 0.5]], dtype=torch.float64)
+    G = torch.tensor([[[1.0, 0.0]]], dtype=torch.float64)
+    b = torch.tensor([[0.8]], dtype=torch.float64)
+    u, ok = solve_box_qp(u0, G, b, 1.0)
+    assert bool(ok[0]) and torch.allclose(u, torch.tensor([[0.8, 0.5]], dtype=torch.float64))
+
+
+def test_feasible_nominal_is_returned_unchanged() -> None:
+    u0 = torch.tensor([[0.1, -0.2]])
+    G = torch.tensor([[[1.0, 0.0], [0.0, 1.0]]])
+    b = torch.tensor([[-1.0, -1.0]])
+    u, ok = solve_box_qp(u0, G, b, 1.0)
+    assert bool(ok[0]) and torch.equal(u, u0)
+
+
+def test_padding_rows_are_ignored() -> None:
+    u0 = torch.tensor([[2.0, 0.0]])
+    G = torch.zeros(1, 3, 2)
+    b = torch.full((1, 3), -torch.inf)
+    u, ok = solve_box_qp(u0, G, b, 1.0)
+    assert bool(ok[0]) and torch.allclose(u, torch.tensor([[1.0, 0.0]]))
+
+
+@pytest.mark.parametrize("d", [2, 3])
+def test_vertex_solutions(d: int) -> None:
+    """The optimum at a vertex of D active constraints (pairs in 2-D, triples in 3-D)."""
+    u0 = -torch.ones(1, d, dtype=torch.float64)
+    G = torch.eye(d, dtype=torch.float64).unsqueeze(0) + 0.1
+    b = torch.full((1, d), 0.3, dtype=torch.float64)
+    u_t, ok_t = solve_box_qp(u0, G, b, 1.0)
+    u_o, _ = OSQPBatchSolver().solve(u0, G, b, 1.0)
+    assert bool(ok_t[0]) and float((u_t - u_o).abs().max()) <= 1e-6
+    assert torch.allclose(torch.einsum("nkd,nd->nk", G, u_t), b, atol=1e-9)
