@@ -69,19 +69,80 @@ def _solve(
         return u, feasible
 
     g_s, b_s, active = _compact(g_hat[todo], b_hat[todo], accel_limit, d)
-    u0_s = u0[todo]
-    eye = torch.eye(d, dtype=G.dtype, device=G.device)
-    box_g = torch.cat([eye, -eye]).expand(todo.numel(), 2 * d, d)
-    box_b = torch.full((todo.numel(), 2 * d), -accel_limit, dtype=G.dtype, device=G.device)
+    if d == 2:
+        u_s, solved = _incremental_2d(u0[todo], g_s, b_s, accel_limit, tol)
+    else:
+        u_s, solved = _enumerate(u0[todo], g_s, b_s, active, accel_limit, tol)
+    u[todo] = u_s
+    feasible[todo] = solved
+    return u, feasible
+
+
+def _incremental_2d(
+    u0: Tensor, g: Tensor, b: Tensor, accel_limit: float, tol: float
+) -> tuple[Tensor, Tensor]:
+    """Exact 2-D projection by adding constraints one at a time (Seidel's scheme for QPs).
+
+    The optimum over the box is ``clip(u0)``. When constraint j is violated by the optimum of
+    the earlier ones, strict convexity puts the new optimum on j's boundary line: a 1-D problem,
+    the projection of u0's foot onto the interval that the box and the earlier constraints leave
+    on that line (empty interval: infeasible). Worst case O(K^2) work per env, in K steps.
+    """
+    n, k, _ = g.shape
+    u = torch.clamp(u0, -accel_limit, accel_limit)
+    feasible = torch.ones(n, dtype=torch.bool, device=u0.device)
+    for j in range(k):
+        lhs = (g[:, j] * u).sum(-1)
+        idx = (feasible & (lhs < b[:, j] - tol)).nonzero().squeeze(-1)
+        if idx.numel() == 0:
+            continue
+        normal, offset = g[idx, j], b[idx, j]
+        foot = normal * offset.unsqueeze(-1)  # closest point of the line to the origin
+        along = torch.stack([-normal[:, 1], normal[:, 0]], dim=-1)
+        t0 = (along * (u0[idx] - foot)).sum(-1)
+        # Half-lines on the line from the box (4 rows) and the earlier constraints.
+        eye = torch.eye(2, dtype=g.dtype, device=g.device)
+        rows = torch.cat(
+            [g[idx, :j], eye.expand(idx.numel(), 2, 2), -eye.expand(idx.numel(), 2, 2)], 1
+        )
+        rhs = torch.cat(
+            [
+                b[idx, :j],
+                torch.full((idx.numel(), 4), -accel_limit, dtype=g.dtype, device=g.device),
+            ],
+            dim=1,
+        )
+        slope = (rows * along.unsqueeze(1)).sum(-1)
+        need = rhs - (rows * foot.unsqueeze(1)).sum(-1)  # slope * t >= need
+        flat = slope.abs() <= 1e-12
+        bound = need / torch.where(flat, torch.ones_like(slope), slope)
+        inf = torch.full_like(bound, torch.inf)
+        lo = torch.where(~flat & (slope > 0), bound, -inf).amax(-1)
+        hi = torch.where(~flat & (slope < 0), bound, inf).amin(-1)
+        ok = (lo <= hi + tol) & ~(flat & (need > tol)).any(-1)
+        t = torch.minimum(torch.maximum(t0, lo), torch.maximum(hi, lo))
+        u[idx] = foot + t.unsqueeze(-1) * along
+        feasible[idx] = ok
+    return u, feasible
+
+
+def _enumerate(
+    u0: Tensor, g_s: Tensor, b_s: Tensor, active: Tensor, accel_limit: float, tol: float
+) -> tuple[Tensor, Tensor]:
+    """Active-set enumeration (used for D = 3): singles, pairs, then triples of constraints."""
+    n, _, d = g_s.shape
+    eye = torch.eye(d, dtype=g_s.dtype, device=g_s.device)
+    box_g = torch.cat([eye, -eye]).expand(n, 2 * d, d)
+    box_b = torch.full((n, 2 * d), -accel_limit, dtype=g_s.dtype, device=g_s.device)
     g_all = torch.cat([g_s, box_g], dim=1)
     b_all = torch.cat([b_s, box_b], dim=1)
     active_all = torch.cat([active, torch.ones_like(box_b, dtype=torch.bool)], dim=1)
 
     c = g_all.shape[1]
-    solved = torch.zeros(todo.numel(), dtype=torch.bool, device=G.device)
-    u_s = u0_s.clone()
+    solved = torch.zeros(n, dtype=torch.bool, device=g_s.device)
+    u_s = u0.clone()
     for size in range(1, d + 1):
-        subsets = torch.tensor(list(combinations(range(c), size)), device=G.device)
+        subsets = torch.tensor(list(combinations(range(c), size)), device=g_s.device)
         remaining = (~solved).nonzero().squeeze(-1)
         if remaining.numel() == 0 or subsets.numel() == 0:
             break
@@ -89,13 +150,11 @@ def _solve(
         for start in range(0, remaining.numel(), chunk):
             idx = remaining[start : start + chunk]
             best, found = _best_candidate(
-                u0_s[idx], g_all[idx], b_all[idx], active_all[idx], subsets, accel_limit, tol
+                u0[idx], g_all[idx], b_all[idx], active_all[idx], subsets, accel_limit, tol
             )
             u_s[idx] = torch.where(found.unsqueeze(-1), best, u_s[idx])
             solved[idx] = found
-    u[todo] = u_s
-    feasible[todo] = solved
-    return u, feasible
+    return u_s, solved
 
 
 def _feasible(cand: Tensor, g_hat: Tensor, b_hat: Tensor, accel_limit: float, tol: float) -> Tensor:

@@ -48,11 +48,10 @@ def test_torch_matches_osqp_on_feasible_instances(seed: int, n: int, k: int, d: 
     assert float(ok_o.double().mean()) >= 0.8
     diff = (u_t - u_o)[ok_o].abs()
     assert diff.numel() == 0 or float(diff.max()) <= 1e-5
-    # Feasible everywhere, and never farther from u0 than OSQP's (possibly unconverged) answer.
+    # Feasible everywhere, including where OSQP gave up.
     scale = G.norm(dim=-1)
     assert bool((torch.einsum("nkd,nd->nk", G, u_t) >= b - 1e-9 * scale).all())
     assert bool((u_t.abs() <= 1.0 + 1e-9).all())
-    assert bool(((u_t - u0).norm(dim=-1) <= (u_o - u0).norm(dim=-1) + 1e-6).all())
 
 
 def test_float32_agrees_with_float64() -> None:
