@@ -33,6 +33,8 @@ class OSQPBatchSolver:
     def __init__(self) -> None:
         self._solvers: list[Any] = []
         self._shape: tuple[int, int, float] | None = None
+        #: OSQP's status string per env from the last call ("solved", "primal infeasible", ...)
+        self.last_status: list[str] = []
 
     def solve(self, u0: Tensor, G: Tensor, b: Tensor, accel_limit: float) -> tuple[Tensor, Tensor]:
         """Same contract as :func:`parallelcbf_core.safety.qp.solve_box_qp`."""
@@ -53,6 +55,7 @@ class OSQPBatchSolver:
         upper = np.concatenate([np.full(k, _INF), box])
         out = np.empty((n, d))
         ok = np.zeros(n, dtype=bool)
+        self.last_status = []
         for i in range(n):
             a_dense = np.vstack([g_np[i], np.eye(d)])
             lower = np.concatenate([b_np[i], -box])
@@ -67,6 +70,7 @@ class OSQPBatchSolver:
                 solver = self._solvers[i]
                 solver.update(q=-u0_np[i], l=lower, u=upper, Ax=ax)
             result = solver.solve(raise_error=False)
+            self.last_status.append(str(result.info.status))
             ok[i] = result.info.status == "solved"
             out[i] = result.x if ok[i] else u0_np[i]
         return (

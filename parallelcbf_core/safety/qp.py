@@ -119,8 +119,10 @@ def _incremental_2d(
         inf = torch.full_like(bound, torch.inf)
         lo = torch.where(~flat & (slope > 0), bound, -inf).amax(-1)
         hi = torch.where(~flat & (slope < 0), bound, inf).amin(-1)
-        ok = (lo <= hi + tol) & ~(flat & (need > tol)).any(-1)
-        t = torch.minimum(torch.maximum(t0, lo), torch.maximum(hi, lo))
+        # An empty interval within rounding (thin wedges) is judged by the actual violation at
+        # its midpoint, in action units like every other feasibility test here.
+        t = torch.where(lo <= hi, torch.minimum(torch.maximum(t0, lo), hi), 0.5 * (lo + hi))
+        ok = (slope * t.unsqueeze(-1) >= need - tol).all(-1)
         u[idx] = foot + t.unsqueeze(-1) * along
         feasible[idx] = ok
     return u, feasible

@@ -16,16 +16,17 @@ SCALE = 4 if os.environ.get("CI") else 1
 
 
 def _feasible_instances(
-    n: int, k: int, d: int, gen: torch.Generator, dtype: torch.dtype
+    n: int, k: int, d: int, gen: torch.Generator, dtype: torch.dtype, min_slack: float = 0.0
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Random half-spaces that all contain a random point of the box (so feasible)."""
+    """Random half-spaces that all contain a random point of the box (so feasible). With
+    ``min_slack = 0`` half of them pass exactly through that point: degenerate vertices."""
     G = torch.randn(n, k, d, generator=gen, dtype=dtype)
     G = G * torch.rand(n, k, 1, generator=gen, dtype=dtype).mul(5).exp()  # mixed row scales
     inside = (torch.rand(n, d, generator=gen, dtype=dtype) * 2 - 1) * 0.9
     slack = torch.rand(n, k, generator=gen, dtype=dtype) * torch.where(
         torch.rand(n, k, generator=gen) < 0.5, 0.0, 1.0
     ).to(dtype)
-    b = torch.einsum("nkd,nd->nk", G, inside) - slack
+    b = torch.einsum("nkd,nd->nk", G, inside) - slack - min_slack * G.norm(dim=-1)
     u0 = (torch.rand(n, d, generator=gen, dtype=dtype) * 2 - 1) * 2.5  # often outside the box
     return u0, G, b
 
@@ -55,10 +56,10 @@ def test_torch_matches_osqp_on_feasible_instances(seed: int, n: int, k: int, d: 
 
 
 def test_float32_agrees_with_float64() -> None:
-    """In float32 the answer is feasible to float32 tolerance and no farther than the exact
-    optimum; where the optimum is well conditioned it is the same point."""
+    """Float32 data (solved in float64 inside) gives the float64 optimum, up to the rounding
+    of the data, wherever the instance is not degenerate to within float32 rounding."""
     gen = torch.Generator().manual_seed(3)
-    u0, G, b = _feasible_instances(4096, 12, 2, gen, torch.float64)
+    u0, G, b = _feasible_instances(4096, 12, 2, gen, torch.float64, min_slack=1e-3)
     u64, ok64 = solve_box_qp(u0, G, b, 1.0)
     u32, ok32 = solve_box_qp(u0.float(), G.float(), b.float(), 1.0)
     assert bool(ok64.all()) and bool(ok32.all())
@@ -67,8 +68,7 @@ def test_float32_agrees_with_float64() -> None:
     assert bool((torch.einsum("nkd,nd->nk", unit_g, u32.double()) >= unit_b - 2e-5).all())
     d32, d64 = (u32.double() - u0).norm(dim=-1), (u64 - u0).norm(dim=-1)
     assert bool((d32 <= d64 + 1e-4).all())
-    close = (u32.double() - u64).abs().amax(-1) <= 1e-3
-    assert float(close.double().mean()) >= 0.99
+    assert float((u32.double() - u64).abs().max()) <= 1e-3
 
 
 @settings(max_examples=25 * SCALE, deadline=None)
@@ -90,16 +90,25 @@ def test_both_agree_on_infeasibility(seed: int, n: int, d: int) -> None:
         ],
         dim=1,
     ).to(torch.float64)
-    _u_t, ok_t = solve_box_qp(u0, G2, b2, 1.0)
-    _u_o, ok_o = OSQPBatchSolver().solve(u0, G2, b2, 1.0)
+    _, ok_t = solve_box_qp(u0, G2, b2, 1.0)
+    oracle = OSQPBatchSolver()
+    oracle.solve(u0, G2, b2, 1.0)
     assert ok_t.tolist() == (~broken).tolist()
-    assert ok_o.tolist() == ok_t.tolist()
+    # OSQP's verdict where it reached one (it may run out of iterations on degenerate vertices).
+    verdicts = [
+        (status == "solved", i)
+        for i, status in enumerate(oracle.last_status)
+        if status in ("solved", "primal infeasible")
+    ]
+    assert len(verdicts) >= 0.8 * n
+    assert all(bool(ok_t[i]) == solved for solved, i in verdicts)
     far = torch.zeros(n, 1, d, dtype=torch.float64)
     far[:, 0, 0] = 1.0
     out_of_box = torch.full((n, 1), 1.5, dtype=torch.float64)  # u_0 >= 1.5 > box
     _, ok_box_t = solve_box_qp(u0, far, out_of_box, 1.0)
-    _, ok_box_o = OSQPBatchSolver().solve(u0, far, out_of_box, 1.0)
-    assert not bool(ok_box_t.any()) and not bool(ok_box_o.any())
+    oracle.solve(u0, far, out_of_box, 1.0)
+    assert not bool(ok_box_t.any())
+    assert set(oracle.last_status) == {"primal infeasible"}
 
 
 def test_single_constraint_closed_form() -> None:
