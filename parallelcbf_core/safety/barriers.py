@@ -23,8 +23,8 @@ and when moving away, up to the braking distance when closing in. ``eps`` (1 mm)
 Arena walls are keep-in barriers of the same two kinds, per axis and side:
 ``h_hard = distance to the wall``, ``h_soft = distance - b(speed toward the wall) - eps``.
 
-All functions here work on structure-of-arrays views (one (N, M) tensor per coordinate) and are
-pure tensor code, so ``torch.compile`` can fuse them; rows are ordered
+All functions here work on structure-of-arrays views (one (N, M) tensor per coordinate): no
+reductions over tiny trailing dimensions, which are slow in eager torch. Rows are ordered
 ``[obstacles (M), upper walls (D), lower walls (D)]`` for each barrier kind.
 """
 
@@ -105,11 +105,13 @@ def evaluate_step(
     arena_low: Tensor,
     arena_high: Tensor,
     action: Tensor,
+    h_now: Tensor,
     accel_limit: float,
     dt: float,
     gamma: float,
 ) -> tuple[Tensor, Tensor, Tensor, Tensor]:
-    """Exact one-step check of ``action`` against every barrier.
+    """Exact one-step check of ``action`` against every barrier, given the current barrier
+    rows ``h_now`` (N, 2 (M + 2D)) = ``cat(barrier_rows(state))``.
 
     Returns (N,) tensors ``(cbf_ok, certified_ok, h_hard_next, h_soft_next)``:
 
@@ -119,17 +121,12 @@ def evaluate_step(
     * the next state's minima over obstacles and walls.
     """
     args = (obstacle_velocity, obstacle_radius, obstacle_mask, arena_low, arena_high)
-    hard0, soft0 = barrier_rows(position, velocity, obstacle_position, *args, accel_limit, dt)
     p1, v1 = double_integrator_step(position, velocity, action, dt)
     o1 = obstacle_position + obstacle_velocity * dt
     hard1, soft1 = barrier_rows(p1, v1, o1, *args, accel_limit, dt)
-    keep = 1.0 - gamma
-    cbf_ok = ((hard1 >= keep * hard0).all(1) & (soft1 >= keep * soft0).all(1)) & (
-        action.abs() <= accel_limit
-    ).all(1)
-    certified_ok = (hard1 >= torch.clamp(hard0, max=0.0)).all(1) & (
-        soft1 >= torch.clamp(soft0, max=0.0)
-    ).all(1)
+    h_next = torch.cat([hard1, soft1], dim=1)
+    cbf_ok = (h_next >= (1.0 - gamma) * h_now).all(1) & (action.abs() <= accel_limit).all(1)
+    certified_ok = (h_next >= torch.clamp(h_now, max=0.0)).all(1)
     return cbf_ok, certified_ok, hard1.amin(1), soft1.amin(1)
 
 
@@ -143,17 +140,20 @@ def linearised_constraints(
     arena_low: Tensor,
     arena_high: Tensor,
     u_lin: Tensor,
+    h_now: Tensor,
     accel_limit: float,
     dt: float,
     gamma: float,
 ) -> tuple[Tensor, Tensor]:
     """``(G, b)`` with ``G u >= b`` the CBF conditions ``h(x'(u)) >= (1 - gamma) h(x)``
-    linearised in u at ``u_lin``: G is (N, K, D), b is (N, K), ``K = 2 (M + 2 D)`` in the row
-    order of ``barrier_rows`` (hard rows, then soft rows). Padding rows: ``G = 0, b = -inf``."""
+    (``h(x)`` given as ``h_now``, as for ``evaluate_step``) linearised in u at ``u_lin``.
+
+    G is (N, K, D), b is (N, K), ``K = 2 (M + 2 D)`` in the row order of ``barrier_rows``
+    (hard rows, then soft rows). Padding rows: ``G = 0, b = -inf``.
+    """
     a, half_dt2 = accel_limit, 0.5 * dt * dt
     dim = position.shape[1]
     args = (obstacle_velocity, obstacle_radius, obstacle_mask, arena_low, arena_high)
-    hard0, soft0 = barrier_rows(position, velocity, obstacle_position, *args, a, dt)
     p1, v1 = double_integrator_step(position, velocity, u_lin, dt)
     o1 = obstacle_position + obstacle_velocity * dt
     hard1, soft1 = barrier_rows(p1, v1, o1, *args, a, dt)
@@ -184,14 +184,14 @@ def linearised_constraints(
         wall_soft_g = torch.cat([high_soft * eye[i], low_soft * eye[i]], 1)
         columns.append(torch.cat([obs_hard_g, wall_hard_g, obs_soft_g, wall_soft_g], dim=1))
     G = torch.stack(columns, dim=-1)
-    h0 = torch.cat([hard0, soft0], dim=1)
+    h0 = h_now
     h1 = torch.cat([hard1, soft1], dim=1)
     # Tighten by a few float ulps of h so that rounding in the exact next-state check cannot
     # reject the QP's boundary solution (which would force a needless fallback).
     tighten = torch.finfo(h1.dtype).eps * 64.0 * (1.0 + h1.abs())
     b = (1.0 - gamma) * h0 - h1 + tighten + (G * u_lin.unsqueeze(1)).sum(-1)
     mask = obstacle_mask
-    walls = torch.ones_like(hard0[:, mask.shape[1] :], dtype=torch.bool)
+    walls = torch.ones_like(hard1[:, mask.shape[1] :], dtype=torch.bool)
     real = torch.cat([mask, walls, mask, walls], dim=1)
     G = torch.where(real.unsqueeze(-1), G, torch.zeros_like(G))
     b = torch.where(real, b, torch.full_like(b, -torch.inf))

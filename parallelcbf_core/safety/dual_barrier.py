@@ -24,8 +24,7 @@ velocity; no braking guarantee is claimed for them.
 
 from __future__ import annotations
 
-from collections.abc import Callable
-from typing import Any, Literal
+from typing import Literal
 
 import torch
 from torch import Tensor
@@ -33,6 +32,7 @@ from torch import Tensor
 from parallelcbf_core.dynamics import braking_action
 from parallelcbf_core.safety.barriers import (
     barrier_minima,
+    barrier_rows,
     evaluate_step,
     linearised_constraints,
 )
@@ -43,14 +43,13 @@ from parallelcbf_core.safety.validation import validate_inputs
 from parallelcbf_core.types import SafetyFilterResult, SafetyState
 
 Backend = Literal["torch", "osqp"]
-_COMPILED: dict[str, Callable[..., Any]] = {}
+#: position, velocity, obstacle position/velocity/radius/mask, arena low/high (all batched)
+Fields = tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]
 
 
-def _compiled(name: str, fn: Callable[..., Any]) -> Callable[..., Any]:
-    """One shared ``torch.compile`` of ``fn`` per process (dynamic shapes: any N, M)."""
-    if name not in _COMPILED:
-        _COMPILED[name] = torch.compile(fn, dynamic=True)
-    return _COMPILED[name]
+def _rows(fields: Fields, idx: Tensor) -> Fields:
+    p, v, op, ov, r, m, lo, hi = fields
+    return (p[idx], v[idx], op[idx], ov[idx], r[idx], m[idx], lo[idx], hi[idx])
 
 
 class DualBarrierCBF(SafetyFilter):
@@ -60,8 +59,6 @@ class DualBarrierCBF(SafetyFilter):
         gamma: class-K rate of the discrete-time condition, in (0, 1]; smaller is smoother.
         backend: ``"torch"`` (batched, CPU or CUDA) or ``"osqp"`` (per env, the oracle).
         refinements: re-linearise-and-solve passes for envs whose QP action fails verification.
-        compile: fuse the dense barrier arithmetic with ``torch.compile`` (several times faster
-            at large N; the first call in a process compiles for tens of seconds).
     """
 
     def __init__(
@@ -69,7 +66,6 @@ class DualBarrierCBF(SafetyFilter):
         gamma: float = 0.25,
         backend: Backend = "torch",
         refinements: int = 2,
-        compile: bool = False,
     ):
         if not 0.0 < gamma <= 1.0:
             raise ValueError(f"gamma must be in (0, 1], got {gamma!r}")
@@ -80,14 +76,7 @@ class DualBarrierCBF(SafetyFilter):
         self.gamma = gamma
         self.backend: Backend = backend
         self.refinements = refinements
-        self.compile = compile
         self._osqp = OSQPBatchSolver() if backend == "osqp" else None
-        self._evaluate: Callable[..., Any] = (
-            _compiled("evaluate", evaluate_step) if compile else evaluate_step
-        )
-        self._linearise: Callable[..., Any] = (
-            _compiled("linearise", linearised_constraints) if compile else linearised_constraints
-        )
 
     def filter_action(
         self, observation: Tensor | None, nominal_action: Tensor, safety_state: SafetyState
@@ -96,7 +85,7 @@ class DualBarrierCBF(SafetyFilter):
         st = safety_state
         n, d = st.position.shape
         a = st.accel_limit
-        fields = (
+        fields: Fields = (
             st.position,
             st.velocity,
             st.obstacle_position,
@@ -110,18 +99,20 @@ class DualBarrierCBF(SafetyFilter):
         finite = torch.isfinite(nominal).all(1)
         target = torch.where(finite.unsqueeze(1), nominal, torch.zeros_like(nominal))
         action = torch.clamp(target, -a, a)
-        cbf_ok, _, h_hard, h_soft = self._evaluate(*fields, target, a, st.dt, self.gamma)
+        h_now = torch.cat(barrier_rows(*fields, a, st.dt), dim=1)  # every barrier, this state
+        cbf_ok, _, h_hard, h_soft = evaluate_step(*fields, target, h_now, a, st.dt, self.gamma)
         accepted = cbf_ok & finite
 
         pending = (~accepted & finite).nonzero().squeeze(1)
         for _ in range(self.refinements + 1):
             if pending.numel() == 0:
                 break
-            sub = tuple(f[pending] for f in fields)
-            G, b = self._linearise(*sub, action[pending], a, st.dt, self.gamma)
+            sub = _rows(fields, pending)
+            h_sub = h_now[pending]
+            G, b = linearised_constraints(*sub, action[pending], h_sub, a, st.dt, self.gamma)
             u, qp_ok = self._solve(target[pending], G, b, a)
             u = torch.clamp(u, -a, a)  # the solvers' box tolerance must not reach the actuator
-            _, ok, hh, hs = self._evaluate(*sub, u, a, st.dt, self.gamma)
+            _, ok, hh, hs = evaluate_step(*sub, u, h_sub, a, st.dt, self.gamma)
             ok = ok & qp_ok
             action[pending] = torch.where(qp_ok.unsqueeze(1), u, action[pending])
             accepted[pending] = ok
@@ -131,10 +122,12 @@ class DualBarrierCBF(SafetyFilter):
         fallback = ~accepted
         backup = fallback.nonzero().squeeze(1)
         if backup.numel():
-            sub = tuple(f[backup] for f in fields)
+            sub = _rows(fields, backup)
             brake = braking_action(st.velocity[backup], a, st.dt)
             action[backup] = brake
-            _, _, h_hard[backup], h_soft[backup] = self._evaluate(*sub, brake, a, st.dt, 1.0)
+            _, _, h_hard[backup], h_soft[backup] = evaluate_step(
+                *sub, brake, h_now[backup], a, st.dt, 1.0
+            )
         intervened = (action != nominal).any(1) | ~finite
         return SafetyFilterResult(
             action=action,

@@ -100,18 +100,6 @@ def test_torch_and_osqp_backends_choose_the_same_action(seed: int) -> None:
     assert bool(a.intervened[both_qp].any())  # the comparison covers real interventions
 
 
-def test_compiled_filter_matches_eager() -> None:
-    gen = torch.Generator().manual_seed(0)
-    state = random_certified_states(512, 8, generator=gen)
-    nominal = toward_nearest_obstacle(state)
-    eager = DualBarrierCBF().filter_action(None, nominal, state)
-    fused = DualBarrierCBF(compile=True).filter_action(None, nominal, state)
-    agree = (eager.fallback == fused.fallback) & (eager.action - fused.action).abs().amax(-1).lt(
-        1e-4
-    )
-    assert float(agree.float().mean()) >= 0.98  # fused float arithmetic rounds differently
-
-
 def test_non_finite_nominal_gives_braking_without_crashing_the_batch() -> None:
     gen = torch.Generator().manual_seed(1)
     state = random_certified_states(6, 2, generator=gen, max_speed=1.0)
