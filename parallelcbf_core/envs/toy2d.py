@@ -26,7 +26,7 @@ from gymnasium.vector.utils import batch_space
 from torch import Tensor
 
 from parallelcbf_core.dynamics import double_integrator_step
-from parallelcbf_core.envs.base import SafeEnv, SafeVectorEnv
+from parallelcbf_core.envs.base import SafeEnv, SafetyAPI, SafeVectorEnv
 from parallelcbf_core.envs.scenes import (
     SCENES,
     SceneConfig,
@@ -220,7 +220,22 @@ def _as_action(action: Any, world: Toy2DWorld) -> Tensor:
     return torch.nan_to_num(tensor, nan=0.0, posinf=0.0, neginf=0.0)
 
 
-class Toy2DAvoidanceVecEnv(SafeVectorEnv):
+class _WorldSafety(SafetyAPI):
+    """The SafetyAPI of an env backed by a ``Toy2DWorld``."""
+
+    world: Toy2DWorld
+
+    def safety_state(self) -> SafetyState:
+        return self.world.safety_state()
+
+    def safety_metrics(self) -> dict[str, float]:
+        return self.world.safety_metrics()
+
+    def hard_constraint_violations(self) -> ConstraintViolations:
+        return self.world.last_violations
+
+
+class Toy2DAvoidanceVecEnv(_WorldSafety, SafeVectorEnv):
     """N Toy2D episodes stepped as one batch, with same-step autoreset.
 
     Args:
@@ -289,21 +304,12 @@ class Toy2DAvoidanceVecEnv(SafeVectorEnv):
             world.respawn(done.nonzero().squeeze(-1))
         return world.observation(), reward, terminated, truncated, info
 
-    def safety_state(self) -> SafetyState:
-        return self.world.safety_state()
-
-    def safety_metrics(self) -> dict[str, float]:
-        return self.world.safety_metrics()
-
-    def hard_constraint_violations(self) -> ConstraintViolations:
-        return self.world.last_violations
-
     @property
     def scene_names(self) -> tuple[str, ...]:
         return SCENES
 
 
-class Toy2DAvoidanceEnv(SafeEnv):
+class Toy2DAvoidanceEnv(_WorldSafety, SafeEnv):
     """One Toy2D episode with the gymnasium single-env API (numpy in and out, no autoreset).
 
     ``safety_state()`` is the batch of one, as for the vector env.
@@ -349,12 +355,3 @@ class Toy2DAvoidanceEnv(SafeEnv):
     def _obs(self) -> np.ndarray:
         obs: np.ndarray = self.world.observation()[0].cpu().numpy()
         return obs
-
-    def safety_state(self) -> SafetyState:
-        return self.world.safety_state()
-
-    def safety_metrics(self) -> dict[str, float]:
-        return self.world.safety_metrics()
-
-    def hard_constraint_violations(self) -> ConstraintViolations:
-        return self.world.last_violations

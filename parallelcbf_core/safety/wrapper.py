@@ -27,6 +27,24 @@ class SafetyWrapper(SafetyAPI):
     env: Any
     safety_filter: SafetyFilter
     _counters: dict[str, float]
+    _obs: Any
+
+    def _attach(self, safety_filter: SafetyFilter) -> None:
+        self.safety_filter = safety_filter
+        self._obs = None
+        self._counters = {
+            "filter_calls": 0.0,
+            "interventions": 0.0,
+            "fallbacks": 0.0,
+            "intervention_rate": 0.0,
+            "fallback_rate": 0.0,
+        }
+
+    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
+        """Reset the env and remember the observation the next filter call will see."""
+        obs, info = self.env.reset(**kwargs)
+        self._obs = obs
+        return obs, info
 
     def __new__(cls, env: Any, safety_filter: SafetyFilter) -> SafetyWrapper:
         if cls is SafetyWrapper:
@@ -81,30 +99,13 @@ class SafetyWrapper(SafetyAPI):
         c["intervention_rate"] = c["interventions"] / total
         c["fallback_rate"] = c["fallbacks"] / total
 
-    @staticmethod
-    def _new_counters() -> dict[str, float]:
-        return {
-            "filter_calls": 0.0,
-            "interventions": 0.0,
-            "fallbacks": 0.0,
-            "intervention_rate": 0.0,
-            "fallback_rate": 0.0,
-        }
-
 
 class VectorSafetyWrapper(SafetyWrapper, VectorWrapper):
     """The vector-env flavour: tensors in, tensors out."""
 
     def __init__(self, env: VectorEnv, safety_filter: SafetyFilter):
         VectorWrapper.__init__(self, env)
-        self.safety_filter = safety_filter
-        self._obs: Any = None
-        self._counters = self._new_counters()
-
-    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
-        obs, info = self.env.reset(**kwargs)
-        self._obs = obs
-        return obs, info
+        self._attach(safety_filter)
 
     def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict[str, Any]]:
         result = self._filter(self._obs, actions)
@@ -125,14 +126,7 @@ class SingleSafetyWrapper(SafetyWrapper, gymnasium.Wrapper[Any, Any, Any, Any]):
 
     def __init__(self, env: gymnasium.Env[Any, Any], safety_filter: SafetyFilter):
         gymnasium.Wrapper.__init__(self, env)
-        self.safety_filter = safety_filter
-        self._obs: Any = None
-        self._counters = self._new_counters()
-
-    def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
-        obs, info = self.env.reset(**kwargs)
-        self._obs = obs
-        return obs, info
+        self._attach(safety_filter)
 
     def step(self, action: Any) -> tuple[Any, Any, bool, bool, dict[str, Any]]:
         result = self._filter(self._obs, action)
