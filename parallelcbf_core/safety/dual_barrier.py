@@ -12,7 +12,8 @@ Per call, for a batch of N envs with M obstacle slots:
 3. Verify the exact next state of the QP's action: every barrier must satisfy
    ``h(x_{k+1}) >= min(h(x_k), 0)`` (certified stays certified; an uncertified barrier must not
    get worse). Envs that fail are re-linearised at the QP action and solved again
-   (``refinements`` times).
+   (``refinements`` times); envs whose linearised QP is infeasible are re-linearised once at
+   the braking action, where the linearisation is exact and braking satisfies it.
 4. Where the QP is infeasible, verification still fails or the nominal action is not finite,
    execute the backup braking action (``dynamics.braking_action``) and flag ``fallback``.
 
@@ -103,8 +104,10 @@ class DualBarrierCBF(SafetyFilter):
         cbf_ok, _, h_hard, h_soft = evaluate_step(*fields, target, h_now, a, st.dt, self.gamma)
         accepted = cbf_ok & finite
 
+        brake = braking_action(st.velocity, a, st.dt)
+        at_brake = torch.zeros_like(accepted)  # re-linearised at the braking action already
         pending = (~accepted & finite).nonzero().squeeze(1)
-        for _ in range(self.refinements + 1):
+        for _ in range(self.refinements + 2):
             if pending.numel() == 0:
                 break
             sub = _rows(fields, pending)
@@ -114,19 +117,26 @@ class DualBarrierCBF(SafetyFilter):
             u = torch.clamp(u, -a, a)  # the solvers' box tolerance must not reach the actuator
             _, ok, hh, hs = evaluate_step(*sub, u, h_sub, a, st.dt, self.gamma)
             ok = ok & qp_ok
-            action[pending] = torch.where(qp_ok.unsqueeze(1), u, action[pending])
             accepted[pending] = ok
             h_hard[pending], h_soft[pending] = hh, hs
-            pending = pending[qp_ok & ~ok]
+            # Failed verification: re-linearise at the QP's action. Infeasible linearisation:
+            # once, re-linearise at the braking action, where the linearisation is exact and
+            # braking itself satisfies it, so the QP there is feasible up to rounding.
+            retry_at_brake = ~qp_ok & ~at_brake[pending]
+            lin_next = torch.where(retry_at_brake.unsqueeze(1), brake[pending], u)
+            action[pending] = torch.where(
+                (qp_ok | retry_at_brake).unsqueeze(1), lin_next, action[pending]
+            )
+            at_brake[pending[retry_at_brake]] = True
+            pending = pending[(qp_ok & ~ok) | retry_at_brake]
 
         fallback = ~accepted
         backup = fallback.nonzero().squeeze(1)
         if backup.numel():
             sub = _rows(fields, backup)
-            brake = braking_action(st.velocity[backup], a, st.dt)
-            action[backup] = brake
+            action[backup] = brake[backup]
             _, _, h_hard[backup], h_soft[backup] = evaluate_step(
-                *sub, brake, h_now[backup], a, st.dt, 1.0
+                *sub, brake[backup], h_now[backup], a, st.dt, 1.0
             )
         intervened = (action != nominal).any(1) | ~finite
         return SafetyFilterResult(
