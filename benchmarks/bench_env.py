@@ -1,0 +1,364 @@
+"""Environment step throughput: Toy2DAvoidanceVecEnv alone and behind SafetyWrapper + filter.
+
+For each scene, batch size N and torch thread count, one ``step`` of N envs is timed, with
+uniform random nominal actions (a pool of pre-drawn batches, cycled, so that drawing them is not
+timed). Variants: the bare env, and ``SafetyWrapper(env, DualBarrierCBF())``.
+Reported: env-steps/s (N / seconds per step) and, for the wrapper, the intervention and fallback
+fractions and the collision count over the measured steps.
+
+Run: ``python benchmarks/bench_env.py [--quick]``; writes ``benchmarks/results/env.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import itertools
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from common import (
+    code_version,
+    format_table,
+    load1,
+    set_threads,
+    si,
+    thread_counts,
+    time_call,
+    write_result,
+)
+
+from parallelcbf_core.algorithms.nominal import random_actions
+from parallelcbf_core.envs.toy2d import Toy2DAvoidanceVecEnv
+from parallelcbf_core.safety.dual_barrier import DualBarrierCBF
+from parallelcbf_core.safety.wrapper import SafetyWrapper
+
+RESULT_NAME = "env"
+NS_FULL: tuple[int, ...] = (1024, 4096, 65536)
+NS_QUICK: tuple[int, ...] = (1024, 4096)
+SCENES: tuple[str, ...] = ("multi", "single")
+VARIANTS: tuple[str, ...] = ("env_only", "wrapper_eager")
+WRAPPER_VARIANTS: tuple[str, ...] = ("wrapper_eager",)
+ACTION_POOL = 16
+WARMUP_STEPS = 3
+#: Untimed steps (safe: through an eager SafetyWrapper) from the reset before any variant is
+#: timed: robots spawn at rest, so the first steps would hardly exercise the filter.
+BURN_IN_STEPS = 50
+TIMED_STEPS = 24
+SEED = 0
+
+TARGET_N = 65536
+TARGET_STEPS_PER_S = 5e6
+#: Published reference numbers (not measured here): a wrapper whose filter lets robots collide,
+#: and the bare env, both at N = 4096.
+PUBLIC_BASELINE: dict[str, Any] = {
+    "n": 4096,
+    "wrapper_filter_env_steps_per_s": 1.54e6,
+    "wrapper_filter_note": "public baseline filter that collides",
+    "env_only_env_steps_per_s": 2.75e6,
+}
+
+
+@dataclass(frozen=True)
+class StartState:
+    """A burned-in env of one (scene, N) and its action pool; every variant starts from a copy."""
+
+    env: Toy2DAvoidanceVecEnv
+    pool: list[torch.Tensor]
+    burn_in_s: float
+
+
+def start_state(n: int, scene: str) -> StartState:
+    env = Toy2DAvoidanceVecEnv(n, scene=scene, seed=SEED)
+    env.reset(seed=SEED)
+    generator = torch.Generator().manual_seed(SEED + n)
+    pool = [random_actions(env.safety_state(), generator) for _ in range(ACTION_POOL)]
+    wrapper: Any = SafetyWrapper(env, DualBarrierCBF())  # the vector-env flavour
+    start = time.perf_counter()
+    for k in range(BURN_IN_STEPS):
+        wrapper.step(pool[k % ACTION_POOL])
+    return StartState(env, pool, time.perf_counter() - start)
+
+
+def make_env(variant: str, start: StartState) -> Any:
+    env = copy.deepcopy(start.env)
+    if variant == "env_only":
+        return env
+    return SafetyWrapper(env, DualBarrierCBF())
+
+
+def measure(variant: str, start: StartState, threads: int) -> dict[str, Any]:
+    env = make_env(variant, start)
+    n, scene = start.env.num_envs, start.env.scene
+    # Continue the burn-in's action sequence.
+    offset = BURN_IN_STEPS % ACTION_POOL
+    actions = itertools.cycle(start.pool[offset:] + start.pool[:offset])
+    before = env.safety_metrics()
+    calls = [0]
+
+    def step() -> None:
+        env.step(next(actions))
+        calls[0] += 1
+
+    # A fixed step count: every variant of a (scene, N) follows the same trajectory, so the
+    # intervention fractions are comparable (the actions and seeds are the same too).
+    timing = time_call(
+        step,
+        warmup=WARMUP_STEPS,
+        min_time_s=0.0,
+        min_repeats=TIMED_STEPS,
+        max_repeats=TIMED_STEPS,
+    )
+    after = env.safety_metrics()
+    steps = calls[0]
+    record: dict[str, Any] = {
+        "scene": scene,
+        "n": n,
+        "threads": threads,
+        "variant": variant,
+        "seconds_per_step": timing.median_s,
+        "us_per_step": timing.median_s * 1e6,
+        "env_steps_per_s": n / timing.median_s,
+        "steps_run": steps,
+        "episodes_ended": after["episodes"] - before["episodes"],
+        "collisions": after["collision"] - before["collision"],
+        "out_of_arena": after["out_of_arena"] - before["out_of_arena"],
+        "timing": timing.as_dict(),
+        "load_average_1min": load1(),
+    }
+    if variant in WRAPPER_VARIANTS:
+        filtered = after["filter_calls"] - before["filter_calls"]
+        record["intervention_fraction"] = (after["interventions"] - before["interventions"]) / max(
+            filtered, 1.0
+        )
+        record["fallback_fraction"] = (after["fallbacks"] - before["fallbacks"]) / max(
+            filtered, 1.0
+        )
+    return record
+
+
+def check_targets(cases: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per scene: the best wrapper case (any thread count) at ``TARGET_N``."""
+    checked = []
+    for scene in sorted({c["scene"] for c in cases}, key=SCENES.index):
+        candidates = [
+            c
+            for c in cases
+            if c["scene"] == scene and c["n"] == TARGET_N and c["variant"] in WRAPPER_VARIANTS
+        ]
+        entry: dict[str, Any] = {
+            "name": f"wrapper_filter_throughput_{scene}_at_{TARGET_N}",
+            "scene": scene,
+            "n": TARGET_N,
+            "metric": "env_steps_per_s",
+            "op": ">=",
+            "threshold": TARGET_STEPS_PER_S,
+            "description": f"wrapper+filter >= 5 M env-steps/s at N = {TARGET_N:,} ({scene})",
+        }
+        if not candidates:
+            entry.update(status="not_measured", passed=None, value=None)
+        else:
+            best = max(candidates, key=lambda c: c["env_steps_per_s"])
+            passed = best["env_steps_per_s"] >= TARGET_STEPS_PER_S
+            entry.update(
+                status="pass" if passed else "fail",
+                passed=passed,
+                value=best["env_steps_per_s"],
+                best_variant=best["variant"],
+                best_threads=best["threads"],
+                all_values={
+                    f"{c['variant']}@{c['threads']}t": c["env_steps_per_s"] for c in candidates
+                },
+            )
+        checked.append(entry)
+    return checked
+
+
+def baseline_comparison(cases: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Measured throughput at the public baseline's N over the public numbers (reference only:
+    a different machine)."""
+    out = []
+    for c in cases:
+        if c["n"] != PUBLIC_BASELINE["n"]:
+            continue
+        key = (
+            "env_only_env_steps_per_s"
+            if c["variant"] == "env_only"
+            else "wrapper_filter_env_steps_per_s"
+        )
+        out.append(
+            {
+                "scene": c["scene"],
+                "threads": c["threads"],
+                "variant": c["variant"],
+                "env_steps_per_s": c["env_steps_per_s"],
+                "public_baseline": PUBLIC_BASELINE[key],
+                "ratio_vs_public": c["env_steps_per_s"] / PUBLIC_BASELINE[key],
+            }
+        )
+    return out
+
+
+def print_cases(cases: list[dict[str, Any]]) -> None:
+    headers = [
+        "scene",
+        "N",
+        "thr",
+        "variant",
+        "steps/s",
+        "us/step",
+        "interv",
+        "fallback",
+        "collisions",
+    ]
+    order = {v: i for i, v in enumerate(VARIANTS)}
+    rows = []
+    for c in sorted(
+        cases, key=lambda c: (SCENES.index(c["scene"]), c["n"], c["threads"], order[c["variant"]])
+    ):
+        interv = c.get("intervention_fraction")
+        fallback = c.get("fallback_fraction")
+        rows.append(
+            [
+                c["scene"],
+                str(c["n"]),
+                str(c["threads"]),
+                c["variant"],
+                si(c["env_steps_per_s"]),
+                f"{c['us_per_step']:.1f}",
+                "-" if interv is None else f"{interv:.3f}",
+                "-" if fallback is None else f"{fallback:.4f}",
+                f"{c['collisions']:.0f}",
+            ]
+        )
+    print(format_table(headers, rows))
+
+
+def build_payload(
+    args: argparse.Namespace,
+    ns: tuple[int, ...],
+    thread_list: tuple[int, ...],
+    cases: list[dict[str, Any]],
+    started: float,
+    complete: bool,
+) -> dict[str, Any]:
+    """The JSON document; ``complete=False`` for the partial results written along the way."""
+    payload: dict[str, Any] = {
+        "description": (
+            "Toy2DAvoidanceVecEnv.step throughput, alone and behind SafetyWrapper with "
+            "DualBarrierCBF, uniform random nominal actions, CPU."
+        ),
+        "quick": bool(args.quick),
+        "complete": complete,
+        "config": {
+            "ns": list(ns),
+            "threads": list(thread_list),
+            "variants": list(args.variants),
+            "scenes": list(args.scenes),
+            "seed": SEED,
+            "action_pool": ACTION_POOL,
+            "burn_in": (
+                f"{BURN_IN_STEPS} untimed steps through an eager SafetyWrapper after "
+                "reset(seed), once per (scene, N); each case starts from a deep copy of "
+                "that env and continues the same action sequence"
+            ),
+            "timing": (
+                f"{WARMUP_STEPS} warm-up steps per case, then the median of "
+                f"{TIMED_STEPS} timed steps (a fixed count, so that all variants of a "
+                "scene and N follow the same trajectory)"
+            ),
+        },
+        "public_baseline": PUBLIC_BASELINE,
+        "public_baseline_comparison": baseline_comparison(cases),
+        "cases": cases,
+        "targets": check_targets(cases),
+        "wall_time_s": time.perf_counter() - started,
+    }
+    return payload
+
+
+def log(started: float, message: str) -> None:
+    print(f"[env {time.perf_counter() - started:6.1f}s] {message}", flush=True)
+
+
+def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument(
+        "--quick",
+        action="store_true",
+        help=f"only N in {NS_QUICK} with one thread count (smoke test)",
+    )
+    parser.add_argument("--ns", type=int, nargs="+", help="override the batch sizes")
+    parser.add_argument("--threads", type=int, nargs="+", help="override the thread counts")
+    parser.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS))
+    parser.add_argument("--scenes", nargs="+", choices=SCENES, default=list(SCENES))
+    parser.add_argument("--no-write", action="store_true", help="do not write the JSON")
+    return parser.parse_args(argv)
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    args = parse_args(argv)
+    code_version()  # pin down the code measured before anything else can change it
+    ns = tuple(args.ns) if args.ns else (NS_QUICK if args.quick else NS_FULL)
+    thread_list = tuple(args.threads) if args.threads else thread_counts(args.quick)
+    started = time.perf_counter()
+    cases: list[dict[str, Any]] = []
+    starts: dict[tuple[str, int], StartState] = {}
+    for threads in thread_list:
+        set_threads(threads)
+        for scene in args.scenes:
+            for n in ns:
+                if (scene, n) not in starts:
+                    starts[(scene, n)] = start_state(n, scene)
+                    log(
+                        started,
+                        f"burn-in {scene} N={n}: {BURN_IN_STEPS} steps, "
+                        f"{starts[(scene, n)].burn_in_s:.2f} s",
+                    )
+                for variant in args.variants:
+                    record = measure(variant, starts[(scene, n)], threads)
+                    cases.append(record)
+                    extra = ""
+                    if "intervention_fraction" in record:
+                        extra = (
+                            f" interv={record['intervention_fraction']:.3f}"
+                            f" fallback={record['fallback_fraction']:.4f}"
+                        )
+                    log(
+                        started,
+                        f"{scene:6s} N={n:<6d} thr={threads} {variant:16s} "
+                        f"{si(record['env_steps_per_s'], ' steps/s'):>14s} "
+                        f"collisions={record['collisions']:.0f}{extra} "
+                        f"load={record['load_average_1min']}",
+                    )
+                if not args.no_write:  # partial results, in case the run is cut short
+                    write_result(
+                        RESULT_NAME,
+                        build_payload(args, ns, thread_list, cases, started, complete=False),
+                    )
+    payload = build_payload(args, ns, thread_list, cases, started, complete=True)
+    targets = payload["targets"]
+    print()
+    print_cases(cases)
+    print("\nTargets:")
+    for t in targets:
+        shown = "-" if t["value"] is None else si(t["value"])
+        where = f" [{t['best_variant']}, {t['best_threads']} thr]" if t["value"] is not None else ""
+        print(f"  {t['status'].upper():12s} {t['description']}: {shown}{where}")
+    if not args.no_write:
+        path = write_result(RESULT_NAME, payload)
+        log(started, f"wrote {path}")
+    return payload
+
+
+if __name__ == "__main__":
+    main()

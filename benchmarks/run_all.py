@@ -1,0 +1,43 @@
+"""Run every benchmark (filter throughput, then env step throughput); ``--quick`` for a smoke test.
+
+Run: ``python benchmarks/run_all.py [--quick]`` (or ``make bench``); results land in
+``benchmarks/results/{filter,env}.json``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+import bench_env
+import bench_filter
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="small N, one thread count")
+    args = parser.parse_args(argv)
+    passthrough = ["--quick"] if args.quick else []
+    started = time.perf_counter()
+    summary: list[tuple[str, str, object]] = []
+    for name, bench in (("filter", bench_filter), ("env", bench_env)):
+        print(f"=== {name} ===", flush=True)
+        t0 = time.perf_counter()
+        payload = bench.main(passthrough)
+        print(f"=== {name}: {time.perf_counter() - t0:.1f} s ===\n", flush=True)
+        summary.extend((name, t["description"], t["status"]) for t in payload["targets"])
+    print("Target summary:")
+    for name, description, status in summary:
+        print(f"  [{name}] {str(status).upper():12s} {description}")
+    print(f"total {time.perf_counter() - started:.1f} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
