@@ -9,7 +9,6 @@ from __future__ import annotations
 from dataclasses import dataclass
 from enum import IntEnum
 
-import torch
 from torch import Tensor
 
 
@@ -68,7 +67,3 @@ class ConstraintViolations:
 
     collision: Tensor  # (N,) bool
     out_of_arena: Tensor  # (N,) bool
-
-    @property
-    def any(self) -> Tensor:
-        return torch.logical_or(self.collision, self.out_of_arena)

@@ -304,10 +304,6 @@ class Toy2DAvoidanceVecEnv(_WorldSafety, SafeVectorEnv):
             world.respawn(done.nonzero().squeeze(-1))
         return world.observation(), reward, terminated, truncated, info
 
-    @property
-    def scene_names(self) -> tuple[str, ...]:
-        return SCENES
-
 
 class Toy2DAvoidanceEnv(_WorldSafety, SafeEnv):
     """One Toy2D episode with the gymnasium single-env API (numpy in and out, no autoreset).

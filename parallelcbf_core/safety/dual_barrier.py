@@ -32,7 +32,6 @@ from torch import Tensor
 
 from parallelcbf_core.dynamics import braking_action
 from parallelcbf_core.safety.barriers import (
-    barrier_minima,
     barrier_rows,
     evaluate_step,
     linearised_constraints,
@@ -151,8 +150,3 @@ class DualBarrierCBF(SafetyFilter):
         if self._osqp is not None:
             return self._osqp.solve(target, G, b, a)
         return solve_box_qp(target, G, b, a)
-
-    @staticmethod
-    def barriers(safety_state: SafetyState) -> dict[str, Tensor]:
-        """``h_hard`` / ``h_soft`` minima of a state: the quantities the guarantee is about."""
-        return barrier_minima(safety_state)
