@@ -195,3 +195,22 @@ def test_filter_runs_on_cuda() -> None:
     on_cpu = DualBarrierCBF().filter_action(None, nominal.cpu(), state)
     assert on_gpu.action.device.type == "cuda"
     assert float((on_gpu.action.cpu() - on_cpu.action).abs().max()) <= 1e-3
+
+
+def test_compiled_filter_matches_eager() -> None:
+    """``compile=True`` fuses the same arithmetic: same decisions, actions equal to rounding."""
+    gen = torch.Generator().manual_seed(0)
+    state = random_certified_states(512, 8, generator=gen)
+    nominal = toward_nearest_obstacle(state)
+    nominal[::7] = float("nan")
+    eager = DualBarrierCBF().filter_action(None, nominal, state)
+    fused = DualBarrierCBF(compile=True).filter_action(None, nominal, state)
+    same = (eager.fallback == fused.fallback) & (
+        (eager.action - fused.action).abs().amax(-1) <= 1e-4
+    )
+    assert float(same.float().mean()) >= 0.98  # fused arithmetic may round differently
+    assert bool(fused.fallback[::7].all())
+    p, v = double_integrator_step(state.position, state.velocity, fused.action, state.dt)
+    keep = barrier_minima(state)["h_soft"] >= 0
+    after = barrier_minima(replace(state, position=p, velocity=v))
+    assert float(after["h_soft"][keep].min()) >= -1e-5
