@@ -89,31 +89,35 @@ def _incremental_2d(
     on that line (empty interval: infeasible). Worst case O(K^2) work per env, in K steps.
     """
     n, k, _ = g.shape
-    u = torch.clamp(u0, -accel_limit, accel_limit)
+    # Coordinates as separate (n, K) tensors: sums over a trailing dim of 2 are slow in torch.
+    gx, gy = g[..., 0].contiguous(), g[..., 1].contiguous()
+    ux, uy = (
+        torch.clamp(u0[:, 0], -accel_limit, accel_limit),
+        torch.clamp(u0[:, 1], -accel_limit, accel_limit),
+    )
     feasible = torch.ones(n, dtype=torch.bool, device=u0.device)
     for j in range(k):
-        lhs = (g[:, j] * u).sum(-1)
-        idx = (feasible & (lhs < b[:, j] - tol)).nonzero().squeeze(-1)
+        violated = gx[:, j] * ux + gy[:, j] * uy < b[:, j] - tol
+        idx = (feasible & violated).nonzero().squeeze(-1)
         if idx.numel() == 0:
             continue
-        normal, offset = g[idx, j], b[idx, j]
-        foot = normal * offset.unsqueeze(-1)  # closest point of the line to the origin
-        along = torch.stack([-normal[:, 1], normal[:, 0]], dim=-1)
-        t0 = (along * (u0[idx] - foot)).sum(-1)
-        # Half-lines on the line from the box (4 rows) and the earlier constraints.
-        eye = torch.eye(2, dtype=g.dtype, device=g.device)
-        rows = torch.cat(
-            [g[idx, :j], eye.expand(idx.numel(), 2, 2), -eye.expand(idx.numel(), 2, 2)], 1
+        nx, ny, offset = gx[idx, j], gy[idx, j], b[idx, j]
+        fx, fy = nx * offset, ny * offset  # the foot: the line's closest point to the origin
+        ax, ay = -ny, nx  # unit direction along the line
+        t0 = ax * (u0[idx, 0] - fx) + ay * (u0[idx, 1] - fy)
+        # slope * t >= need on the line, from the earlier constraints and the 4 box sides.
+        ex, ey = gx[idx, :j], gy[idx, :j]
+        a_lim = torch.full_like(fx, -accel_limit)
+        slope = torch.cat(
+            [ex * ax.unsqueeze(1) + ey * ay.unsqueeze(1), torch.stack([ax, ay, -ax, -ay], 1)], 1
         )
-        rhs = torch.cat(
+        need = torch.cat(
             [
-                b[idx, :j],
-                torch.full((idx.numel(), 4), -accel_limit, dtype=g.dtype, device=g.device),
+                b[idx, :j] - (ex * fx.unsqueeze(1) + ey * fy.unsqueeze(1)),
+                torch.stack([a_lim - fx, a_lim - fy, a_lim + fx, a_lim + fy], 1),
             ],
-            dim=1,
+            1,
         )
-        slope = (rows * along.unsqueeze(1)).sum(-1)
-        need = rhs - (rows * foot.unsqueeze(1)).sum(-1)  # slope * t >= need
         flat = slope.abs() <= 1e-12
         bound = need / torch.where(flat, torch.ones_like(slope), slope)
         inf = torch.full_like(bound, torch.inf)
@@ -123,8 +127,10 @@ def _incremental_2d(
         # its midpoint, in action units like every other feasibility test here.
         t = torch.where(lo <= hi, torch.minimum(torch.maximum(t0, lo), hi), 0.5 * (lo + hi))
         ok = (slope * t.unsqueeze(-1) >= need - tol).all(-1)
-        u[idx] = foot + t.unsqueeze(-1) * along
+        ux[idx] = fx + t * ax
+        uy[idx] = fy + t * ay
         feasible[idx] = ok
+    u = torch.stack([ux, uy], dim=-1)
     return u, feasible
 
 
