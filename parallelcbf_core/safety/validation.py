@@ -59,7 +59,7 @@ def validate_inputs(nominal_action: Tensor, state: SafetyState) -> None:
     nominal = _tensor("nominal_action", nominal_action)
     if tuple(nominal.shape) != (n, d):
         raise ValueError(f"nominal_action must have shape {(n, d)}, got {tuple(nominal.shape)}")
-    for name in (
+    fields = (
         "position",
         "velocity",
         "obstacle_position",
@@ -67,10 +67,14 @@ def validate_inputs(nominal_action: Tensor, state: SafetyState) -> None:
         "obstacle_radius",
         "arena_low",
         "arena_high",
-    ):
-        value = getattr(state, name)
-        if not bool(torch.isfinite(value).all()):
-            raise ValueError(f"safety_state.{name} must be finite (found NaN or inf)")
+    )
+    # One reduction per field and a single host sync: a NaN or inf anywhere makes its sum
+    # non-finite. Only then look field by field, to name the culprit.
+    sums = torch.stack([getattr(state, name).sum().double() for name in fields])
+    if not bool(torch.isfinite(sums).all()):
+        for name in fields:
+            if not bool(torch.isfinite(getattr(state, name)).all()):
+                raise ValueError(f"safety_state.{name} must be finite (found NaN or inf)")
     if bool((state.obstacle_radius < 0).any()):
         raise ValueError("safety_state.obstacle_radius must be >= 0")
 
