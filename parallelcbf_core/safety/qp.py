@@ -3,18 +3,19 @@
     minimise ½||u - u0||²  subject to  G u >= b  and  |u_i| <= a      (u in R^D, D = 2 or 3)
 
 The feasible set P is a polytope and the solution is the Euclidean projection of u0 onto it.
-Projection onto a superset that lands inside P is the projection onto P, so the solver tries,
-per env and in increasing cost: u0 itself; its projection onto each single half-space; onto each
-pair of boundary planes (and, for D = 3, each triple). Below full rank a candidate counts only
-if its KKT multipliers are non-negative: then it is the projection onto a superset of P, and if
-feasible the optimum. At full rank (vertices) the nearest feasible vertex is the optimum, since
-every feasible point is at least as far as the optimum and the optimum is a vertex of any two
-(three) of its active constraints -- no multiplier test, so degenerate vertices where many
-constraints meet are handled. An env with no feasible candidate has an infeasible QP. Each stage
-runs only on the envs still unsolved, in chunks that bound memory, with no loop over envs.
+Envs whose u0 is already feasible are done. The rest run in float64 (nearly parallel rows make
+thin wedges that float32 cannot place), only on the envs still unsolved, with no loop over envs:
 
-Constraints that every point of the actuator box satisfies (``min_box g.u >= b``) can never be
-active or violated, so they are dropped before enumeration: with far-away obstacles most are.
+* D = 2: incremental (Seidel) projection, ``_incremental_2d``: constraints are added one at a
+  time, and a violated one puts the new optimum on its line, a 1-D interval problem.
+* D = 3: active-set enumeration, ``_enumerate``: projections onto each single plane, pair and
+  triple of planes. Below full rank a candidate counts only if its KKT multipliers are
+  non-negative (then it is the projection onto a superset of P, and if feasible the optimum);
+  at full rank the nearest feasible vertex is the optimum, which also handles degenerate
+  vertices where many constraints meet. Constraints that every point of the actuator box
+  satisfies are dropped first.
+
+An env with no feasible answer has an infeasible QP.
 """
 
 from __future__ import annotations
