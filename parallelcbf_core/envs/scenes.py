@@ -3,7 +3,9 @@
 Every spawn is certified: the robot starts at rest, far enough from every obstacle and wall that
 all predictive barriers are non-negative. Rejection sampling uses a fixed number of candidates
 per slot (vectorised, no loop over envs): the first valid candidate wins, and a slot with no
-valid candidate is masked off (multi-scene slots 0-2 are placed so that cannot happen to them).
+valid candidate is masked off rather than placed unsafely. Slot 0 of `single` and `multi` is
+constructed, never rejected; for the other slots 16 failed candidates in a row are rare enough
+that `multi` kept 3-6 obstacles in every one of the tests' 2,048 draws.
 """
 
 from __future__ import annotations
