@@ -17,6 +17,7 @@ if __package__ in (None, ""):
 
 import bench_env
 import bench_filter
+import bench_rollout_filter
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -32,6 +33,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         payload = bench.main(passthrough)
         print(f"=== {name}: {time.perf_counter() - t0:.1f} s ===\n", flush=True)
         summary.extend((name, t["description"], t["status"]) for t in payload["targets"])
+    print("=== rollout_filter ===", flush=True)
+    bench_rollout_filter.main(passthrough)
     print("Target summary:")
     for name, description, status in summary:
         print(f"  [{name}] {str(status).upper():12s} {description}")
