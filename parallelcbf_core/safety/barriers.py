@@ -144,12 +144,13 @@ def linearised_constraints(
     accel_limit: float,
     dt: float,
     gamma: float,
-) -> tuple[Tensor, Tensor]:
-    """``(G, b)`` with ``G u >= b`` the CBF conditions ``h(x'(u)) >= (1 - gamma) h(x)``
+) -> tuple[Tensor, Tensor, Tensor]:
+    """``(G, b, h_next)`` with ``G u >= b`` the CBF conditions ``h(x'(u)) >= (1 - gamma) h(x)``
     (``h(x)`` given as ``h_now``, as for ``evaluate_step``) linearised in u at ``u_lin``.
 
     G is (N, K, D), b is (N, K), ``K = 2 (M + 2 D)`` in the row order of ``barrier_rows``
-    (hard rows, then soft rows). Padding rows: ``G = 0, b = -inf``.
+    (hard rows, then soft rows). Padding rows: ``G = 0, b = -inf``. ``h_next`` (N, K) are the
+    exact barrier rows at ``x'(u_lin)``: the verification of ``u_lin`` comes with them.
     """
     a, half_dt2 = accel_limit, 0.5 * dt * dt
     dim = position.shape[1]
@@ -195,7 +196,7 @@ def linearised_constraints(
     real = torch.cat([mask, walls, mask, walls], dim=1)
     G = torch.where(real.unsqueeze(-1), G, torch.zeros_like(G))
     b = torch.where(real, b, torch.full_like(b, -torch.inf))
-    return G, b
+    return G, b, h1
 
 
 def barrier_minima(state: SafetyState) -> dict[str, Tensor]:

@@ -162,29 +162,39 @@ class DualBarrierCBF(SafetyFilter):
 
         brake = braking_action(st.velocity, a, st.dt)
         at_brake = torch.zeros_like(accepted)  # re-linearised at the braking action already
+        candidate = torch.zeros_like(accepted)  # action holds a QP answer awaiting verification
         pending = (~accepted & finite).nonzero().squeeze(1)
-        for _ in range(self.refinements + 2):
+        half = h_now.shape[1] // 2  # hard rows, then soft rows
+        passes = self.refinements + 2  # QP solves; one more pass verifies the last answers
+        for k in range(passes + 1):
             if pending.numel() == 0:
                 break
             sub = _rows(fields, pending)
             h_sub = h_now[pending]
-            G, b = self._linearise(*sub, action[pending], h_sub, a, st.dt, self.gamma)
+            # Linearising at a candidate yields its exact next-state rows: verify it for free.
+            G, b, h_next = self._linearise(*sub, action[pending], h_sub, a, st.dt, self.gamma)
+            ok = candidate[pending] & (h_next >= torch.clamp(h_sub, max=0.0)).all(1)
+            accepted[pending] = ok
+            h_hard[pending] = torch.where(ok, h_next[:, :half].amin(1), h_hard[pending])
+            h_soft[pending] = torch.where(ok, h_next[:, half:].amin(1), h_soft[pending])
+            keep = ~ok
+            pending, G, b = pending[keep], G[keep], b[keep]
+            if k == passes or pending.numel() == 0:
+                break
             u, qp_ok = self._solve(target[pending], G, b, a)
             u = torch.clamp(u, -a, a)  # the solvers' box tolerance must not reach the actuator
-            _, ok, hh, hs = self._evaluate(*sub, u, h_sub, a, st.dt, self.gamma)
-            ok = ok & qp_ok
-            accepted[pending] = ok
-            h_hard[pending], h_soft[pending] = hh, hs
-            # Failed verification: re-linearise at the QP's action. Infeasible linearisation:
-            # once, re-linearise at the braking action, where the linearisation is exact and
-            # braking itself satisfies it, so the QP there is feasible up to rounding.
+            # Failed verification: re-linearise at the QP's new answer. Infeasible
+            # linearisation: once, re-linearise at the braking action, where the linearisation
+            # is exact and braking itself satisfies it, so the QP there is feasible up to
+            # rounding.
             retry_at_brake = ~qp_ok & ~at_brake[pending]
-            lin_next = torch.where(retry_at_brake.unsqueeze(1), brake[pending], u)
+            point = torch.where(retry_at_brake.unsqueeze(1), brake[pending], u)
             action[pending] = torch.where(
-                (qp_ok | retry_at_brake).unsqueeze(1), lin_next, action[pending]
+                (qp_ok | retry_at_brake).unsqueeze(1), point, action[pending]
             )
+            candidate[pending] = qp_ok
             at_brake[pending[retry_at_brake]] = True
-            pending = pending[(qp_ok & ~ok) | retry_at_brake]
+            pending = pending[qp_ok | retry_at_brake]
 
         fallback = ~accepted
         backup = fallback.nonzero().squeeze(1)
