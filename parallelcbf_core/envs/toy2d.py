@@ -25,7 +25,7 @@ from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 from torch import Tensor
 
-from parallelcbf_core.dynamics import double_integrator_step
+from parallelcbf_core.dynamics import double_integrator_step, step_obstacles
 from parallelcbf_core.envs.base import SafeEnv, SafetyAPI, SafeVectorEnv
 from parallelcbf_core.envs.scenes import (
     SCENES,
@@ -152,7 +152,7 @@ class Toy2DWorld:
 
     def _move_obstacles(self) -> None:
         """Constant velocity, reflecting off the arena walls (moving obstacles only)."""
-        pos = self.obstacle_position + self.obstacle_velocity * DT
+        pos = step_obstacles(self.obstacle_position, self.obstacle_velocity, DT)
         r = self.obstacle_radius.unsqueeze(-1)
         high = self.arena_high - r
         low = self.arena_low + r

@@ -33,7 +33,7 @@ from __future__ import annotations
 import torch
 from torch import Tensor
 
-from parallelcbf_core.dynamics import double_integrator_step
+from parallelcbf_core.dynamics import double_integrator_step, step_obstacles
 from parallelcbf_core.types import SafetyState
 
 #: Numerical buffer (metres) added to every predictive margin.
@@ -109,25 +109,23 @@ def evaluate_step(
     accel_limit: float,
     dt: float,
     gamma: float,
-) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+) -> tuple[Tensor, Tensor, Tensor]:
     """Exact one-step check of ``action`` against every barrier, given the current barrier
     rows ``h_now`` (N, 2 (M + 2D)) = ``cat(barrier_rows(state))``.
 
-    Returns (N,) tensors ``(cbf_ok, certified_ok, h_hard_next, h_soft_next)``:
+    Returns (N,) tensors ``(cbf_ok, h_hard_next, h_soft_next)``:
 
     * ``cbf_ok``: the exact discrete-time CBF condition ``h' >= (1 - gamma) h`` holds everywhere
       (the QP's constraints, unlinearised) -- a nominal action passing it needs no QP;
-    * ``certified_ok``: the verification rule ``h' >= min(h, 0)`` holds everywhere;
     * the next state's minima over obstacles and walls.
     """
     args = (obstacle_velocity, obstacle_radius, obstacle_mask, arena_low, arena_high)
     p1, v1 = double_integrator_step(position, velocity, action, dt)
-    o1 = obstacle_position + obstacle_velocity * dt
+    o1 = step_obstacles(obstacle_position, obstacle_velocity, dt)
     hard1, soft1 = barrier_rows(p1, v1, o1, *args, accel_limit, dt)
     h_next = torch.cat([hard1, soft1], dim=1)
     cbf_ok = (h_next >= (1.0 - gamma) * h_now).all(1) & (action.abs() <= accel_limit).all(1)
-    certified_ok = (h_next >= torch.clamp(h_now, max=0.0)).all(1)
-    return cbf_ok, certified_ok, hard1.amin(1), soft1.amin(1)
+    return cbf_ok, hard1.amin(1), soft1.amin(1)
 
 
 def linearised_constraints(
@@ -156,7 +154,7 @@ def linearised_constraints(
     dim = position.shape[1]
     args = (obstacle_velocity, obstacle_radius, obstacle_mask, arena_low, arena_high)
     p1, v1 = double_integrator_step(position, velocity, u_lin, dt)
-    o1 = obstacle_position + obstacle_velocity * dt
+    o1 = step_obstacles(obstacle_position, obstacle_velocity, dt)
     hard1, soft1 = barrier_rows(p1, v1, o1, *args, a, dt)
 
     rel = [p1[:, i : i + 1] - o1[..., i] for i in range(dim)]

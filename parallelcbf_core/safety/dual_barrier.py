@@ -81,7 +81,7 @@ def screen_nominal(
     finite = torch.isfinite(nominal).all(1)
     target = torch.where(finite.unsqueeze(1), nominal, torch.zeros_like(nominal))
     h_now = torch.cat(barrier_rows(*fields, accel_limit, dt), dim=1)
-    cbf_ok, _, h_hard, h_soft = evaluate_step(*fields, target, h_now, accel_limit, dt, gamma)
+    cbf_ok, h_hard, h_soft = evaluate_step(*fields, target, h_now, accel_limit, dt, gamma)
     return finite, target, h_now, cbf_ok & finite, h_hard, h_soft
 
 
@@ -201,7 +201,7 @@ class DualBarrierCBF(SafetyFilter):
         if backup.numel():
             sub = _rows(fields, backup)
             action[backup] = brake[backup]
-            _, _, h_hard[backup], h_soft[backup] = self._evaluate(
+            _, h_hard[backup], h_soft[backup] = self._evaluate(
                 *sub, brake[backup], h_now[backup], a, st.dt, 1.0
             )
         intervened = (action != nominal).any(1) | ~finite
