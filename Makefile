@@ -19,7 +19,7 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 
 typecheck: $(STAMP)
-	$(VENV)/bin/mypy --strict parallelcbf_core
+	$(VENV)/bin/mypy --strict parallelcbf_core ledger
 
 test: lint typecheck
 	$(VENV)/bin/pytest -q
