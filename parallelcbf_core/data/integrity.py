@@ -22,7 +22,9 @@ HASH_CHUNK_BYTES = 1 << 20
 def canonical_json(obj: Any) -> str:
     """Deterministic JSON: sorted keys, no whitespace, UTF-8, and no NaN or infinity (which
     are not JSON and would make two equal documents hash differently)."""
-    return json.dumps(obj, sort_keys=True, separators=(",", ":"), ensure_ascii=False, allow_nan=False)
+    return json.dumps(
+        obj, sort_keys=True, separators=(",", ":"), ensure_ascii=False, allow_nan=False
+    )
 
 
 def sha256_bytes(data: bytes) -> str:

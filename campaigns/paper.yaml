@@ -1,0 +1,42 @@
+# The seed paper's campaign: 50,000 attempts over the four-bucket curriculum and the
+# Stage-0 gate of >= 85 % success on 200 episodes (100 open + 100 single-static).
+name: paper
+seed: 42
+environment: toy2d
+description: >
+  The ParallelCBF paper's pre-registered campaign (Table 2 attempt distribution, Stage-0 gate).
+curriculum:
+  total_attempts: 50000
+  attempts: {open: 0.18, single: 0.36, multi: 0.26, dynamic: 0.20}
+  shard_attempts: 2500
+predicted_yield:
+  per_bucket: {open: 0.99, single: 0.95, multi: 0.90, dynamic: 0.85}
+  tolerance_pp: 5.0
+audit:
+  max_nonfinite: 0
+  action_limit: 1.0
+  scene_tolerance: 0.01
+  min_action_std: 0.05
+  max_abs_action_mean: 0.5
+  min_episode_length: 2
+  max_episode_length: 200
+  length_outlier_z: 6.0
+  max_length_outlier_fraction: 0.01
+bc:
+  max_val_loss: 0.05
+  plateau_window: 10
+  plateau_min_delta: 1.0e-4
+  max_train_val_ratio: 1.3
+dagger:
+  min_success_rate: 0.80
+critic:
+  min_explained_variance: 0.6
+ppo:
+  max_approx_kl: 0.03
+  max_clip_fraction: 0.3
+  max_collisions: 0
+  min_success_rate: 0.85
+stage0:
+  episodes: {open: 100, single: 100}
+  min_success_rate: 0.85
+  max_collisions: 0
