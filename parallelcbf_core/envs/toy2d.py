@@ -253,6 +253,8 @@ class Toy2DAvoidanceVecEnv(_WorldSafety, SafeVectorEnv):
         "autoreset_mode": AutoresetMode.SAME_STEP,
         "render_modes": [],
     }
+    #: every episode ends (timeout) after at most this many steps
+    max_episode_steps: int = MAX_STEPS
 
     def __init__(
         self,

@@ -1,0 +1,171 @@
+"""Collecting episodes into shard tables: one episode per attempt, the filter always in the loop.
+
+``collect_episodes`` runs ``attempts`` envs of one scene side by side, each for exactly one
+episode (the first one; same-step autoreset would start another, which is ignored), with the
+teacher's nominal actions filtered by ``SafetyWrapper``. Steps are written into preallocated
+(T, N, ...) tensors and the rows of each episode are then laid out contiguously, in step order,
+as the shard schema requires. The same seed gives the same table, bit for bit.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+import pyarrow as pa
+import torch
+
+from parallelcbf_core.algorithms.base import Algorithm
+from parallelcbf_core.algorithms.teacher import ScriptedTeacher
+from parallelcbf_core.data.schema import (
+    action_columns,
+    nominal_columns,
+    obs_columns,
+    shard_arrow_schema,
+)
+from parallelcbf_core.envs.toy2d import Toy2DAvoidanceVecEnv
+from parallelcbf_core.safety.base import SafetyFilter
+from parallelcbf_core.safety.dual_barrier import DualBarrierCBF
+from parallelcbf_core.safety.wrapper import VectorSafetyWrapper
+from parallelcbf_core.types import TerminationReason
+
+EnvFactory = Callable[[int, str, int], Toy2DAvoidanceVecEnv]
+
+
+def toy2d_factory(num_envs: int, scene: str, seed: int) -> Toy2DAvoidanceVecEnv:
+    return Toy2DAvoidanceVecEnv(num_envs, scene=scene, seed=seed)
+
+
+def nominal_dim(env: VectorSafetyWrapper) -> int:
+    """The action dimension D of a vector env."""
+    shape = env.single_action_space.shape
+    if not shape:
+        raise ValueError("the env's single_action_space must be a Box with a shape")
+    return int(shape[0])
+
+
+@dataclass(frozen=True)
+class CollectionResult:
+    """The collected rows and what happened to every attempt."""
+
+    table: pa.Table
+    scene: str
+    attempted: int
+    accepted: int
+    env_steps: int
+    outcomes: dict[str, int]  # episodes per termination reason name (lower case)
+
+
+def collect_episodes(
+    scene: str,
+    attempts: int,
+    seed: int,
+    first_episode_id: int = 0,
+    teacher: Algorithm | None = None,
+    safety_filter: SafetyFilter | None = None,
+    make_env: EnvFactory = toy2d_factory,
+    progress: Callable[[int], None] | None = None,
+) -> CollectionResult:
+    """Run one filtered episode per attempt; returns the rows in shard-schema order.
+
+    Args:
+        scene: the bucket (one scene name); every attempt is an episode of it.
+        attempts: episodes to run (the batch size).
+        seed: seed of the env; the same seed gives the same rows.
+        first_episode_id: episode ids are ``first_episode_id + i`` for attempt i.
+        teacher: the nominal policy (default ``ScriptedTeacher()``).
+        safety_filter: the filter (default ``DualBarrierCBF()``).
+        make_env: ``(num_envs, scene, seed) -> vector env``.
+        progress: called with the number of episodes that finished at each step.
+    """
+    if attempts < 1:
+        raise ValueError(f"attempts must be >= 1, got {attempts}")
+    teacher = teacher or ScriptedTeacher()
+    env = VectorSafetyWrapper(make_env(attempts, scene, seed), safety_filter or DualBarrierCBF())
+    horizon = int(getattr(env.unwrapped, "max_episode_steps", 0))
+    if horizon < 1:
+        raise ValueError("the env must declare max_episode_steps (episodes must end)")
+    obs, _ = env.reset(seed=seed)
+    n, obs_dim = obs.shape
+    dim = int(nominal_dim(env))
+
+    obs_buf = torch.zeros(horizon, n, obs_dim)
+    action_buf = torch.zeros(horizon, n, dim)
+    nominal_buf = torch.zeros(horizon, n, dim)
+    scalar_buf = torch.zeros(horizon, n, 3)  # reward, h_hard, h_soft
+    flag_buf = torch.zeros(horizon, n, 4, dtype=torch.bool)  # term, trunc, intervened, fallback
+    reason_buf = torch.zeros(horizon, n, dtype=torch.int8)
+    length = torch.zeros(n, dtype=torch.long)
+    final_reason = torch.zeros(n, dtype=torch.long)
+    active = torch.ones(n, dtype=torch.bool)
+
+    t = 0
+    while bool(active.any()):
+        if t >= horizon:
+            raise RuntimeError(f"episodes ran past max_episode_steps={horizon}")
+        nominal, _ = teacher.predict(obs, deterministic=True)
+        next_obs, reward, terminated, truncated, info = env.step(nominal)
+        safety = info["safety"]
+        reason = info["termination_reason"]
+        obs_buf[t] = obs
+        action_buf[t] = safety["action"]
+        nominal_buf[t] = nominal
+        scalar_buf[t] = torch.stack([reward, safety["h_hard"], safety["h_soft"]], -1).float()
+        flag_buf[t] = torch.stack(
+            [terminated, truncated, safety["intervened"], safety["fallback"]], -1
+        )
+        reason_buf[t] = reason.to(torch.int8)
+        ended = active & ((terminated | truncated) | (reason != TerminationReason.RUNNING))
+        length[ended] = t + 1
+        final_reason[ended] = reason[ended]
+        active &= ~ended
+        obs = next_obs
+        t += 1
+        if progress is not None:
+            progress(int(ended.sum()))
+
+    # rows of each episode, contiguous and in step order: (N, T) masked by t < length
+    steps = torch.arange(t)
+    valid = (steps.unsqueeze(0) < length.unsqueeze(1)).numpy()  # (N, T)
+
+    def rows(buf: torch.Tensor) -> np.ndarray:
+        out: np.ndarray = buf[:t].transpose(0, 1).numpy()[valid]
+        return out
+
+    obs_rows, action_rows, nominal_rows = rows(obs_buf), rows(action_buf), rows(nominal_buf)
+    scalars, flags = rows(scalar_buf), rows(flag_buf)
+    success = (final_reason == TerminationReason.SUCCESS).numpy()
+    episode = np.repeat(np.arange(n, dtype=np.int64), length.numpy())
+    columns: dict[str, np.ndarray] = {
+        "episode_id": episode + first_episode_id,
+        "t": np.broadcast_to(steps.numpy().astype(np.int32), (n, t))[valid],
+    }
+    columns.update({c: obs_rows[:, i] for i, c in enumerate(obs_columns(obs_dim))})
+    columns.update({c: action_rows[:, i] for i, c in enumerate(action_columns(dim))})
+    columns.update({c: nominal_rows[:, i] for i, c in enumerate(nominal_columns(dim))})
+    columns.update(
+        {
+            "reward": scalars[:, 0],
+            "terminated": flags[:, 0],
+            "truncated": flags[:, 1],
+            "termination_reason": rows(reason_buf),
+            "intervened": flags[:, 2],
+            "fallback": flags[:, 3],
+            "h_hard": scalars[:, 1],
+            "h_soft": scalars[:, 2],
+            "accepted": success[episode],
+        }
+    )
+    schema = shard_arrow_schema(obs_dim, dim, scene=scene)
+    table = pa.table({name: columns[name] for name in schema.names}, schema=schema)
+    counts = torch.bincount(final_reason, minlength=len(TerminationReason))
+    outcomes = {r.name.lower(): int(counts[r]) for r in TerminationReason if r}
+    return CollectionResult(
+        table=table,
+        scene=scene,
+        attempted=n,
+        accepted=int(success.sum()),
+        env_steps=t * n,
+        outcomes=outcomes,
+    )
