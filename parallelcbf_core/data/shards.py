@@ -62,7 +62,15 @@ def write_shard(table: pa.Table, path: str | os.PathLike[str], scene: str) -> Sh
     fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
     os.close(fd)
     try:
-        pq.write_table(table, tmp_name, compression=COMPRESSION, row_group_size=ROW_GROUP_SIZE)
+        pq.write_table(
+            table,
+            tmp_name,
+            compression=COMPRESSION,
+            row_group_size=ROW_GROUP_SIZE,
+            # dictionary-encode only the discrete columns: for continuous floats the dictionary
+            # never pays off and costs ~4x write time and ~50 % more bytes
+            use_dictionary=[f.name for f in table.schema if not pa.types.is_floating(f.type)],
+        )
         with open(tmp_name, "rb+") as handle:
             os.fsync(handle.fileno())
         os.replace(tmp_name, target)
