@@ -3,13 +3,18 @@
 from __future__ import annotations
 
 import time
+from pathlib import Path
+from typing import Annotated
 
 import typer
 from rich.console import Console
 from rich.table import Table
 
+from flows.errors import EXIT_HALTED, cli_errors, err_console
+from flows.ledger_cli import ledger_app
 from parallelcbf_core.envs.scenes import SCENES
 from parallelcbf_core.evaluation import POLICIES, filtered_rollout
+from parallelcbf_core.ops.prereg import PreRegistration, SpecMismatchError
 
 app = typer.Typer(
     help="ParallelCBF: provably safe batched CBF filters and an audited pipeline.",
@@ -20,9 +25,55 @@ console = Console()
 console.width = max(console.width, 110)  # the safety tables need ~100 columns
 
 
+prereg_app = typer.Typer(
+    help="Pre-registration: commit a campaign spec before any data exists, verify it later.",
+    no_args_is_help=True,
+)
+app.add_typer(prereg_app, name="prereg")
+app.add_typer(ledger_app, name="ledger")
+
+RUNS_DIR_OPTION = typer.Option(
+    Path("runs"), "--runs-dir", help="Directory holding the ledger, shards, checkpoints, reports."
+)
+
+
 @app.callback()
 def main() -> None:
-    """ParallelCBF command line."""
+    """ParallelCBF command line. Exit codes: 0 done, 1 a check failed (a gate halted, a hash
+    differs), 2 bad input."""
+
+
+@prereg_app.command("commit")
+def prereg_commit(
+    spec: Annotated[Path, typer.Argument(help="Campaign spec (YAML), e.g. campaigns/smoke.yaml.")],
+    runs_dir: Path = RUNS_DIR_OPTION,
+) -> None:
+    """Validate SPEC, write its canonical JSON under RUNS_DIR/prereg/, record it in the ledger
+    and print its SHA-256 (the hash every later stage is checked against)."""
+    from tasks.prereg import commit_spec
+
+    with cli_errors():
+        committed = commit_spec(spec, runs_dir)
+    err_console.print(f"committed {committed.spec.name!r} to {committed.path}")
+    print(committed.sha256)
+
+
+@prereg_app.command("verify")
+def prereg_verify(
+    spec: Annotated[Path, typer.Argument(help="Campaign spec (YAML) or its committed JSON.")],
+    sha256: Annotated[str, typer.Argument(help="The SHA-256 printed by `prereg commit`.")],
+    runs_dir: Path = RUNS_DIR_OPTION,
+) -> None:
+    """Check that SPEC's content still hashes to SHA256: exit 0 if it does, 1 if the spec was
+    edited after commit, 2 if it cannot be read or is invalid."""
+    del runs_dir  # accepted like every command's; the check needs only the spec and the hash
+    with cli_errors():
+        try:
+            spec_model = PreRegistration.verify(spec, sha256)
+        except SpecMismatchError as err:
+            err_console.print(f"[red]mismatch[/red]: {err}")
+            raise typer.Exit(EXIT_HALTED) from None
+    print(f"ok: {spec} ({spec_model.name!r}) matches {sha256.strip().lower()}")
 
 
 @app.command()

@@ -17,6 +17,8 @@ from typing import Any
 
 #: read size for hashing: large enough that hashlib, not Python, sets the pace
 HASH_CHUNK_BYTES = 1 << 20
+#: permissions of written artifacts (readable by anyone who may audit them)
+ARTIFACT_MODE = 0o644
 
 
 def canonical_json(obj: Any) -> str:
@@ -61,6 +63,7 @@ def atomic_write_bytes(path: str | os.PathLike[str], data: bytes) -> str:
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
     try:
+        os.fchmod(fd, ARTIFACT_MODE)  # mkstemp makes 0600; artifacts are for every reader
         with os.fdopen(fd, "wb") as handle:
             handle.write(data)
             handle.flush()

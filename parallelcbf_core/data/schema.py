@@ -19,11 +19,14 @@ from __future__ import annotations
 
 import re
 from collections.abc import Mapping
+from typing import TYPE_CHECKING
 
-import pandera.pandas as pa
 import pyarrow as pa_arrow
 
 from parallelcbf_core.types import TerminationReason
+
+if TYPE_CHECKING:
+    import pandera.pandas as pa
 
 SCHEMA_VERSION = "1"
 #: schema-metadata keys written into every shard
@@ -101,6 +104,8 @@ def shard_pandera_schema(obs_dim: int, action_dim: int) -> pa.DataFrameSchema:
     Float columns are nullable here on purpose: a NaN is a value fault that the audit's
     ``finite_values`` check names; reporting it twice would blur which check failed.
     """
+    import pandera.pandas as pa  # deferred: importing pandera costs ~2 s, most callers never do
+
     reasons = [int(r) for r in TerminationReason]
     columns: dict[str, pa.Column] = {
         "episode_id": pa.Column("int64", nullable=False, checks=pa.Check.ge(0)),

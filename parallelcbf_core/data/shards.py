@@ -12,7 +12,7 @@ import pyarrow as pa
 import pyarrow.compute as pc
 import pyarrow.parquet as pq
 
-from parallelcbf_core.data.integrity import fsync_directory, sha256_file
+from parallelcbf_core.data.integrity import ARTIFACT_MODE, fsync_directory, sha256_file
 from parallelcbf_core.data.schema import META_SCENE, dims_from_columns, shard_arrow_schema
 
 COMPRESSION = "zstd"
@@ -60,6 +60,7 @@ def write_shard(table: pa.Table, path: str | os.PathLike[str], scene: str) -> Sh
     target = Path(path)
     target.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp_name = tempfile.mkstemp(prefix=f".{target.name}.", suffix=".tmp", dir=target.parent)
+    os.fchmod(fd, ARTIFACT_MODE)
     os.close(fd)
     try:
         pq.write_table(

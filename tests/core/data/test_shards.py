@@ -8,16 +8,10 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
-from parallelcbf_core.data import (
-    read_shard,
-    sha256_file,
-    shard_pandera_schema,
-    shard_path,
-    shard_scene,
-    write_shard,
-)
 from parallelcbf_core.data.collection import collect_episodes
-from parallelcbf_core.data.integrity import atomic_write_json, canonical_json
+from parallelcbf_core.data.integrity import atomic_write_json, canonical_json, sha256_file
+from parallelcbf_core.data.schema import shard_pandera_schema
+from parallelcbf_core.data.shards import read_shard, shard_path, shard_scene, write_shard
 from parallelcbf_core.types import TerminationReason
 
 

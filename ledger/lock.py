@@ -1,0 +1,83 @@
+"""One writer at a time: an ``flock`` on a sibling lock file, taken before DuckDB is opened.
+
+DuckDB itself refuses a second process outright (even a read-only one) while a writer has the
+file open; the lock turns that refusal into a wait with a timeout and a message naming the
+holder. Writers take it exclusively and record their pid in the lock file; readers (query,
+verify, lineage) take it shared, so they run side by side and wait only for a writer.
+``flock`` is released by the kernel when its holder dies, so a crash never leaves it stuck.
+"""
+
+from __future__ import annotations
+
+import fcntl
+import json
+import os
+import threading
+import time
+from collections.abc import Iterator
+from contextlib import contextmanager
+from pathlib import Path
+
+from ledger.chain import utc_now
+from ledger.errors import LedgerError, LedgerLockTimeout
+
+_POLL_S = 0.02
+#: (lock file, thread id) of every exclusive lock this process holds: a same-thread request
+#: for the same ledger could only deadlock, so it fails at once instead
+_writers: set[tuple[str, int]] = set()
+_writers_guard = threading.Lock()
+
+
+def _holder(fd: int) -> str:
+    try:
+        info = json.loads(os.pread(fd, 4096, 0) or b"null")
+    except (OSError, ValueError):
+        info = None
+    if isinstance(info, dict) and "pid" in info:
+        return f"held by pid {info['pid']} (writing since {info.get('since', '?')})"
+    return "held by a reader (query, verify or lineage)"
+
+
+@contextmanager
+def hold(lock_path: Path, ledger_path: Path, *, exclusive: bool, timeout: float) -> Iterator[None]:
+    """Hold the ledger's lock for the ``with`` block, polling for up to ``timeout`` seconds."""
+    key = (str(lock_path.resolve()), threading.get_ident())
+    with _writers_guard:
+        if key in _writers:
+            raise LedgerError(
+                f"ledger {ledger_path} is already being written by this thread: read or write "
+                "it after the writer block ends, not inside it"
+            )
+    fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+    try:
+        started = time.monotonic()
+        operation = fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH
+        while True:
+            try:
+                fcntl.flock(fd, operation | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                waited = time.monotonic() - started
+                if waited >= timeout:
+                    raise LedgerLockTimeout(
+                        f"ledger {ledger_path} is locked, {_holder(fd)}; gave up after "
+                        f"{waited:.1f} s: only one process (the flow) may write to the ledger at "
+                        "a time, and readers wait for it"
+                    ) from None
+                time.sleep(min(_POLL_S, max(timeout - waited, 0.0)))
+        if exclusive:
+            record = json.dumps({"pid": os.getpid(), "since": utc_now()}).encode()
+            os.ftruncate(fd, 0)
+            os.pwrite(fd, record, 0)
+            with _writers_guard:
+                _writers.add(key)
+        try:
+            yield
+        finally:
+            if exclusive:
+                with _writers_guard:
+                    _writers.discard(key)
+                os.ftruncate(fd, 0)
+            fcntl.flock(fd, fcntl.LOCK_UN)
+    finally:
+        os.close(fd)
