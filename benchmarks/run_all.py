@@ -1,7 +1,8 @@
-"""Run every benchmark (filter throughput, then env step throughput); ``--quick`` for a smoke test.
+"""Run every benchmark (filter, env, ledger, audit, then rollout-state filter); ``--quick``
+for a smoke test.
 
 Run: ``python benchmarks/run_all.py [--quick]`` (or ``make bench``); results land in
-``benchmarks/results/{filter,env}.json``.
+``benchmarks/results/{filter,env,ledger,audit,rollout_filter}.json``.
 """
 
 from __future__ import annotations
@@ -15,8 +16,10 @@ from pathlib import Path
 if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import bench_audit
 import bench_env
 import bench_filter
+import bench_ledger
 import bench_rollout_filter
 
 
@@ -27,7 +30,13 @@ def main(argv: Sequence[str] | None = None) -> int:
     passthrough = ["--quick"] if args.quick else []
     started = time.perf_counter()
     summary: list[tuple[str, str, object]] = []
-    for name, bench in (("filter", bench_filter), ("env", bench_env)):
+    benches = (
+        ("filter", bench_filter),
+        ("env", bench_env),
+        ("ledger", bench_ledger),
+        ("audit", bench_audit),
+    )
+    for name, bench in benches:
         print(f"=== {name} ===", flush=True)
         t0 = time.perf_counter()
         payload = bench.main(passthrough)
