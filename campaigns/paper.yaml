@@ -10,7 +10,7 @@ curriculum:
   attempts: {open: 0.18, single: 0.36, multi: 0.26, dynamic: 0.20}
   shard_attempts: 2500
 predicted_yield:
-  per_bucket: {open: 0.99, single: 0.95, multi: 0.90, dynamic: 0.85}
+  per_bucket: {open: 0.99, single: 0.98, multi: 0.93, dynamic: 0.97}
   tolerance_pp: 5.0
 audit:
   max_nonfinite: 0

@@ -12,7 +12,7 @@ curriculum:
   shard_attempts: 200
 predicted_yield:
   # fraction of attempts the scripted teacher completes, per bucket
-  per_bucket: {open: 0.99, single: 0.95, multi: 0.90, dynamic: 0.85}
+  per_bucket: {open: 0.99, single: 0.98, multi: 0.93, dynamic: 0.97}
   tolerance_pp: 10.0
 audit:
   max_nonfinite: 0

@@ -1,0 +1,32 @@
+"""The pipeline flow: collection and its audit gate (the training stages follow it)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+from prefect import flow
+
+from flows.collect import collect_flow
+from flows.runners import make_task_runner
+
+
+@flow(name="pipeline", log_prints=True)
+def pipeline_flow(
+    campaign: str,
+    runs_dir: str = "runs",
+    task_runner: str = "threads",
+    workers: int | None = None,
+    dask_address: str | None = None,
+) -> dict[str, Any]:
+    """Run the campaign's stages in order; a halted gate fails this flow and stops the rest.
+
+    Args:
+        campaign: path of the campaign spec (YAML).
+        runs_dir: directory of the ledger, shards, reports and forensics.
+        task_runner: ``threads`` or ``dask`` for the collection shards.
+        workers: shards in flight at once (default: the cores available).
+        dask_address: an existing Dask scheduler (with ``task_runner="dask"``).
+    """
+    runner = make_task_runner(task_runner, workers, dask_address)
+    collected = collect_flow.with_options(task_runner=runner)(campaign, runs_dir=runs_dir)
+    return {"collect": collected}

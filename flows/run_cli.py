@@ -1,0 +1,182 @@
+"""``parallelcbf run collect|pipeline``: run a campaign's flow with progress bars.
+
+Runs on Prefect's embedded (ephemeral) mode by default; with ``PREFECT_API_URL`` set the same
+command shows up in the server's dashboard.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Mapping, Sequence
+from pathlib import Path
+from typing import Annotated, Any
+
+import typer
+from rich.console import Console
+from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+from rich.table import Table
+
+from flows.errors import EXIT_HALTED, cli_errors, err_console
+
+run_app = typer.Typer(
+    help="Run a campaign's flows (collection and audit now; training follows).",
+    no_args_is_help=True,
+)
+
+Campaign = Annotated[Path, typer.Option("--campaign", help="Campaign spec (YAML).")]
+RunsDir = Annotated[Path, typer.Option("--runs-dir", help="Ledger, shards, reports, forensics.")]
+Runner = Annotated[
+    str, typer.Option("--task-runner", help="Where shards run: 'threads' or 'dask'.")
+]
+Workers = Annotated[
+    int | None, typer.Option("--workers", help="Shards in flight at once (default: the cores).")
+]
+DaskAddress = Annotated[
+    str | None,
+    typer.Option("--dask-address", help="Scheduler of an existing Dask cluster (tcp://host:port)."),
+]
+
+
+def _quiet_prefect_defaults() -> None:
+    """Offline-friendly defaults unless the user set them: no analytics, warnings only (the
+    progress bars say what is happening)."""
+    os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
+    os.environ.setdefault("DO_NOT_TRACK", "1")
+    os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
+
+
+class BucketProgress:
+    """Episodes collected per bucket, as rich progress bars."""
+
+    def __init__(self, progress: Progress) -> None:
+        self.progress = progress
+        self.bars: dict[str, Any] = {}
+        self.live: dict[str, int] = {}
+        self.finished: dict[str, int] = {}
+
+    def plan(self, plans: Sequence[Any], reused: Sequence[Mapping[str, Any]]) -> None:
+        totals: dict[str, int] = {}
+        for p in plans:
+            totals[p.bucket] = totals.get(p.bucket, 0) + p.attempts
+        for bucket, total in totals.items():
+            self.bars[bucket] = self.progress.add_task(f"collect {bucket}", total=total)
+            self.live[bucket] = 0
+            self.finished[bucket] = 0
+        for meta in reused:
+            self.finished[meta["bucket"]] += int(meta["attempted"])
+            self.live[meta["bucket"]] += int(meta["attempted"])
+            self._show(meta["bucket"])
+
+    def episodes(self, bucket: str, n: int) -> None:
+        if bucket in self.bars:
+            self.live[bucket] += n
+            self._show(bucket)
+
+    def shard_done(self, meta: Mapping[str, Any]) -> None:
+        self.finished[meta["bucket"]] += int(meta["attempted"])
+        self._show(meta["bucket"])
+
+    def _show(self, bucket: str) -> None:
+        done = max(self.live[bucket], self.finished[bucket])
+        self.progress.update(self.bars[bucket], completed=done)
+
+
+def _yield_table(rows: Sequence[Mapping[str, Any]], tolerance_pp: float) -> Table:
+    table = Table(title=f"Yields (band ±{tolerance_pp:g} pp)")
+    columns = ("bucket", "attempts", "accepted", "observed", "predicted", "delta pp",
+               "delta/sigma", "paper")
+    for col in columns:
+        table.add_column(col, justify="right")
+    for r in rows:
+        style = "green" if abs(r["delta_pp"]) <= tolerance_pp else "red"
+        table.add_row(
+            r["bucket"], f"{r['attempts']:,}", f"{r['accepted']:,}",
+            f"[{style}]{r['observed_yield']:.2%}[/{style}]", f"{r['predicted_yield']:.2%}",
+            f"{r['delta_pp']:+.2f}", f"{r['delta_sigma']:+.2f}", f"{r['paper_yield']:.2%}",
+        )
+    return table
+
+
+def _run(flow_name: str, campaign: Path, runs_dir: Path, runner: str, workers: int | None,
+         dask_address: str | None) -> None:
+    _quiet_prefect_defaults()
+    from flows.runners import make_task_runner
+    from ledger import Ledger
+    from parallelcbf_core.ops.prereg import PreRegistration
+    from tasks import progress as progress_hooks
+    from tasks.gate import GateHalted
+    from tasks.runs import check_runs_dir
+
+    with cli_errors():
+        spec = PreRegistration.from_yaml(campaign)  # bad input fails here, before any work
+        check_runs_dir(runs_dir)
+        task_runner = make_task_runner(runner, workers, dask_address)
+    console = Console()
+    started = time.perf_counter()
+    columns = (TextColumn("{task.description:<18}"), BarColumn(), MofNCompleteColumn(),
+               TimeElapsedColumn())
+    with Progress(*columns, console=console, transient=False) as bars:
+        progress_hooks.listen(BucketProgress(bars))
+        try:
+            if flow_name == "collect":
+                from flows.collect import collect_flow
+
+                summary = collect_flow.with_options(task_runner=task_runner)(
+                    str(campaign), runs_dir=str(runs_dir)
+                )
+            else:
+                from flows.pipeline import pipeline_flow
+
+                summary = pipeline_flow(
+                    str(campaign), runs_dir=str(runs_dir), task_runner=runner,
+                    workers=workers, dask_address=dask_address,
+                )["collect"]
+        except GateHalted as halted:
+            bars.stop()
+            err_console.print(f"[red]halted[/red]: {halted}")
+            err_console.print(f"forensics and verdicts are in the ledger: {runs_dir}")
+            raise typer.Exit(EXIT_HALTED) from None
+        finally:
+            progress_hooks.listen(None)
+    elapsed = time.perf_counter() - started
+    console.print(_yield_table(summary["yields"], spec.predicted_yield.tolerance_pp))
+    report = Ledger.in_runs_dir(runs_dir).verify()
+    state = "[green]intact[/green]" if report.ok else "[red]MISMATCH[/red]"
+    console.print(
+        f"{flow_name} {summary['campaign']} done in {elapsed:.1f} s "
+        f"(run {summary['run_id']}, {summary['reused_shards']} shards reused)\n"
+        f"  ledger:  {summary['ledger']} ({report.entries} entries, {state}, "
+        f"{report.files_checked} files re-hashed)\n"
+        f"  shards:  {summary['shards_dir']}\n"
+        f"  reports: {summary['report_dir']} (yields.md, audit.json)\n"
+        f"  spec:    {summary['prereg_sha256']}"
+    )
+    if not report.ok:
+        for mismatch in report.mismatches:
+            err_console.print(f"  {mismatch}")
+        raise typer.Exit(EXIT_HALTED)
+
+
+@run_app.command("collect")
+def run_collect(
+    campaign: Campaign,
+    runs_dir: RunsDir = Path("runs"),
+    task_runner: Runner = "threads",
+    workers: Workers = None,
+    dask_address: DaskAddress = None,
+) -> None:
+    """Collect the campaign's shards, record them, audit them and gate on the spec."""
+    _run("collect", campaign, runs_dir, task_runner, workers, dask_address)
+
+
+@run_app.command("pipeline")
+def run_pipeline(
+    campaign: Campaign,
+    runs_dir: RunsDir = Path("runs"),
+    task_runner: Runner = "threads",
+    workers: Workers = None,
+    dask_address: DaskAddress = None,
+) -> None:
+    """Run the whole pipeline (for now: collection and the audit gate)."""
+    _run("pipeline", campaign, runs_dir, task_runner, workers, dask_address)

@@ -1,0 +1,117 @@
+"""Collection: the shard plan of a campaign, and the coarse task that fills one shard.
+
+The plan is a pure function of the committed spec: every shard has a bucket, an index, a number
+of attempts, a seed derived from the campaign seed, and a range of episode ids. So any runner
+(threads, Dask, a resumed run) produces the same shards, byte for byte.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import os
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from prefect import task
+
+from parallelcbf_core.algorithms import Algorithm, ScriptedTeacher, load
+from parallelcbf_core.data.collection import collect_episodes
+from parallelcbf_core.data.shards import shard_path, write_shard
+from parallelcbf_core.envs.scenes import SCENES
+from parallelcbf_core.ops.prereg import PreRegistration
+from tasks import progress
+
+
+@dataclass(frozen=True)
+class ShardPlan:
+    """One shard to collect: plain data, so it travels to any task runner."""
+
+    bucket: str
+    index: int
+    attempts: int
+    seed: int
+    first_episode_id: int
+    #: path relative to the runs directory
+    path: str
+
+    def as_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+def shard_seed(campaign_seed: int, bucket: str, index: int) -> int:
+    """A 63-bit seed per shard, independent of how many shards or workers there are."""
+    digest = hashlib.sha256(f"parallelcbf:{campaign_seed}:{bucket}:{index}".encode()).digest()
+    return int.from_bytes(digest[:8], "big") >> 1
+
+
+def dataset_dir(spec: PreRegistration, prereg_sha256: str) -> Path:
+    """``shards/<campaign>-<sha12>``: one dataset directory per committed spec."""
+    return Path("shards") / f"{spec.name}-{prereg_sha256[:12]}"
+
+
+def plan_shards(spec: PreRegistration, prereg_sha256: str) -> list[ShardPlan]:
+    """Every shard of the campaign, buckets in scene order, each split into tasks of at most
+    ``curriculum.shard_attempts`` attempts. Episode ids are global attempt numbers."""
+    plans: list[ShardPlan] = []
+    first_id = 0
+    per_shard = spec.curriculum.shard_attempts
+    root = dataset_dir(spec, prereg_sha256)
+    for bucket, attempts in spec.curriculum.bucket_attempts().items():
+        assert bucket in SCENES
+        for index, start in enumerate(range(0, attempts, per_shard)):
+            n = min(per_shard, attempts - start)
+            plans.append(
+                ShardPlan(
+                    bucket=bucket,
+                    index=index,
+                    attempts=n,
+                    seed=shard_seed(spec.seed, bucket, index),
+                    first_episode_id=first_id,
+                    path=str(shard_path(root, bucket, f"shard-{index:05d}")),
+                )
+            )
+            first_id += n
+    return plans
+
+
+def _teacher(teacher_path: str | None) -> Algorithm:
+    return ScriptedTeacher() if teacher_path is None else load(teacher_path)
+
+
+def collect_shard_fn(
+    plan: dict[str, Any], runs_dir: str, teacher_path: str | None = None
+) -> dict[str, Any]:
+    """Collect one shard's attempts and write it; returns the metadata the flow records."""
+    shard = ShardPlan(**plan)
+    started = time.perf_counter()
+    result = collect_episodes(
+        shard.bucket,
+        shard.attempts,
+        seed=shard.seed,
+        first_episode_id=shard.first_episode_id,
+        teacher=_teacher(teacher_path),
+        progress=lambda n: progress.episodes(shard.bucket, n),
+    )
+    info = write_shard(result.table, Path(runs_dir) / shard.path, scene=shard.bucket)
+    return {
+        **shard.as_dict(),
+        "sha256": info.sha256,
+        "bytes": info.bytes,
+        "rows": info.rows,
+        "episodes": info.episodes,
+        "attempted": result.attempted,
+        "accepted": result.accepted,
+        "outcomes": result.outcomes,
+        "env_steps": result.env_steps,
+        "seconds": time.perf_counter() - started,
+        "pid": os.getpid(),
+    }
+
+
+collect_shard = task(
+    collect_shard_fn,
+    name="collect-shard",
+    task_run_name="collect-{plan[bucket]}-{plan[index]}",
+)

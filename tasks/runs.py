@@ -1,0 +1,51 @@
+"""Run bookkeeping shared by the flows: the runs directory, the code version, run status."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+from pathlib import Path
+
+from ledger import Ledger
+
+
+class RunsDirError(ValueError):
+    """The runs directory cannot hold a run (not a directory, not writable)."""
+
+
+def check_runs_dir(runs_dir: str | os.PathLike[str]) -> Path:
+    """Create ``runs_dir`` if needed and prove it is writable, before any work starts."""
+    path = Path(runs_dir)
+    if path.exists() and not path.is_dir():
+        raise RunsDirError(f"runs dir {path} exists and is not a directory")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+        probe = path / ".write-probe"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as err:
+        raise RunsDirError(f"runs dir {path} is not writable: {err.strerror or err}") from None
+    return path
+
+
+def code_version() -> str | None:
+    """The git commit of the working tree (with ``-dirty`` when modified), if in a checkout."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        commit = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "HEAD"],
+            capture_output=True, text=True, timeout=5, check=True,
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True, text=True, timeout=5, check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return f"{commit}-dirty" if dirty else commit
+
+
+def run_finished(ledger: Ledger, run_id: str, status: str) -> None:
+    """Record a run's final status."""
+    with ledger.writer() as writer:
+        writer.record_run_finished(run_id, status)
