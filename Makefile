@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test test-fast lint typecheck bench clean
+.PHONY: demo safety-demo test test-fast lint typecheck bench clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -12,7 +12,12 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install --quiet -e '.[dev]'
 	touch $(STAMP)
 
+# the smoke campaign's pipeline on Prefect's embedded mode: collection, ledger, audit gate
 demo: $(STAMP)
+	$(VENV)/bin/parallelcbf run pipeline --campaign campaigns/smoke.yaml --runs-dir runs
+
+# filtered rollouts of naive nominal policies in every scene (the safety layer alone)
+safety-demo: $(STAMP)
 	$(VENV)/bin/parallelcbf demo
 
 lint: $(STAMP)

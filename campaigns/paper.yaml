@@ -10,7 +10,7 @@ curriculum:
   attempts: {open: 0.18, single: 0.36, multi: 0.26, dynamic: 0.20}
   shard_attempts: 2500
 predicted_yield:
-  per_bucket: {open: 0.99, single: 0.98, multi: 0.93, dynamic: 0.97}
+  per_bucket: {open: 0.995, single: 0.995, multi: 0.95, dynamic: 0.99}
   tolerance_pp: 5.0
 audit:
   max_nonfinite: 0

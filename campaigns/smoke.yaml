@@ -12,7 +12,7 @@ curriculum:
   shard_attempts: 200
 predicted_yield:
   # fraction of attempts the scripted teacher completes, per bucket
-  per_bucket: {open: 0.99, single: 0.98, multi: 0.93, dynamic: 0.97}
+  per_bucket: {open: 0.995, single: 0.995, multi: 0.95, dynamic: 0.99}
   tolerance_pp: 10.0
 audit:
   max_nonfinite: 0

@@ -113,6 +113,7 @@ def _run(flow_name: str, campaign: Path, runs_dir: Path, runner: str, workers: i
         check_runs_dir(runs_dir)
         task_runner = make_task_runner(runner, workers, dask_address)
     console = Console()
+    console.width = max(console.width, 110)  # the yield table needs ~100 columns
     started = time.perf_counter()
     columns = (TextColumn("{task.description:<18}"), BarColumn(), MofNCompleteColumn(),
                TimeElapsedColumn())
