@@ -8,7 +8,7 @@ description: >
 curriculum:
   total_attempts: 50000
   attempts: {open: 0.18, single: 0.36, multi: 0.26, dynamic: 0.20}
-  shard_attempts: 2500
+  shard_attempts: 5000
 predicted_yield:
   per_bucket: {open: 0.995, single: 0.995, multi: 0.95, dynamic: 0.99}
   tolerance_pp: 5.0

@@ -78,16 +78,31 @@ def collect_flow(
             {"campaign": campaign, "runs_dir": runs_dir, "teacher_path": teacher_path},
             code_version(),
         )
+    status = "failed"
     try:
         summary = _collect(committed, runs_dir, run_id, teacher_path, logger)
+        status = "completed"
     except GateHalted:
-        run_finished(ledger, run_id, "halted")
+        status = "halted"
         raise
-    except BaseException:
-        run_finished(ledger, run_id, "failed")
-        raise
-    run_finished(ledger, run_id, "completed")
+    finally:
+        run_finished(ledger, run_id, status)
+        publish_ledger_head(ledger)
     return summary
+
+
+def publish_ledger_head(ledger: Ledger) -> None:
+    """The chain head as a Prefect artifact too: a copy outside the database and its head
+    file, so a rewritten ledger contradicts the dashboard's history."""
+    head = ledger.head()
+    if head is not None:
+        seq, entry_hash = head
+        publish_markdown(
+            "ledger-head",
+            f"# Ledger head\n\n`{ledger.path}`\n\n| seq | entry_hash |\n|---:|---|\n"
+            f"| {seq} | `{entry_hash}` |\n",
+            f"Ledger head after this run: seq {seq}",
+        )
 
 
 def _collect(

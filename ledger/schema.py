@@ -16,7 +16,7 @@ import duckdb
 from ledger.errors import LedgerIntegrityError
 
 #: bump when the table or a view changes shape; stored in the ``ledger_meta`` view
-SCHEMA_VERSION = 1
+SCHEMA_VERSION = 2
 
 TABLE_DDL = """
 CREATE TABLE IF NOT EXISTS ledger_entries (
@@ -76,6 +76,16 @@ VIEWS: dict[str, str] = {
                CAST(payload->>'$.passed' AS BOOLEAN) AS passed, created_at,
                payload->>'$.op' AS op, payload->>'$.message' AS message, seq
         FROM ledger_entries WHERE kind = 'gate' ORDER BY seq
+    """,
+    "yields": """
+        SELECT payload->>'$.run_id' AS run_id, payload->>'$.prereg_sha256' AS prereg_sha256,
+               payload->>'$.bucket' AS bucket, CAST(payload->>'$.attempts' AS BIGINT) AS attempts,
+               CAST(payload->>'$.accepted' AS BIGINT) AS accepted,
+               CAST(payload->>'$.observed_yield' AS DOUBLE) AS observed_yield,
+               CAST(payload->>'$.predicted_yield' AS DOUBLE) AS predicted_yield,
+               CAST(payload->>'$.delta_pp' AS DOUBLE) AS delta_pp,
+               CAST(payload->>'$.delta_sigma' AS DOUBLE) AS delta_sigma, created_at, seq
+        FROM ledger_entries WHERE kind = 'yield' ORDER BY seq
     """,
     "evaluations": """
         SELECT payload->>'$.run_id' AS run_id, payload->>'$.stage' AS stage,

@@ -51,6 +51,8 @@ def test_smoke_campaign_completes_and_verifies(tmp_path: Path) -> None:
     kinds = {a["kind"] for a in ancestors}
     assert {"shard", "prereg"} <= kinds
     assert (Path(summary["report_dir"]) / "yields.md").exists()
+    yields = ledger.query("SELECT bucket, attempts FROM yields ORDER BY bucket").to_pylist()
+    assert {y["bucket"]: y["attempts"] for y in yields} == planned
 
 
 class SabotagedTeacher(ScriptedTeacher):

@@ -89,6 +89,24 @@ def test_dask_and_threads_write_identical_shards(tmp_path: Path) -> None:
     assert os.getpid() not in pids  # really collected in the Dask worker processes
 
 
+@pytest.mark.slow
+def test_existing_dask_cluster_by_address(tmp_path: Path) -> None:
+    from distributed import LocalCluster
+
+    from flows.collect import collect_flow
+    from flows.runners import make_task_runner
+
+    spec = tiny_spec(tmp_path)
+    threads, dask = tmp_path / "threads", tmp_path / "dask"
+    collect_flow.with_options(task_runner=make_task_runner("threads", 1))(
+        str(spec), runs_dir=str(threads))
+    with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
+                      dashboard_address=None) as cluster:
+        runner = make_task_runner("dask", dask_address=cluster.scheduler_address)
+        collect_flow.with_options(task_runner=runner)(str(spec), runs_dir=str(dask))
+    assert shard_hashes(dask) == shard_hashes(threads)
+
+
 runner = CliRunner()
 
 
