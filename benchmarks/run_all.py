@@ -1,8 +1,8 @@
-"""Run every benchmark (filter, env, ledger, audit, then rollout-state filter); ``--quick``
+"""Run every benchmark (filter, env, ledger, audit, campaign, rollout-state filter); ``--quick``
 for a smoke test.
 
 Run: ``python benchmarks/run_all.py [--quick]`` (or ``make bench``); results land in
-``benchmarks/results/{filter,env,ledger,audit,rollout_filter}.json``.
+``benchmarks/results/{filter,env,ledger,audit,campaign,rollout_filter}.json``.
 """
 
 from __future__ import annotations
@@ -17,6 +17,7 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 import bench_audit
+import bench_campaign
 import bench_env
 import bench_filter
 import bench_ledger
@@ -35,6 +36,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         ("env", bench_env),
         ("ledger", bench_ledger),
         ("audit", bench_audit),
+        ("campaign", bench_campaign),
     )
     for name, bench in benches:
         print(f"=== {name} ===", flush=True)
