@@ -22,21 +22,57 @@ audit:
   max_episode_length: 200
   length_outlier_z: 6.0
   max_length_outlier_fraction: 0.01
+policy:
+  # the paper's sizes: GRU hidden 128 (~65 k parameters); Transformer d_model 256, 4 layers,
+  # 8 heads, context 64 (~3.17 M parameters)
+  backbone: gru
+  hidden_sizes: [256, 256]
+  hidden_size: 128
+  gru_layers: 1
+  d_model: 256
+  num_heads: 8
+  transformer_layers: 4
+  context: 64
+  init_log_std: -1.0
 bc:
   max_val_loss: 0.05
   plateau_window: 10
   plateau_min_delta: 1.0e-4
   max_train_val_ratio: 1.3
+  epochs: 50
+  batch_size: 256
+  learning_rate: 3.0e-4
+  val_fraction: 0.1
 dagger:
   min_success_rate: 0.80
+  rounds: 4
+  num_envs: 2048
+  scenes: {open: 0.3, single: 0.4, multi: 0.3}
+  epochs_per_round: 10
 critic:
   min_explained_variance: 0.6
+  num_envs: 1024
+  rollout_steps: 200
+  iterations: 4
+  epochs: 10
+  scenes: {open: 0.5, single: 0.5}
 ppo:
   max_approx_kl: 0.03
   max_clip_fraction: 0.3
   max_collisions: 0
   min_success_rate: 0.85
+  iterations: 200
+  num_envs: 4096
+  rollout_steps: 64
+  update_epochs: 4
+  num_minibatches: 8
+  learning_rate: 1.0e-4
+  beta_start: 1.0
+  beta_end: 0.05
+  scenes: {open: 0.5, single: 0.5}
 stage0:
   episodes: {open: 100, single: 100}
+  report_episodes: {multi: 100, dynamic: 100}
   min_success_rate: 0.85
   max_collisions: 0
+  max_out_of_arena: 0

@@ -24,21 +24,56 @@ audit:
   max_episode_length: 200
   length_outlier_z: 6.0
   max_length_outlier_fraction: 0.01
+policy:
+  backbone: mlp
+  hidden_sizes: [128, 128]
+  # used when the backbone is switched to gru or transformer (a spec change only)
+  hidden_size: 64
+  gru_layers: 1
+  d_model: 64
+  num_heads: 4
+  transformer_layers: 2
+  context: 16
+  init_log_std: -1.0
 bc:
   max_val_loss: 0.10
   plateau_window: 5
   plateau_min_delta: 1.0e-4
   max_train_val_ratio: 1.5
+  epochs: 15
+  batch_size: 256
+  learning_rate: 1.0e-3
+  val_fraction: 0.1
 dagger:
   min_success_rate: 0.70
+  rounds: 2
+  num_envs: 256
+  scenes: {open: 0.3, single: 0.4, multi: 0.3}
+  epochs_per_round: 5
 critic:
   min_explained_variance: 0.5
+  num_envs: 128
+  rollout_steps: 200
+  iterations: 2
+  epochs: 10
+  scenes: {open: 0.5, single: 0.5}
 ppo:
   max_approx_kl: 0.05
   max_clip_fraction: 0.5
   max_collisions: 0
   min_success_rate: 0.80
+  iterations: 8
+  num_envs: 256
+  rollout_steps: 64
+  update_epochs: 4
+  num_minibatches: 4
+  learning_rate: 1.0e-4
+  beta_start: 1.0
+  beta_end: 0.1
+  scenes: {open: 0.5, single: 0.5}
 stage0:
   episodes: {open: 100, single: 100}
+  report_episodes: {multi: 100, dynamic: 100}
   min_success_rate: 0.85
   max_collisions: 0
+  max_out_of_arena: 0

@@ -118,10 +118,57 @@ class AuditThresholds(_Section):
     )
 
 
-class BCCriteria(_Section):
-    """Behaviour-cloning convergence: watched per epoch, gated at the end."""
+class PolicySpec(_Section):
+    """The policy network. Swapping the backbone is a spec change only."""
 
-    max_val_loss: float = Field(gt=0, description="gate: final validation loss at most this")
+    backbone: Literal["mlp", "gru", "transformer"] = Field(default="mlp", description="backbone")
+    hidden_sizes: list[int] = Field(default=[128, 128], description="MLP trunk widths")
+    hidden_size: int = Field(default=128, gt=0, description="GRU hidden size")
+    gru_layers: int = Field(default=1, gt=0, description="GRU layers")
+    transformer_layers: int = Field(default=2, gt=0, description="Transformer layers")
+    d_model: int = Field(default=64, gt=0, description="Transformer width")
+    num_heads: int = Field(default=4, gt=0, description="Transformer attention heads")
+    context: int = Field(
+        default=16, gt=0, description="Transformer attention window; GRU BPTT window"
+    )
+    init_log_std: float = Field(default=-1.0, description="initial log std of the Gaussian")
+
+    @model_validator(mode="after")
+    def _check(self) -> PolicySpec:
+        if any(h <= 0 for h in self.hidden_sizes) or not self.hidden_sizes:
+            raise ValueError("hidden_sizes must be a non-empty list of positive widths")
+        if self.d_model % self.num_heads:
+            raise ValueError(f"d_model {self.d_model} must be divisible by num_heads "
+                             f"{self.num_heads}")
+        return self
+
+    def network_config(self) -> dict[str, Any]:
+        """The ``PolicyConfig`` fields this spec sets (obs/action dims come from the env)."""
+        layers = self.gru_layers if self.backbone == "gru" else self.transformer_layers
+        return {
+            "backbone": self.backbone,
+            "hidden_sizes": list(self.hidden_sizes),
+            "hidden_size": self.hidden_size,
+            "num_layers": layers,
+            "d_model": self.d_model,
+            "num_heads": self.num_heads,
+            "context": 1 if self.backbone == "mlp" else self.context,
+            "init_log_std": self.init_log_std,
+        }
+
+
+def _check_scenes(scenes: dict[str, float], what: str) -> None:
+    unknown = sorted(set(scenes) - set(SCENES))
+    if unknown:
+        raise ValueError(f"{what}: unknown scene(s) {unknown}; expected some of {SCENES}")
+    if any(w < 0 for w in scenes.values()) or sum(scenes.values()) <= 0:
+        raise ValueError(f"{what}: weights must be non-negative and not all zero")
+
+
+class BCCriteria(_Section):
+    """Behaviour cloning: its settings, the per-epoch monitors and the gate."""
+
+    max_val_loss: float = Field(gt=0, description="gate: best validation loss at most this")
     plateau_window: int = Field(
         default=5, ge=1, description="epochs without improvement before a plateau halts"
     )
@@ -131,42 +178,108 @@ class BCCriteria(_Section):
     max_train_val_ratio: float = Field(
         default=1.5, gt=1, description="halt when val_loss / train_loss exceeds this (overfit)"
     )
+    epochs: int = Field(default=20, gt=0, description="training epochs")
+    batch_size: int = Field(default=256, gt=0, description="windows per minibatch")
+    learning_rate: float = Field(default=3e-4, gt=0, description="Adam learning rate")
+    weight_decay: float = Field(default=0.0, ge=0, description="Adam weight decay")
+    val_fraction: float = Field(default=0.1, gt=0, lt=1, description="episodes held out")
+    window_budget: int = Field(default=65536, gt=0, description="shuffle buffer, in windows")
+    grad_clip: float = Field(default=1.0, gt=0, description="gradient-norm clip")
 
 
 class DAggerCriteria(_Section):
-    """DAgger rounds: the learner's closed-loop success must not regress below this."""
+    """DAgger rounds: the learner drives, the teacher relabels; gated on closed-loop success."""
 
     min_success_rate: float = Field(ge=0, le=1, description="gate: learner success rate")
+    rounds: int = Field(default=2, ge=0, description="rounds (0 disables DAgger)")
+    num_envs: int = Field(default=256, gt=0, description="learner episodes per round")
+    scenes: dict[str, float] = Field(
+        default={"open": 0.3, "single": 0.4, "multi": 0.3}, description="scene weights"
+    )
+    epochs_per_round: int = Field(default=5, gt=0, description="BC epochs after each round")
+    beta: float = Field(default=0.0, ge=0, le=1, description="probability the teacher drives")
+
+    @model_validator(mode="after")
+    def _check(self) -> DAggerCriteria:
+        _check_scenes(self.scenes, "dagger.scenes")
+        return self
 
 
 class CriticCriteria(_Section):
-    """Critic warmup: the value function must explain the returns it was fitted to."""
+    """Critic warmup on rollouts of the frozen BC policy; gated on explained variance."""
 
     min_explained_variance: float = Field(le=1, description="gate: explained variance")
+    num_envs: int = Field(default=256, gt=0, description="rollout envs")
+    rollout_steps: int = Field(default=200, gt=0, description="steps per rollout")
+    iterations: int = Field(default=2, gt=0, description="rollout-and-fit rounds")
+    epochs: int = Field(default=10, gt=0, description="fitting epochs per round")
+    batch_size: int = Field(default=1024, gt=0, description="minibatch size")
+    learning_rate: float = Field(default=1e-3, gt=0, description="Adam learning rate")
+    gamma: float = Field(default=0.99, gt=0, le=1, description="discount")
+    gae_lambda: float = Field(default=0.95, ge=0, le=1, description="GAE lambda")
+    scenes: dict[str, float] = Field(default={"open": 0.5, "single": 0.5},
+                                     description="scene weights")
+
+    @model_validator(mode="after")
+    def _check(self) -> CriticCriteria:
+        _check_scenes(self.scenes, "critic.scenes")
+        return self
 
 
 class PPOCriteria(_Section):
-    """KL-anchored PPO: watched every iteration, gated at the end."""
+    """KL-anchored PPO: its settings, the per-iteration monitors and the gate."""
 
     max_approx_kl: float = Field(gt=0, description="halt when approx KL exceeds this")
     max_clip_fraction: float = Field(gt=0, le=1, description="halt when clip fraction exceeds")
     max_collisions: int = Field(default=0, ge=0, description="collisions allowed (must stay 0)")
     min_success_rate: float = Field(ge=0, le=1, description="gate: final success rate")
+    iterations: int = Field(default=10, gt=0, description="PPO iterations")
+    num_envs: int = Field(default=256, gt=0, description="rollout envs")
+    rollout_steps: int = Field(default=64, gt=0, description="steps per rollout")
+    update_epochs: int = Field(default=4, gt=0, description="epochs per iteration")
+    num_minibatches: int = Field(default=4, gt=0, description="minibatches per epoch")
+    learning_rate: float = Field(default=1e-4, gt=0, description="Adam learning rate")
+    gamma: float = Field(default=0.99, gt=0, le=1, description="discount")
+    gae_lambda: float = Field(default=0.95, ge=0, le=1, description="GAE lambda")
+    clip_coef: float = Field(default=0.2, gt=0, description="surrogate clip range")
+    vf_coef: float = Field(default=0.5, ge=0, description="value-loss weight")
+    ent_coef: float = Field(default=0.0, ge=0, description="entropy bonus weight")
+    max_grad_norm: float = Field(default=0.5, gt=0, description="gradient-norm clip")
+    beta_start: float = Field(default=1.0, ge=0, description="KL-to-BC weight at iteration 0")
+    beta_end: float = Field(default=0.1, ge=0, description="KL-to-BC weight at the last")
+    scenes: dict[str, float] = Field(default={"open": 0.5, "single": 0.5},
+                                     description="scene weights (static: collisions must be 0)")
+
+    @model_validator(mode="after")
+    def _check(self) -> PPOCriteria:
+        _check_scenes(self.scenes, "ppo.scenes")
+        return self
 
 
 class Stage0Criteria(_Section):
     """Stage-0 evaluation: the trained policy, filter in the loop, on fresh seeds."""
 
-    episodes: dict[str, int] = Field(description="evaluation episodes per scene")
+    episodes: dict[str, int] = Field(description="gated evaluation episodes per scene")
+    report_episodes: dict[str, int] = Field(
+        default={"multi": 100, "dynamic": 100}, description="evaluated and reported, not gated"
+    )
+    seed_offset: int = Field(
+        default=1_000_003, ge=0, description="evaluation seed = campaign seed + this"
+    )
     min_success_rate: float = Field(ge=0, le=1, description="gate: success over all episodes")
     max_collisions: int = Field(default=0, ge=0, description="gate: collisions allowed")
+    max_out_of_arena: int = Field(default=0, ge=0, description="gate: exits allowed")
 
     @model_validator(mode="after")
     def _check(self) -> Stage0Criteria:
-        unknown = sorted(set(self.episodes) - set(SCENES))
-        if unknown:
-            raise ValueError(f"unknown scene(s) {unknown}; expected some of {SCENES}")
-        if any(n < 0 for n in self.episodes.values()) or sum(self.episodes.values()) == 0:
+        for what, table in (("episodes", self.episodes), ("report_episodes",
+                                                          self.report_episodes)):
+            unknown = sorted(set(table) - set(SCENES))
+            if unknown:
+                raise ValueError(f"{what}: unknown scene(s) {unknown}; expected some of {SCENES}")
+            if any(n < 0 for n in table.values()):
+                raise ValueError(f"{what}: episode counts must be non-negative")
+        if sum(self.episodes.values()) == 0:
             raise ValueError("episodes must be non-negative and not all zero")
         return self
 
@@ -262,6 +375,7 @@ class PreRegistration(_Section):
     curriculum: Curriculum
     predicted_yield: YieldPrediction
     audit: AuditThresholds = AuditThresholds()
+    policy: PolicySpec = PolicySpec()
     bc: BCCriteria
     dagger: DAggerCriteria | None = None
     critic: CriticCriteria
@@ -375,6 +489,8 @@ class PreRegistration(_Section):
         else:
             add("stage0-success", "stage0/success_rate", ">=", self.stage0.min_success_rate)
             add("stage0-collisions", "stage0/collisions", "<=", self.stage0.max_collisions)
+            add("stage0-out-of-arena", "stage0/out_of_arena", "<=",
+                self.stage0.max_out_of_arena)
         return out
 
     def evaluate(self, metrics: Mapping[str, float], stage: str | None = None) -> CriteriaReport:

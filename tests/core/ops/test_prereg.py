@@ -99,10 +99,12 @@ def test_evaluate_reports_every_criterion() -> None:
     metrics = {
         "stage0/success_rate": 0.9,
         "stage0/collisions": 1,
+        "stage0/out_of_arena": 0,
     }
     report = spec.evaluate(metrics, "stage0")
-    assert [r.criterion.name for r in report.results] == ["stage0-success", "stage0-collisions"]
-    assert [r.passed for r in report.results] == [True, False]
+    assert [r.criterion.name for r in report.results] == [
+        "stage0-success", "stage0-collisions", "stage0-out-of-arena"]
+    assert [r.passed for r in report.results] == [True, False, True]
     assert not report.passed
     assert "stage0/collisions = 1 <= 0 violated" in report.failures[0].reason
 

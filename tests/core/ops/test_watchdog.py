@@ -130,10 +130,10 @@ def test_gate_registry_uses_the_spec_thresholds() -> None:
     spec = _smoke()
     registry = DefaultWatchdogRegistry.from_preregistration(spec, "stage0")
     threshold = spec.stage0.min_success_rate
-    assert registry.update({"stage0/success_rate": threshold, "stage0/collisions": 0}, 0) == []
+    ok = {"stage0/success_rate": threshold, "stage0/collisions": 0, "stage0/out_of_arena": 0}
+    assert registry.update(ok, 0) == []
     assert not registry.should_halt
-    events = registry.update({"stage0/success_rate": threshold - 0.01,
-                              "stage0/collisions": 0}, 1)
+    events = registry.update(dict(ok, **{"stage0/success_rate": threshold - 0.01}), 1)
     assert registry.should_halt and [e.watchdog for e in events] == ["stage0-success"]
     assert str(threshold) in registry.halt_reason() or f"{threshold:.6g}" in \
         registry.halt_reason()
