@@ -7,15 +7,35 @@ from parallelcbf_core.algorithms.nominal import (
     toward_nearest_obstacle,
     toward_nearest_wall,
 )
+from parallelcbf_core.algorithms.policies import (
+    BACKBONES,
+    PolicyAlgorithm,
+    PolicyConfig,
+    PolicyNetwork,
+    PolicyState,
+    SequenceOutput,
+    concat_states,
+    gaussian,
+    select_state,
+)
 from parallelcbf_core.algorithms.teacher import ScriptedTeacher, TeacherConfig
 
 __all__ = [
+    "BACKBONES",
     "Algorithm",
+    "PolicyAlgorithm",
+    "PolicyConfig",
+    "PolicyNetwork",
+    "PolicyState",
     "ScriptedTeacher",
+    "SequenceOutput",
     "TeacherConfig",
+    "concat_states",
+    "gaussian",
     "goal_seeking_pd",
     "load",
     "random_actions",
+    "select_state",
     "toward_nearest_obstacle",
     "toward_nearest_wall",
 ]

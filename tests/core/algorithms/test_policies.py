@@ -1,0 +1,335 @@
+"""Policies: shapes, step == sequence, episode isolation, the box, save/load, paper sizes."""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import pytest
+import torch
+
+from parallelcbf_core.algorithms import load
+from parallelcbf_core.algorithms.policies import (
+    BACKBONES,
+    PolicyAlgorithm,
+    PolicyConfig,
+    PolicyNetwork,
+    PolicyState,
+    concat_states,
+    gaussian,
+    select_state,
+)
+
+OBS, ACT, CONTEXT = 6, 2, 4
+SMALL: dict[str, Any] = {
+    "obs_dim": OBS,
+    "action_dim": ACT,
+    "hidden_sizes": (16, 16),
+    "hidden_size": 12,
+    "num_layers": 2,
+    "d_model": 16,
+    "num_heads": 2,
+    "context": CONTEXT,
+}
+
+
+def small_network(backbone: str, seed: int = 0) -> PolicyNetwork:
+    torch.manual_seed(seed)
+    return PolicyNetwork(PolicyConfig(backbone=backbone, **SMALL))
+
+
+def random_batch(batch: int, steps: int, seed: int = 1) -> tuple[torch.Tensor, torch.Tensor]:
+    """Observations and episode starts with several resets mid-sequence (and one at t = 0)."""
+    generator = torch.Generator().manual_seed(seed)
+    obs = torch.randn(batch, steps, OBS, generator=generator)
+    starts = torch.rand(batch, steps, generator=generator) < 0.15
+    starts[0, 0] = True
+    starts[min(1, batch - 1), steps // 2] = True
+    return obs, starts
+
+
+def run_steps(
+    network: PolicyNetwork,
+    obs: torch.Tensor,
+    starts: torch.Tensor,
+    state: PolicyState | None = None,
+) -> tuple[torch.Tensor, torch.Tensor, PolicyState]:
+    means, values = [], []
+    for t in range(obs.shape[1]):
+        out = network.step(obs[:, t], starts[:, t], state)
+        means.append(out.mean)
+        values.append(out.value)
+        state = out.state
+    assert state is not None
+    return torch.stack(means, 1), torch.stack(values, 1), state
+
+
+def assert_states_close(a: PolicyState, b: PolicyState) -> None:
+    for name, x, y in zip(PolicyState._fields, a, b, strict=True):
+        assert x.shape == y.shape, name
+        torch.testing.assert_close(x, y, atol=1e-5, rtol=1e-5, msg=name)
+
+
+@pytest.mark.parametrize("backbone", BACKBONES)
+def test_shapes(backbone: str) -> None:
+    network = small_network(backbone)
+    obs, starts = random_batch(3, 7)
+    out = network.forward_sequence(obs, starts)
+    assert out.mean.shape == (3, 7, ACT) and out.value.shape == (3, 7)
+    assert out.log_std.shape == (ACT,)
+    assert out.mean.dtype == out.value.dtype == torch.float32
+    assert out.state.batch_size == 3
+    one = network.step(obs[:, 0], starts[:, 0], None)
+    assert one.mean.shape == (3, ACT) and one.value.shape == (3,)
+    initial = network.initial_state(3)
+    assert all(field.shape[0] == 3 for field in initial)
+    if backbone == "gru":
+        assert initial.actor_hidden.shape == (3, 2, 12)
+    if backbone == "transformer":
+        assert initial.window.shape == (3, CONTEXT, OBS)
+        assert out.state.valid.max() <= CONTEXT
+
+
+@pytest.mark.parametrize("backbone", BACKBONES)
+def test_step_by_step_equals_sequence(backbone: str) -> None:
+    """Resets mid-sequence, T = 13 > context = 4, and the state carried between chunks."""
+    network = small_network(backbone)
+    obs, starts = random_batch(5, 13)
+    with torch.no_grad():
+        full = network.forward_sequence(obs, starts)
+        mean, value, state = run_steps(network, obs, starts)
+        torch.testing.assert_close(mean, full.mean, atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(value, full.value, atol=1e-5, rtol=1e-5)
+        assert_states_close(state, full.state)
+
+        # actor_step (predict's path: no value) leaves the same state, critic's included
+        actor_state = None
+        for t in range(obs.shape[1]):
+            actor_mean, actor_state = network.actor_step(obs[:, t], starts[:, t], actor_state)
+            torch.testing.assert_close(actor_mean, full.mean[:, t], atol=1e-5, rtol=1e-5)
+        assert actor_state is not None
+        assert_states_close(actor_state, full.state)
+
+        first = network.forward_sequence(obs[:, :6], starts[:, :6])
+        second = network.forward_sequence(obs[:, 6:], starts[:, 6:], first.state)
+        torch.testing.assert_close(second.mean, full.mean[:, 6:], atol=1e-5, rtol=1e-5)
+        torch.testing.assert_close(second.value, full.value[:, 6:], atol=1e-5, rtol=1e-5)
+    # the training path (autograd on) computes the same outputs as the no-grad rollout path
+    graded = network.forward_sequence(obs, starts)
+    torch.testing.assert_close(graded.mean.detach(), full.mean, atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(graded.value.detach(), full.value, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("backbone", BACKBONES)
+def test_resets_isolate_episodes(backbone: str) -> None:
+    network = small_network(backbone)
+    obs, starts = random_batch(3, 10)
+    starts[:, 1:] = False
+    starts[0, 6] = True  # env 0: a new episode from t = 6
+    changed = obs.clone()
+    changed[0, :6] += 5.0 * torch.randn(6, OBS)  # env 0's previous episode only
+    with torch.no_grad():
+        base = network.forward_sequence(obs, starts)
+        other = network.forward_sequence(changed, starts)
+        torch.testing.assert_close(other.mean[0, 6:], base.mean[0, 6:], atol=1e-6, rtol=0)
+        torch.testing.assert_close(other.value[0, 6:], base.value[0, 6:], atol=1e-6, rtol=0)
+        # other envs never see env 0's observations
+        torch.testing.assert_close(other.mean[1:], base.mean[1:], atol=1e-6, rtol=0)
+        # the same holds step by step with the state carried over the boundary
+        stepped, _, _ = run_steps(network, changed, starts)
+        torch.testing.assert_close(stepped[0, 6:], base.mean[0, 6:], atol=1e-5, rtol=1e-5)
+        # and a reset at t = 0 discards whatever state came before
+        dirty = network.forward_sequence(obs[:, :6], torch.zeros(3, 6, dtype=torch.bool)).state
+        fresh = network.forward_sequence(obs[:, 6:], starts[:, 6:] | True)
+        carried = network.forward_sequence(obs[:, 6:], starts[:, 6:] | True, dirty)
+        torch.testing.assert_close(carried.mean, fresh.mean, atol=1e-6, rtol=0)
+
+
+@pytest.mark.parametrize("backbone", ["gru", "transformer"])
+def test_memory_reaches_back_within_the_episode(backbone: str) -> None:
+    """Without a reset, earlier observations do matter (the state is really used); for the
+    Transformer only the last ``context`` of them."""
+    network = small_network(backbone)
+    obs, starts = random_batch(1, 10)
+    starts[:] = False
+    with torch.no_grad():
+        base = network.forward_sequence(obs, starts).mean[0, -1]
+        recent = obs.clone()
+        recent[0, -2] += 3.0  # inside the last `context` steps
+        assert not torch.allclose(network.forward_sequence(recent, starts).mean[0, -1], base)
+        old = obs.clone()
+        old[0, : 10 - CONTEXT] += 3.0  # all older than the last `context` steps
+        moved = network.forward_sequence(old, starts).mean[0, -1]
+    if backbone == "transformer":
+        torch.testing.assert_close(moved, base, atol=1e-6, rtol=0)
+    else:
+        assert not torch.allclose(moved, base)
+
+
+@pytest.mark.parametrize("backbone", BACKBONES)
+def test_select_and_concat_states_follow_the_envs(backbone: str) -> None:
+    network = small_network(backbone)
+    obs, starts = random_batch(4, 9)
+    with torch.no_grad():
+        state = network.forward_sequence(obs[:, :5], starts[:, :5]).state
+        full = network.forward_sequence(obs[:, 5:], starts[:, 5:], state)
+        keep = torch.tensor([True, False, True, False])
+        part = network.forward_sequence(obs[keep, 5:], starts[keep, 5:], select_state(state, keep))
+        torch.testing.assert_close(part.mean, full.mean[keep], atol=1e-5, rtol=1e-5)
+        joined = concat_states([select_state(state, slice(0, 1)), select_state(state, slice(1, 4))])
+        assert_states_close(joined, state)
+    with pytest.raises(TypeError, match="int"):
+        select_state(state, 0)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("backbone", BACKBONES)
+def test_gradients_are_finite_and_actor_critic_are_separate(backbone: str) -> None:
+    network = small_network(backbone)
+    obs, starts = random_batch(3, 9)
+    actor, critic = network.actor_parameters(), network.critic_parameters()
+    assert {id(p) for p in actor}.isdisjoint(id(p) for p in critic)
+    assert len(actor) + len(critic) == len(list(network.parameters()))
+    out = network.forward_sequence(obs, starts)
+    torch.autograd.backward(out.value.square().mean())
+    assert all(p.grad is None for p in actor)
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in critic)
+    network.zero_grad(set_to_none=True)
+    out = network.forward_sequence(obs, starts)
+    dist = gaussian(out.mean, out.log_std)  # negative log-likelihood of a zero action:
+    torch.autograd.backward((dist.mean.square() / dist.variance / 2 + out.log_std).sum(-1).mean())
+    assert all(p.grad is None for p in critic)
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in actor)
+
+
+def test_gaussian_head() -> None:
+    network = small_network("mlp")
+    torch.testing.assert_close(network.log_std.detach(), torch.full((ACT,), -1.0))
+    mean = torch.zeros(5, ACT)
+    dist = PolicyAlgorithm.distribution(mean, network.log_std.detach())
+    torch.testing.assert_close(dist.stddev, torch.full((5, ACT), torch.e**-1.0))
+    assert dist.mean.shape == (5, ACT) and torch.equal(dist.mean, mean)
+
+
+@pytest.mark.parametrize("backbone", BACKBONES)
+def test_predict_box_determinism_and_sampling(backbone: str) -> None:
+    torch.manual_seed(0)
+    policy = PolicyAlgorithm(backbone=backbone, init_log_std=1.0, **SMALL)
+    obs = 50.0 * torch.randn(64, OBS)  # far outside the data: the tanh mean saturates
+    starts = torch.ones(64, dtype=torch.bool)
+    first, first_state = policy.predict(obs, episode_start=starts, deterministic=True)
+    again, _ = policy.predict(obs, episode_start=starts, deterministic=True)
+    assert torch.equal(first, again) and first.shape == (64, ACT)
+    assert first_state.batch_size == 64
+
+    torch.manual_seed(3)
+    sample, _ = policy.predict(obs, episode_start=starts)
+    torch.manual_seed(3)
+    resample, _ = policy.predict(obs, episode_start=starts)
+    assert torch.equal(sample, resample) and not torch.equal(sample, first)
+    limit = policy.settings.accel_limit
+    assert sample.abs().max() <= limit and first.abs().max() <= limit
+    assert (sample.abs() == limit).any()  # std e^1 with a box of 1: clamping happens
+
+    # threading the state through predict equals stepping the network
+    obs_seq, starts_seq = random_batch(2, 7)
+    state: PolicyState | None = None
+    actions = []
+    for t in range(7):
+        action, state = policy.predict(
+            obs_seq[:, t], state, episode_start=starts_seq[:, t], deterministic=True
+        )
+        actions.append(action)
+    with torch.no_grad():
+        expected = policy.network.forward_sequence(obs_seq, starts_seq).mean
+    torch.testing.assert_close(torch.stack(actions, 1), expected, atol=1e-5, rtol=1e-5)
+
+
+@pytest.mark.parametrize("backbone", BACKBONES)
+def test_save_load_round_trip(backbone: str, tmp_path: Path) -> None:
+    torch.manual_seed(0)
+    policy = PolicyAlgorithm(backbone=backbone, **SMALL)
+    with torch.no_grad():
+        policy.network.log_std.fill_(-0.3)  # a trained, non-initial value
+    digest = policy.save(tmp_path / "policy.pt")
+    assert len(digest) == 64
+    saved = torch.load(tmp_path / "policy.pt", weights_only=True)
+    assert saved["config"]["hidden_sizes"] == [16, 16]  # plain data
+
+    torch.manual_seed(123)  # a different init, overwritten by the saved weights
+    loaded = load(tmp_path / "policy.pt")
+    assert isinstance(loaded, PolicyAlgorithm)
+    assert loaded.settings == policy.settings
+    assert PolicyAlgorithm.load(tmp_path / "policy.pt").settings == policy.settings
+    obs, starts = random_batch(3, 8)
+    with torch.no_grad():
+        a = policy.network.forward_sequence(obs, starts)
+        b = loaded.network.forward_sequence(obs, starts)
+    assert torch.equal(a.mean, b.mean) and torch.equal(a.value, b.value)
+    assert torch.equal(a.log_std, b.log_std)
+
+
+def test_config_accepts_lists() -> None:
+    config = PolicyConfig(obs_dim=4, action_dim=2, hidden_sizes=[8, 8])  # type: ignore[arg-type]
+    assert config.hidden_sizes == (8, 8)
+    policy = PolicyAlgorithm.from_config({"obs_dim": 4, "action_dim": 2, "hidden_sizes": [8]})
+    assert policy.settings.hidden_sizes == (8,)
+    assert policy.config()["hidden_sizes"] == [8]
+
+
+def test_paper_parameter_counts() -> None:
+    """GRU hidden 128 on obs 42 ~ 65 k; Transformer 256 wide, 4 layers, 8 heads, ~ 3.17 M."""
+    gru = PolicyNetwork(PolicyConfig(obs_dim=42, action_dim=2, backbone="gru", hidden_size=128))
+    transformer = PolicyNetwork(
+        PolicyConfig(
+            obs_dim=42,
+            action_dim=2,
+            backbone="transformer",
+            d_model=256,
+            num_layers=4,
+            num_heads=8,
+            context=64,
+        )
+    )
+    assert gru.num_actor_parameters() == 66_308
+    assert transformer.num_actor_parameters() == 3_187_460
+    assert abs(gru.num_actor_parameters() / 65_000 - 1) < 0.05
+    assert abs(transformer.num_actor_parameters() / 3_170_000 - 1) < 0.05
+    # the critic is a backbone of the same size with a scalar head
+    assert gru.num_critic_parameters() == gru.num_actor_parameters() - 2 * 128 - 2 - 2 + 128 + 1
+
+
+@pytest.mark.parametrize(
+    ("fields", "match"),
+    [
+        ({"backbone": "lstm"}, r"unknown backbone 'lstm'.*mlp.*gru.*transformer"),
+        ({"backbone": "transformer", "d_model": 30, "num_heads": 4}, "divisible by num_heads"),
+        ({"hidden_size": 0}, "hidden_size must be a positive integer"),
+        ({"context": -1}, "context must be a positive integer"),
+        ({"obs_dim": 0}, "obs_dim must be a positive integer"),
+        ({"hidden_sizes": (16, 0)}, "hidden_sizes must all be positive"),
+        ({"accel_limit": 0.0}, "accel_limit must be positive"),
+    ],
+)
+def test_bad_config_is_named(fields: dict[str, Any], match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        PolicyAlgorithm(**{**SMALL, **fields})
+
+
+@pytest.mark.parametrize("backbone", BACKBONES)
+def test_bad_inputs_are_named(backbone: str) -> None:
+    policy = PolicyAlgorithm(backbone=backbone, **SMALL)
+    network = policy.network
+    with pytest.raises(ValueError, match=rf"\(N, {OBS}\), got \(3, 5\)"):
+        policy.predict(torch.zeros(3, 5))
+    with pytest.raises(ValueError, match=rf"\(B, {OBS}\), got \(3, 1, {OBS}\)"):
+        network.step(torch.zeros(3, 1, OBS), torch.zeros(3, dtype=torch.bool), None)
+    with pytest.raises(ValueError, match=r"episode_start must be \(B,\) = \(3,\), got \(4,\)"):
+        network.step(torch.zeros(3, OBS), torch.zeros(4, dtype=torch.bool), None)
+    with pytest.raises(ValueError, match=rf"\(B, T, {OBS}\) with T >= 1, got \(2, {OBS}\)"):
+        network.forward_sequence(torch.zeros(2, OBS), torch.zeros(2, dtype=torch.bool))
+    with pytest.raises(ValueError, match=r"episode_start must be \(B, T\) = \(2, 3\)"):
+        network.forward_sequence(torch.zeros(2, 3, OBS), torch.zeros(2, 4, dtype=torch.bool))
+    with pytest.raises(ValueError, match="state is for 5 envs, obs for 2"):
+        network.forward_sequence(
+            torch.zeros(2, 3, OBS), torch.zeros(2, 3, dtype=torch.bool), network.initial_state(5)
+        )
