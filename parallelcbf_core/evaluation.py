@@ -1,23 +1,32 @@
-"""Filtered rollouts with naive nominal policies: the safety layer's end-to-end check.
+"""Filtered rollouts: the safety layer's end-to-end check, and closed-loop policy evaluation.
 
-Used by the demo, the seeded sweeps in the tests and the benchmarks. Counts are per finished
-episode, taken from ``info["termination_reason"]``; interventions and fallbacks per env-step.
+``filtered_rollout`` runs a naive nominal policy (``POLICIES``) for a fixed number of steps; the
+demo, the seeded sweeps in the tests and the benchmarks use it. Counts are per finished episode,
+taken from ``info["termination_reason"]``; interventions and fallbacks per env-step.
+
+``evaluate_policy`` runs any ``Algorithm`` for exactly one episode per env and scene (Stage-0,
+DAgger's before/after figures): the first episode of every env is counted, nothing else.
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Iterator, Mapping
+from contextlib import AbstractContextManager, contextmanager
 from dataclasses import asdict, dataclass
+from typing import Any
 
 import torch
 from torch import Tensor
 
+from parallelcbf_core.algorithms.base import Algorithm
 from parallelcbf_core.algorithms.nominal import (
     goal_seeking_pd,
     random_actions,
     toward_nearest_obstacle,
     toward_nearest_wall,
 )
+from parallelcbf_core.data.collection import EnvFactory, toy2d_factory
+from parallelcbf_core.envs.scenes import SCENES
 from parallelcbf_core.envs.toy2d import Scene, Toy2DAvoidanceVecEnv
 from parallelcbf_core.safety.base import SafetyFilter
 from parallelcbf_core.safety.dual_barrier import DualBarrierCBF
@@ -103,4 +112,163 @@ def filtered_rollout(
         fallbacks=fallbacks,
         min_h_hard=min_hard,
         min_h_soft=min_soft,
+    )
+
+
+@dataclass(frozen=True)
+class EpisodeOutcomes:
+    """How ``evaluate_policy``'s episodes of one scene ended, and what the filter did in them.
+
+    Every env contributes exactly one episode, so ``success + collision + out_of_arena +
+    timeout == episodes``. ``interventions``, ``fallbacks`` and ``env_steps`` count env-steps
+    of those episodes only (not of the episodes autoreset starts after them); ``min_h_hard`` is
+    the smallest hard barrier after any of those steps (negative would mean a collision).
+    """
+
+    scene: str
+    episodes: int
+    success: int
+    collision: int
+    out_of_arena: int
+    timeout: int
+    interventions: int
+    fallbacks: int
+    env_steps: int
+    min_h_hard: float
+
+    @property
+    def success_rate(self) -> float:
+        return self.success / max(self.episodes, 1)
+
+    @property
+    def collision_rate(self) -> float:
+        return self.collision / max(self.episodes, 1)
+
+    def as_dict(self) -> dict[str, float | int | str]:
+        return asdict(self)
+
+
+def evaluation_seed(seed: int, scene: str) -> int:
+    """The env seed of ``scene``'s episodes: ``seed + SCENES.index(scene)``."""
+    return seed + SCENES.index(scene)
+
+
+def seeded_rng(seed: int, device: torch.device) -> AbstractContextManager[None]:
+    """A context in which torch's global RNG (CPU, and ``device`` if it is a GPU) is seeded
+    with ``seed``, restored on exit: a policy that samples from the global RNG gives the same
+    actions on every run, and the caller's RNG stream is left untouched."""
+    if device.type == "cuda":
+        context = torch.random.fork_rng(devices=[device.index or 0], device_type="cuda")
+    else:
+        context = torch.random.fork_rng(devices=[])
+
+    @contextmanager
+    def seeded() -> Iterator[None]:
+        with context:
+            torch.manual_seed(seed)
+            yield
+
+    return seeded()
+
+
+def evaluate_policy(
+    policy: Algorithm,
+    episodes: Mapping[str, int],
+    seed: int,
+    deterministic: bool = True,
+    safety_filter: SafetyFilter | None = None,
+    make_env: EnvFactory = toy2d_factory,
+) -> dict[str, EpisodeOutcomes]:
+    """Closed-loop evaluation: ``episodes[scene]`` filtered episodes of ``policy`` per scene.
+
+    For each scene, ``episodes[scene]`` envs run side by side for exactly one episode each (the
+    first; same-step autoreset starts another one, which is ignored), the policy's actions
+    batched over all envs through ``policy.predict(obs, state, episode_start, deterministic)``
+    with its recurrent state threaded and reset where an episode starts, and every action
+    filtered by ``SafetyWrapper`` (``safety_filter``, default ``DualBarrierCBF()``).
+
+    The env of ``scene`` is seeded with ``evaluation_seed(seed, scene)`` (``seed`` plus the
+    scene's index in ``SCENES``): pick a ``seed`` no training stage used, so that Stage-0 runs
+    on fresh episodes. Torch's global RNG is seeded the same way for the duration (and restored
+    afterwards), so a stochastic policy (``deterministic=False``) is reproducible too: the same
+    arguments give the same outcomes.
+
+    Works for any ``Algorithm``: the scripted teacher, a saved policy of any backbone.
+    Scenes asked for 0 episodes are left out of the result.
+    """
+    results: dict[str, EpisodeOutcomes] = {}
+    for scene, count in episodes.items():
+        if scene not in SCENES:
+            raise ValueError(f"unknown scene {scene!r}; scenes are {SCENES}")
+        if isinstance(count, bool) or not isinstance(count, int) or count < 0:
+            raise ValueError(f"episodes[{scene!r}] must be an int >= 0, got {count!r}")
+        if count == 0:
+            continue
+        results[scene] = _evaluate_scene(
+            policy,
+            scene,
+            count,
+            evaluation_seed(seed, scene),
+            deterministic,
+            safety_filter or DualBarrierCBF(),
+            make_env,
+        )
+    return results
+
+
+def _evaluate_scene(
+    policy: Algorithm,
+    scene: str,
+    num_envs: int,
+    seed: int,
+    deterministic: bool,
+    safety_filter: SafetyFilter,
+    make_env: EnvFactory,
+) -> EpisodeOutcomes:
+    """One episode per env of one scene; see ``evaluate_policy``."""
+    env = VectorSafetyWrapper(make_env(num_envs, scene, seed), safety_filter)
+    horizon = int(getattr(env.unwrapped, "max_episode_steps", 0))
+    if horizon < 1:
+        raise ValueError("the env must declare max_episode_steps (episodes must end)")
+    obs, _ = env.reset(seed=seed)
+    device = obs.device
+    active = torch.ones(num_envs, dtype=torch.bool, device=device)
+    episode_start = torch.ones(num_envs, dtype=torch.bool, device=device)
+    final_reason = torch.zeros(num_envs, dtype=torch.long, device=device)
+    interventions = torch.zeros((), dtype=torch.long, device=device)
+    fallbacks = torch.zeros((), dtype=torch.long, device=device)
+    env_steps = torch.zeros((), dtype=torch.long, device=device)
+    min_h_hard = torch.full((), float("inf"), device=device)
+    state: Any = None
+    t = 0
+    with seeded_rng(seed, device), torch.no_grad():
+        while bool(active.any()):
+            if t >= horizon:
+                raise RuntimeError(f"episodes ran past max_episode_steps={horizon}")
+            action, state = policy.predict(obs, state, episode_start, deterministic)
+            obs, _, terminated, truncated, info = env.step(action)
+            reason = info["termination_reason"]
+            safety = info["safety"]
+            interventions += (safety["intervened"] & active).sum()
+            fallbacks += (safety["fallback"] & active).sum()
+            env_steps += active.sum()
+            h_hard = torch.where(active, safety["h_hard"].to(min_h_hard.dtype), float("inf"))
+            min_h_hard = torch.minimum(min_h_hard, h_hard.min())
+            ended = active & (terminated | truncated | (reason != TerminationReason.RUNNING))
+            final_reason[ended] = reason[ended].long()
+            active &= ~ended
+            episode_start = terminated | truncated
+            t += 1
+    counts = torch.bincount(final_reason, minlength=len(TerminationReason)).tolist()
+    return EpisodeOutcomes(
+        scene=scene,
+        episodes=num_envs,
+        success=counts[TerminationReason.SUCCESS],
+        collision=counts[TerminationReason.COLLISION],
+        out_of_arena=counts[TerminationReason.OUT_OF_ARENA],
+        timeout=counts[TerminationReason.TIMEOUT],
+        interventions=int(interventions),
+        fallbacks=int(fallbacks),
+        env_steps=int(env_steps),
+        min_h_hard=float(min_h_hard),
     )

@@ -1,0 +1,602 @@
+"""DAgger: the learner drives, the teacher labels every state it visits, BC refits on the union.
+
+Behaviour cloning only sees the teacher's states; once the learner makes a small mistake it is
+somewhere the teacher never was, and the errors compound. DAgger (Ross et al., 2011) closes
+that loop. Each round:
+
+1. **Rollout.** The learner (``beta = 0``: always the learner; with ``beta > 0`` each env-step
+   executes the teacher's nominal action instead with that probability) drives one episode per
+   env through ``SafetyWrapper``, ``num_envs`` envs split over ``scenes``. The learner acts with
+   its mean action (``deterministic = True``, the default): those are exactly the states a
+   deterministic Stage-0 evaluation visits, and the rollout is reproducible whatever the policy's
+   sampler does. (With ``deterministic = False`` it samples, under a seeded global RNG.)
+2. **Relabel.** At every visited state the teacher's nominal action is computed from the
+   observation, and the label is what the safety filter would execute for it *at that state*:
+   ``safety_filter.filter_action(obs, teacher_nominal, env.safety_state())``, the same
+   filtered-action semantics as the collection shards' ``action`` columns. ``nominal`` holds the
+   teacher's nominal action; every other column (reward, termination, intervened, fallback,
+   barriers) is the learner's actual step.
+3. **Aggregate.** One shard per (round, scene), ``work_dir/shards/scene=<scene>/
+   dagger-round-XXX.parquet``, in the shard schema (every shard stays one scene, as the schema
+   and the audit assume). **Every row has ``accepted = True``**: acceptance filters the
+   *teacher's* demonstrations by outcome, whereas here every visited state carries a correct
+   teacher label, and the states of failed episodes (the learner's mistakes) are precisely the
+   ones DAgger exists to add. Episode ids are ``episode_id_offset + round * 10**6 + env index``
+   (env index over the round's scenes in order), so they never collide with the collection's.
+4. **Retrain.** ``BehaviorCloning`` on the base shards plus every DAgger shard so far, for
+   ``epochs_per_round`` epochs, continuing from the current weights, with checkpoints in a fresh
+   ``work_dir/round-XXX/bc`` and a fresh BC monitor registry from ``watchdogs_factory``. If BC
+   halts, DAgger halts (``halted``, ``halt_reason``) and no further round runs.
+
+The gate reads ``metrics()["dagger/success_rate"]``: the learner's success in the *last*
+round's rollout, i.e. of the policy after ``rounds - 1`` retrainings; the final policy's own
+closed-loop figure is Stage-0's (``evaluate_policy``).
+
+Resume. A finished round leaves ``work_dir/round-XXX/policy.pt`` and, last,
+``round-XXX/done.json`` (its history row, its shards with their hashes, the policy's hash, and
+a fingerprint of the run: the configs except ``rounds``, the teacher, the base shards and the
+policy's weights as ``learn`` received them). ``learn`` skips the longest prefix of rounds whose
+marker and files check out, loading the policy of the last one, and redoes everything after it
+(the same seeds give the same shards again); a retraining interrupted mid-way resumes from its
+last BC epoch. A marker with another fingerprint is refused (``ValueError``), so a work
+directory never mixes two runs; asking for more rounds continues a finished run.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import math
+import shutil
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pyarrow as pa
+import torch
+from torch import Tensor
+
+from parallelcbf_core.algorithms.base import Algorithm, load
+from parallelcbf_core.algorithms.bc import BCConfig, BehaviorCloning
+from parallelcbf_core.algorithms.policies import PolicyAlgorithm
+from parallelcbf_core.data.collection import EnvFactory, nominal_dim, toy2d_factory
+from parallelcbf_core.data.integrity import (
+    atomic_write_json,
+    canonical_json,
+    sha256_bytes,
+    sha256_file,
+)
+from parallelcbf_core.data.schema import (
+    action_columns,
+    nominal_columns,
+    obs_columns,
+    shard_arrow_schema,
+)
+from parallelcbf_core.data.shards import ShardInfo, shard_path, write_shard
+from parallelcbf_core.envs.scenes import SCENES
+from parallelcbf_core.evaluation import seeded_rng
+from parallelcbf_core.ops.forensics import FailureForensics
+from parallelcbf_core.ops.watchdog import DefaultWatchdogRegistry
+from parallelcbf_core.safety.base import SafetyFilter
+from parallelcbf_core.safety.dual_barrier import DualBarrierCBF
+from parallelcbf_core.safety.wrapper import VectorSafetyWrapper
+from parallelcbf_core.types import TerminationReason
+
+#: episode ids of one round occupy ``[offset + round * ROUND_ID_STRIDE, ... + num_envs)``
+ROUND_ID_STRIDE = 10**6
+#: the file a finished round writes last
+DONE_NAME = "done.json"
+#: the file a round writes before its retraining starts
+STARTED_NAME = "started.json"
+_MASK63 = (1 << 63) - 1
+_DAGGER_SALT = 0xDA66E2
+
+
+@dataclass
+class DAggerConfig:
+    """DAgger rounds: how many, how big, which scenes, how much retraining."""
+
+    #: rounds of rollout -> relabel -> aggregate -> retrain
+    rounds: int = 2
+    #: envs (one learner episode each) per round, split over ``scenes``
+    num_envs: int = 256
+    #: fraction of each round's envs per scene (normalised; largest-remainder rounding)
+    scenes: dict[str, float] = field(
+        default_factory=lambda: {"open": 0.3, "single": 0.4, "multi": 0.3}
+    )
+    #: BC epochs over the aggregated data after each round's rollout
+    epochs_per_round: int = 5
+    #: rollout seeds: scene s of round r uses ``rollout_seed(r, s)``, a hash of (seed, r, s)
+    seed: int = 0
+    #: probability the teacher's action is executed instead of the learner's (0: the learner
+    #: always drives), drawn per env-step
+    beta: float = 0.0
+    #: the learner drives with its mean action (True) or samples from its policy (False)
+    deterministic: bool = True
+    #: DAgger episode ids start here (collection ids are attempt numbers from 0)
+    episode_id_offset: int = 10**9
+
+    def __post_init__(self) -> None:
+        if self.rounds < 1:
+            raise ValueError(f"rounds must be >= 1, got {self.rounds}")
+        if not 1 <= self.num_envs <= ROUND_ID_STRIDE:
+            raise ValueError(f"num_envs must be in [1, {ROUND_ID_STRIDE}], got {self.num_envs}")
+        if self.epochs_per_round < 1:
+            raise ValueError(f"epochs_per_round must be >= 1, got {self.epochs_per_round}")
+        if not 0.0 <= self.beta <= 1.0:
+            raise ValueError(f"beta must be in [0, 1], got {self.beta}")
+        if self.episode_id_offset < 0:
+            raise ValueError(f"episode_id_offset must be >= 0, got {self.episode_id_offset}")
+        unknown = sorted(set(self.scenes) - set(SCENES))
+        if unknown:
+            raise ValueError(f"unknown scenes {unknown}; scenes are {SCENES}")
+        weights = list(self.scenes.values())
+        if not weights or any(not math.isfinite(w) or w < 0 for w in weights) or sum(weights) <= 0:
+            raise ValueError(f"scene fractions must be finite, >= 0, not all 0: {self.scenes}")
+
+    def envs_per_scene(self) -> dict[str, int]:
+        """``num_envs`` split over ``scenes`` by largest remainder (scenes in ``SCENES`` order;
+        scenes that get no env are left out)."""
+        names = [s for s in SCENES if s in self.scenes]
+        total = sum(self.scenes[s] for s in names)
+        exact = [self.num_envs * self.scenes[s] / total for s in names]
+        counts = [math.floor(x) for x in exact]
+        by_remainder = sorted(range(len(names)), key=lambda i: (counts[i] - exact[i], i))
+        for i in by_remainder[: self.num_envs - sum(counts)]:
+            counts[i] += 1
+        return {s: n for s, n in zip(names, counts, strict=True) if n > 0}
+
+    def rollout_seed(self, round_index: int, scene: str) -> int:
+        """The env seed of ``scene`` in round ``round_index``: a well-mixed 63-bit number of
+        ``(seed, round, scene)``, so it collides neither with small evaluation seeds
+        (``seed + k``) nor with another round's or scene's."""
+        entropy = [int(self.seed) & _MASK63, round_index, SCENES.index(scene), _DAGGER_SALT]
+        state = np.random.SeedSequence(entropy).generate_state(1, np.uint64)
+        return int(state[0]) & _MASK63
+
+
+@dataclass(frozen=True)
+class RelabelledRollout:
+    """One scene's learner episodes with teacher labels, and how they ended."""
+
+    table: pa.Table
+    scene: str
+    episodes: int
+    #: episodes per termination reason name (lower case)
+    outcomes: dict[str, int]
+    #: env-steps of the recorded episodes (= rows)
+    env_steps: int
+
+
+def relabelled_rollout(
+    learner: Algorithm,
+    teacher: Algorithm,
+    scene: str,
+    num_envs: int,
+    seed: int,
+    first_episode_id: int,
+    beta: float = 0.0,
+    deterministic: bool = True,
+    safety_filter: SafetyFilter | None = None,
+    make_env: EnvFactory = toy2d_factory,
+    progress: Callable[[int], None] | None = None,
+) -> RelabelledRollout:
+    """One learner episode per env, every visited state labelled by the filtered teacher.
+
+    Rows come out in the shard schema, each episode contiguous and in step order (as in
+    ``collect_episodes``); see the module docstring for what each column holds. The same
+    arguments give the same table, bit for bit.
+    """
+    if num_envs < 1:
+        raise ValueError(f"num_envs must be >= 1, got {num_envs}")
+    shield = safety_filter or DualBarrierCBF()
+    env = VectorSafetyWrapper(make_env(num_envs, scene, seed), shield)
+    horizon = int(getattr(env.unwrapped, "max_episode_steps", 0))
+    if horizon < 1:
+        raise ValueError("the env must declare max_episode_steps (episodes must end)")
+    obs, _ = env.reset(seed=seed)
+    n, obs_dim = obs.shape
+    dim = nominal_dim(env)
+    device = obs.device
+    mixing = torch.Generator(device=device)
+    mixing.manual_seed(seed)
+
+    obs_buf = torch.zeros(horizon, n, obs_dim)
+    label_buf = torch.zeros(horizon, n, dim)
+    nominal_buf = torch.zeros(horizon, n, dim)
+    scalar_buf = torch.zeros(horizon, n, 3)  # reward, h_hard, h_soft
+    flag_buf = torch.zeros(horizon, n, 4, dtype=torch.bool)  # term, trunc, intervened, fallback
+    reason_buf = torch.zeros(horizon, n, dtype=torch.int8)
+    length = torch.zeros(n, dtype=torch.long)
+    final_reason = torch.zeros(n, dtype=torch.long)
+    active = torch.ones(n, dtype=torch.bool, device=device)
+    episode_start = torch.ones(n, dtype=torch.bool, device=device)
+    learner_state: Any = None
+    teacher_state: Any = None
+
+    t = 0
+    with seeded_rng(seed, device), torch.no_grad():
+        while bool(active.any()):
+            if t >= horizon:
+                raise RuntimeError(f"episodes ran past max_episode_steps={horizon}")
+            # the teacher's label at this state: its nominal action, filtered here and now
+            teacher_nominal, teacher_state = teacher.predict(
+                obs, teacher_state, episode_start, deterministic=True
+            )
+            label = shield.filter_action(obs, teacher_nominal, env.safety_state()).action
+            # the learner's own action is what gets executed (except with probability beta)
+            executed, learner_state = learner.predict(
+                obs, learner_state, episode_start, deterministic
+            )
+            if beta > 0.0:
+                use_teacher = torch.rand(n, generator=mixing, device=device) < beta
+                executed = torch.where(use_teacher.unsqueeze(1), teacher_nominal, executed)
+            next_obs, reward, terminated, truncated, info = env.step(executed)
+            safety = info["safety"]
+            reason = info["termination_reason"]
+
+            obs_buf[t] = obs.cpu()
+            label_buf[t] = label.cpu()
+            nominal_buf[t] = teacher_nominal.cpu()
+            scalar_buf[t] = torch.stack([reward, safety["h_hard"], safety["h_soft"]], -1).cpu()
+            flag_buf[t] = torch.stack(
+                [terminated, truncated, safety["intervened"], safety["fallback"]], -1
+            ).cpu()
+            reason_buf[t] = reason.to(torch.int8).cpu()
+            ended = active & (terminated | truncated | (reason != TerminationReason.RUNNING))
+            ended_cpu = ended.cpu()
+            length[ended_cpu] = t + 1
+            final_reason[ended_cpu] = reason.cpu()[ended_cpu].long()
+            active &= ~ended
+            episode_start = terminated | truncated
+            obs = next_obs
+            t += 1
+            if progress is not None:
+                progress(int(ended_cpu.sum()))
+
+    # rows of each episode, contiguous and in step order: (N, T) masked by t < length
+    steps = torch.arange(t)
+    valid = (steps.unsqueeze(0) < length.unsqueeze(1)).numpy()
+
+    def rows(buf: Tensor) -> np.ndarray:
+        out: np.ndarray = buf[:t].transpose(0, 1).numpy()[valid]
+        return out
+
+    obs_rows, label_rows, nominal_rows = rows(obs_buf), rows(label_buf), rows(nominal_buf)
+    scalars, flags = rows(scalar_buf), rows(flag_buf)
+    episode = np.repeat(np.arange(n, dtype=np.int64), length.numpy())
+    columns: dict[str, np.ndarray] = {
+        "episode_id": episode + first_episode_id,
+        "t": np.broadcast_to(steps.numpy().astype(np.int32), (n, t))[valid],
+    }
+    columns.update({c: obs_rows[:, i] for i, c in enumerate(obs_columns(obs_dim))})
+    columns.update({c: label_rows[:, i] for i, c in enumerate(action_columns(dim))})
+    columns.update({c: nominal_rows[:, i] for i, c in enumerate(nominal_columns(dim))})
+    columns.update(
+        {
+            "reward": scalars[:, 0],
+            "terminated": flags[:, 0],
+            "truncated": flags[:, 1],
+            "termination_reason": rows(reason_buf),
+            "intervened": flags[:, 2],
+            "fallback": flags[:, 3],
+            "h_hard": scalars[:, 1],
+            "h_soft": scalars[:, 2],
+            "accepted": np.ones(episode.size, dtype=np.bool_),
+        }
+    )
+    schema = shard_arrow_schema(obs_dim, dim, scene=scene)
+    table = pa.table({name: columns[name] for name in schema.names}, schema=schema)
+    counts = torch.bincount(final_reason, minlength=len(TerminationReason))
+    return RelabelledRollout(
+        table=table,
+        scene=scene,
+        episodes=n,
+        outcomes={r.name.lower(): int(counts[r]) for r in TerminationReason if r},
+        env_steps=int(length.sum()),
+    )
+
+
+class DAgger:
+    """Dataset aggregation on top of ``BehaviorCloning``; see the module docstring.
+
+    Args:
+        policy: the learner; trained in place (``self.policy``).
+        teacher: labels every visited state (``ScriptedTeacher`` reads only the observation).
+        config: the rounds.
+        bc_config: the retraining; its epoch count is replaced by ``epochs_per_round``.
+        work_dir: shards, per-round BC checkpoints, policies and completion markers.
+        watchdogs_factory: a fresh BC monitor registry for each round's retraining.
+        forensics: receives every round's metrics (stage ``"dagger"``) and is passed to BC.
+        on_shard: called as ``on_shard(info, round)`` for each shard this call writes (not for
+            shards of rounds skipped on resume: those are in ``shards`` from the start).
+        make_env: ``(num_envs, scene, seed) -> vector env``.
+        progress: called as ``progress(scene, n)`` with the episodes that finished at a step.
+        safety_filter: the filter in the loop and for the labels (default ``DualBarrierCBF()``).
+
+    After ``learn``: ``history`` has one row per round that ran or was resumed ("dagger/round",
+    "dagger/success_rate": the learner's success in that round's own rollout, before the
+    round's retraining, "dagger/collisions", "dagger/steps", "dagger/bc_val_loss",
+    "dagger/seconds", and success per scene); ``shards`` the shards of every round.
+    """
+
+    def __init__(
+        self,
+        policy: PolicyAlgorithm,
+        teacher: Algorithm,
+        config: DAggerConfig,
+        bc_config: BCConfig,
+        work_dir: str | Path,
+        watchdogs_factory: Callable[[], DefaultWatchdogRegistry] | None = None,
+        forensics: FailureForensics | None = None,
+        on_shard: Callable[[ShardInfo, int], None] | None = None,
+        make_env: EnvFactory = toy2d_factory,
+        progress: Callable[[str, int], None] | None = None,
+        safety_filter: SafetyFilter | None = None,
+    ) -> None:
+        self.policy = policy
+        self.teacher = teacher
+        self.config = config
+        self.bc_config = bc_config
+        self.work_dir = Path(work_dir)
+        self.watchdogs_factory = watchdogs_factory
+        self.forensics = forensics
+        self.on_shard = on_shard
+        self.make_env = make_env
+        self.progress = progress
+        self.safety_filter = safety_filter or DualBarrierCBF()
+        self.history: list[dict[str, float]] = []
+        self.shards: list[ShardInfo] = []
+        #: rounds restored from disk by the last ``learn`` instead of being run
+        self.resumed_rounds: list[int] = []
+        self.halted = False
+        self.halt_reason: str | None = None
+
+    # -- the loop -----------------------------------------------------------------------
+    def learn(self, base_shards: Sequence[str | Path]) -> DAgger:
+        """Run (or resume) every round; returns self. Stops early if BC halts."""
+        if isinstance(base_shards, (str, Path)):
+            raise TypeError("base_shards must be a sequence of paths, not a single path")
+        base = [Path(p) for p in base_shards]
+        fingerprint = self._fingerprint(base)
+        self.history, self.shards, self.resumed_rounds = [], [], []
+        self.halted, self.halt_reason = False, None
+        resuming = True
+        for r in range(self.config.rounds):
+            if resuming:
+                if self._resume_round(r, fingerprint):
+                    self.resumed_rounds.append(r)
+                    continue
+                resuming = False
+                self._discard_rounds_from(r)
+            if not self._run_round(r, base, fingerprint):
+                break
+        return self
+
+    def _run_round(self, r: int, base: list[Path], fingerprint: str) -> bool:
+        """Rollout, relabel, write, retrain, mark done. False if BC halted."""
+        cfg = self.config
+        started = time.perf_counter()
+        round_dir = self._round_dir(r)
+        (round_dir / DONE_NAME).unlink(missing_ok=True)
+
+        # 1-3. the learner drives, the teacher labels, one shard per scene
+        self.policy.network.eval()
+        episodes = success = collisions = steps = 0
+        round_shards: list[ShardInfo] = []
+        per_scene: dict[str, float] = {}
+        first_id = cfg.episode_id_offset + r * ROUND_ID_STRIDE
+        for scene, n in cfg.envs_per_scene().items():
+            rollout = relabelled_rollout(
+                self.policy,
+                self.teacher,
+                scene,
+                n,
+                seed=cfg.rollout_seed(r, scene),
+                first_episode_id=first_id,
+                beta=cfg.beta,
+                deterministic=cfg.deterministic,
+                safety_filter=self.safety_filter,
+                make_env=self.make_env,
+                progress=self._scene_progress(scene),
+            )
+            first_id += n
+            path = shard_path(self.work_dir / "shards", scene, f"dagger-round-{r:03d}")
+            info = write_shard(rollout.table, path, scene=scene)
+            round_shards.append(info)
+            self.shards.append(info)
+            if self.on_shard is not None:
+                self.on_shard(info, r)
+            episodes += rollout.episodes
+            success += rollout.outcomes["success"]
+            collisions += rollout.outcomes["collision"]
+            steps += rollout.env_steps
+            per_scene[f"dagger/success_rate/{scene}"] = rollout.outcomes["success"] / n
+        rollout_s = time.perf_counter() - started
+
+        # 4. retrain on everything so far, from the current weights, checkpoints of this round.
+        # An interrupted retraining of this same configuration resumes from its last epoch (BC
+        # resumes bit for bit, and the rollout above rewrote the same shards); anything else
+        # in the directory is removed first.
+        bc_dir = round_dir / "bc"
+        started_marker = round_dir / STARTED_NAME
+        if bc_dir.exists() and self._marker_fingerprint(started_marker) != fingerprint:
+            shutil.rmtree(bc_dir)
+        atomic_write_json(started_marker, {"round": r, "fingerprint": fingerprint})
+        bc = BehaviorCloning(
+            self.policy,
+            dataclasses.replace(self.bc_config, epochs=cfg.epochs_per_round),
+            checkpoint_dir=bc_dir,
+            watchdogs=None if self.watchdogs_factory is None else self.watchdogs_factory(),
+            forensics=self.forensics,
+        ).learn([*base, *(Path(s.path) for s in self.shards)])
+        bc_metrics = bc.metrics()
+
+        row: dict[str, float] = {
+            "dagger/round": float(r),
+            "dagger/success_rate": success / episodes,
+            "dagger/collisions": float(collisions),
+            "dagger/steps": float(steps),
+            "dagger/bc_val_loss": float(bc_metrics.get("bc/val_loss", math.nan)),
+            "dagger/rollout_seconds": rollout_s,
+            "dagger/seconds": time.perf_counter() - started,
+            **per_scene,
+        }
+        self.history.append(row)
+        if self.forensics is not None:
+            self.forensics.record(row, step=r, stage="dagger")
+        if bc.halted:
+            self.halted = True
+            self.halt_reason = f"DAgger round {r}: behaviour cloning halted: {bc.halt_reason}"
+            return False
+
+        # the marker goes last: a round is done only once everything it names is durable
+        policy_sha = self.policy.save(round_dir / "policy.pt")
+        atomic_write_json(
+            round_dir / DONE_NAME,
+            {
+                "round": r,
+                "fingerprint": fingerprint,
+                "policy_sha256": policy_sha,
+                "history": {k: _json_float(v) for k, v in row.items()},
+                # paths relative to work_dir: a moved work_dir still resumes
+                "shards": [
+                    {**dataclasses.asdict(s), "path": self._relative(s.path)} for s in round_shards
+                ],
+            },
+        )
+        return True
+
+    # -- resume -------------------------------------------------------------------------
+    def _discard_rounds_from(self, first: int) -> None:
+        """Remove the completion markers of rounds ``first``, ``first + 1``, ... (their results
+        hang on a round that is being redone), and the retraining of every round after
+        ``first``. Round ``first``'s own retraining is kept if it belongs to this run: that is
+        an interrupted retraining, which BC resumes (see ``_run_round``)."""
+        for path in sorted(self.work_dir.glob("round-[0-9][0-9][0-9]")):
+            r = int(path.name.removeprefix("round-"))
+            if r < first:
+                continue
+            (path / DONE_NAME).unlink(missing_ok=True)
+            if r > first:
+                shutil.rmtree(path)
+
+    def _resume_round(self, r: int, fingerprint: str) -> bool:
+        """Restore round ``r`` from its marker if it and every file it names check out."""
+        round_dir = self._round_dir(r)
+        marker = round_dir / DONE_NAME
+        if not marker.exists():
+            return False
+        done = json.loads(marker.read_text(encoding="utf-8"))
+        self._check_fingerprint(marker, done.get("fingerprint"), fingerprint)
+        policy_path = round_dir / "policy.pt"
+        shards = [
+            ShardInfo(**{**s, "path": str(self.work_dir / s["path"])}) for s in done["shards"]
+        ]
+        files = [(policy_path, done["policy_sha256"])] + [(Path(s.path), s.sha256) for s in shards]
+        if any(not p.exists() or sha256_file(p) != sha for p, sha in files):
+            return False
+        self.policy.load_state_dict(load(policy_path).state_dict())
+        self.shards.extend(shards)
+        self.history.append({k: float(v) for k, v in done["history"].items()})
+        return True
+
+    def _check_fingerprint(self, marker: Path, found: Any, fingerprint: str) -> None:
+        if found != fingerprint:
+            raise ValueError(
+                f"{marker} was written by a different DAgger run (initial weights, teacher, "
+                f"configs or base shards differ); use another work_dir or remove {self.work_dir}"
+            )
+
+    @staticmethod
+    def _marker_fingerprint(marker: Path) -> str | None:
+        if not marker.exists():
+            return None
+        found = json.loads(marker.read_text(encoding="utf-8")).get("fingerprint")
+        return found if isinstance(found, str) else None
+
+    def _fingerprint(self, base: list[Path]) -> str:
+        """What the rounds' results depend on: configs, teacher, base shards and the policy's
+        weights as ``learn`` received them."""
+        weights = hashlib.sha256()
+        _state_digest(self.policy.state_dict(), weights)
+        dagger = dataclasses.asdict(self.config)
+        dagger.pop("rounds")  # more rounds later continue the same run
+        described = {
+            "weights": weights.hexdigest(),
+            "dagger": dagger,
+            "bc": {k: v for k, v in dataclasses.asdict(self.bc_config).items() if k != "epochs"},
+            "policy": self.policy.config(),
+            "teacher": {"name": self.teacher.algorithm_name, "config": self.teacher.config()},
+            "base_shards": [str(p.resolve()) for p in base],
+        }
+        return sha256_bytes(canonical_json(_jsonable(described)).encode())
+
+    # -- helpers ------------------------------------------------------------------------
+    def _relative(self, path: str) -> str:
+        return Path(path).relative_to(self.work_dir).as_posix()
+
+    def _round_dir(self, r: int) -> Path:
+        return self.work_dir / f"round-{r:03d}"
+
+    def _scene_progress(self, scene: str) -> Callable[[int], None] | None:
+        report = self.progress
+        if report is None:
+            return None
+        return lambda n: report(scene, n)
+
+    def metrics(self) -> dict[str, float]:
+        """Gate input. ``dagger/success_rate`` is the learner's success in the LAST round's
+        rollout, i.e. of the policy after ``rounds - 1`` retrainings (the final policy's own
+        figure is Stage-0's ``evaluate_policy``); NaN before any round. Also
+        ``dagger/rounds`` (rounds completed), and the last round's collisions, steps, BC
+        validation loss and ``dagger/halted``."""
+        last = self.history[-1] if self.history else {}
+        completed = len(self.history) - (1 if self.halted else 0)
+        return {
+            "dagger/success_rate": last.get("dagger/success_rate", math.nan),
+            "dagger/rounds": float(completed),
+            "dagger/collisions": last.get("dagger/collisions", math.nan),
+            "dagger/steps": last.get("dagger/steps", math.nan),
+            "dagger/bc_val_loss": last.get("dagger/bc_val_loss", math.nan),
+            "dagger/halted": float(self.halted),
+        }
+
+
+def _json_float(value: float) -> float | str:
+    """canonical JSON has no NaN or infinity: spell those as strings."""
+    return value if math.isfinite(value) else str(value)
+
+
+def _state_digest(state: Any, digest: Any) -> None:
+    """Feed a (nested) state dict into ``digest``: keys, dtypes, shapes and tensor bytes."""
+    if isinstance(state, torch.Tensor):
+        tensor = state.detach().cpu().contiguous()
+        digest.update(f"{tensor.dtype}{tuple(tensor.shape)}".encode())
+        digest.update(tensor.view(torch.uint8).numpy().tobytes() if tensor.numel() else b"")
+    elif isinstance(state, dict):
+        for key in sorted(state, key=str):
+            digest.update(str(key).encode())
+            _state_digest(state[key], digest)
+    elif isinstance(state, (list, tuple)):
+        for item in state:
+            _state_digest(item, digest)
+    else:
+        digest.update(repr(state).encode())
+
+
+def _jsonable(value: Any) -> Any:
+    """Plain JSON values for the fingerprint (tuples as lists, odd objects as their repr)."""
+    if isinstance(value, dict):
+        return {str(k): _jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_jsonable(v) for v in value]
+    if isinstance(value, float):
+        return _json_float(value)
+    if value is None or isinstance(value, (bool, int, str)):
+        return value
+    return repr(value)
