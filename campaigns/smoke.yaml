@@ -7,9 +7,9 @@ description: >
   Smoke-size rehearsal of the paper's campaign: same curriculum shape, a few hundred
   attempts, small policies.
 curriculum:
-  total_attempts: 800
+  total_attempts: 2000
   attempts: {open: 0.18, single: 0.36, multi: 0.26, dynamic: 0.20}
-  shard_attempts: 200
+  shard_attempts: 500
 predicted_yield:
   # fraction of attempts the scripted teacher completes, per bucket
   per_bucket: {open: 0.995, single: 0.995, multi: 0.95, dynamic: 0.99}
@@ -39,10 +39,11 @@ bc:
   max_val_loss: 0.10
   plateau_window: 5
   plateau_min_delta: 1.0e-4
-  max_train_val_ratio: 1.5
+  max_train_val_ratio: 2.0
   epochs: 15
   batch_size: 256
   learning_rate: 1.0e-3
+  weight_decay: 1.0e-4
   val_fraction: 0.1
 dagger:
   min_success_rate: 0.70

@@ -1,4 +1,4 @@
-"""The pipeline flow: collection and its audit gate (the training stages follow it)."""
+"""The pipeline flow: collection and its audit gate, then training and Stage-0, as subflows."""
 
 from __future__ import annotations
 
@@ -8,6 +8,7 @@ from prefect import flow
 
 from flows.collect import collect_flow
 from flows.runners import make_task_runner
+from flows.train import train_flow
 
 
 @flow(name="pipeline", log_prints=True)
@@ -29,4 +30,5 @@ def pipeline_flow(
     """
     runner = make_task_runner(task_runner, workers, dask_address)
     collected = collect_flow.with_options(task_runner=runner)(campaign, runs_dir=runs_dir)
-    return {"collect": collected}
+    trained = train_flow(campaign, runs_dir=runs_dir)
+    return {"collect": collected, "train": trained}

@@ -20,7 +20,7 @@ from rich.table import Table
 from flows.errors import EXIT_HALTED, cli_errors, err_console
 
 run_app = typer.Typer(
-    help="Run a campaign's flows (collection and audit now; training follows).",
+    help="Run a campaign's flows: collect (and audit), train (and evaluate), or both.",
     no_args_is_help=True,
 )
 
@@ -39,11 +39,12 @@ DaskAddress = Annotated[
 
 
 def _quiet_prefect_defaults() -> None:
-    """Offline-friendly defaults unless the user set them: no analytics, warnings only (the
-    progress bars say what is happening)."""
+    """Offline-friendly defaults unless the user set them: no analytics, and Prefect's own
+    console logging off (the progress bars say what is happening, a halt is reported in one
+    line, and every run's logs are still in Prefect's database and dashboard)."""
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     os.environ.setdefault("DO_NOT_TRACK", "1")
-    os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
+    os.environ.setdefault("PREFECT_LOGGING_LEVEL", "CRITICAL")
 
 
 class BucketProgress:
@@ -98,6 +99,30 @@ def _yield_table(rows: Sequence[Mapping[str, Any]], tolerance_pp: float) -> Tabl
     return table
 
 
+def _stage0_table(rows: Sequence[Mapping[str, Any]]) -> Table:
+    table = Table(title="Stage-0 evaluation (deterministic policy, filter in the loop)")
+    for col in ("scene", "gated", "episodes", "success", "collision", "out of arena",
+                "timeout", "success rate", "paper"):
+        table.add_column(col, justify="right")
+    for r in rows:
+        table.add_row(r["scene"], "yes" if r["gated"] else "reported", str(r["episodes"]),
+                      str(r["success"]), str(r["collision"]), str(r["out_of_arena"]),
+                      str(r["timeout"]), f"{r['success_rate']:.1%}",
+                      "0.0%" if r["scene"] in ("open", "single") else "-")
+    return table
+
+
+def _stages_table(stages: Mapping[str, Mapping[str, Any]]) -> Table:
+    table = Table(title="Training stages (every gate passed)")
+    table.add_column("stage")
+    table.add_column("gate metrics")
+    for name, result in stages.items():
+        shown = ", ".join(f"{k.split('/', 1)[1]}={v:.4g}" for k, v in result["metrics"].items()
+                          if isinstance(v, (int, float)))
+        table.add_row(name, shown)
+    return table
+
+
 def _run(flow_name: str, campaign: Path, runs_dir: Path, runner: str, workers: int | None,
          dask_address: str | None) -> None:
     _quiet_prefect_defaults()
@@ -107,6 +132,7 @@ def _run(flow_name: str, campaign: Path, runs_dir: Path, runner: str, workers: i
     from tasks import progress as progress_hooks
     from tasks.gate import GateHalted
     from tasks.runs import check_runs_dir
+    from tasks.train import InputIntegrityError
 
     with cli_errors():
         spec = PreRegistration.from_yaml(campaign)  # bad input fails here, before any work
@@ -117,42 +143,59 @@ def _run(flow_name: str, campaign: Path, runs_dir: Path, runner: str, workers: i
     started = time.perf_counter()
     columns = (TextColumn("{task.description:<18}"), BarColumn(), MofNCompleteColumn(),
                TimeElapsedColumn())
+    collected: Mapping[str, Any] | None = None
+    trained: Mapping[str, Any] | None = None
     with Progress(*columns, console=console, transient=False) as bars:
         progress_hooks.listen(BucketProgress(bars))
         try:
             if flow_name == "collect":
                 from flows.collect import collect_flow
 
-                summary = collect_flow.with_options(task_runner=task_runner)(
+                collected = collect_flow.with_options(task_runner=task_runner)(
                     str(campaign), runs_dir=str(runs_dir)
                 )
+            elif flow_name == "train":
+                from flows.train import train_flow
+
+                trained = train_flow(str(campaign), runs_dir=str(runs_dir))
             else:
                 from flows.pipeline import pipeline_flow
 
-                summary = pipeline_flow(
+                both = pipeline_flow(
                     str(campaign), runs_dir=str(runs_dir), task_runner=runner,
                     workers=workers, dask_address=dask_address,
-                )["collect"]
+                )
+                collected, trained = both["collect"], both["train"]
         except GateHalted as halted:
             bars.stop()
             err_console.print(f"[red]halted[/red]: {halted}")
             err_console.print(f"forensics and verdicts are in the ledger: {runs_dir}")
             raise typer.Exit(EXIT_HALTED) from None
+        except InputIntegrityError as refused:
+            bars.stop()
+            err_console.print(f"[red]refused[/red]: {refused}")
+            raise typer.Exit(EXIT_HALTED) from None
         finally:
             progress_hooks.listen(None)
     elapsed = time.perf_counter() - started
-    console.print(_yield_table(summary["yields"], spec.predicted_yield.tolerance_pp))
+    summary: Mapping[str, Any] = collected or trained or {}
+    if collected is not None:
+        console.print(_yield_table(collected["yields"], spec.predicted_yield.tolerance_pp))
+    if trained is not None:
+        console.print(_stages_table(trained["stages"]))
+        console.print(_stage0_table(trained["stages"]["stage0"]["rows"]))
     report = Ledger.in_runs_dir(runs_dir).verify()
     state = "[green]intact[/green]" if report.ok else "[red]MISMATCH[/red]"
-    console.print(
-        f"{flow_name} {summary['campaign']} done in {elapsed:.1f} s "
-        f"(run {summary['run_id']}, {summary['reused_shards']} shards reused)\n"
-        f"  ledger:  {summary['ledger']} ({report.entries} entries, {state}, "
-        f"{report.files_checked} files re-hashed)\n"
-        f"  shards:  {summary['shards_dir']}\n"
-        f"  reports: {summary['report_dir']} (yields.md, audit.json)\n"
-        f"  spec:    {summary['prereg_sha256']}"
-    )
+    lines = [f"{flow_name} {summary['campaign']} done in {elapsed:.1f} s (run {summary['run_id']})",
+             f"  ledger:  {summary['ledger']} ({report.entries} entries, {state}, "
+             f"{report.files_checked} files re-hashed)"]
+    if collected is not None:
+        lines.append(f"  shards:  {collected['shards_dir']} "
+                     f"({collected['reused_shards']} reused)")
+    if trained is not None:
+        lines.append(f"  policy:  {trained['final_policy']}")
+    lines += [f"  reports: {summary['report_dir']}", f"  spec:    {summary['prereg_sha256']}"]
+    console.print("\n".join(lines))
     if not report.ok:
         for mismatch in report.mismatches:
             err_console.print(f"  {mismatch}")
@@ -171,6 +214,13 @@ def run_collect(
     _run("collect", campaign, runs_dir, task_runner, workers, dask_address)
 
 
+@run_app.command("train")
+def run_train(campaign: Campaign, runs_dir: RunsDir = Path("runs")) -> None:
+    """Train on the campaign's collected, audited shards: BC, DAgger, critic warmup, PPO and
+    Stage-0, each behind its gate."""
+    _run("train", campaign, runs_dir, "threads", None, None)
+
+
 @run_app.command("pipeline")
 def run_pipeline(
     campaign: Campaign,
@@ -179,5 +229,5 @@ def run_pipeline(
     workers: Workers = None,
     dask_address: DaskAddress = None,
 ) -> None:
-    """Run the whole pipeline (for now: collection and the audit gate)."""
+    """Run the whole pipeline: collection, the audit gate, then training and Stage-0."""
     _run("pipeline", campaign, runs_dir, task_runner, workers, dask_address)

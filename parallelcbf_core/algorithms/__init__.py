@@ -1,6 +1,9 @@
 """Layer 3: algorithms produce nominal actions; SafetyWrapper applies the filter."""
 
 from parallelcbf_core.algorithms.base import Algorithm, load
+from parallelcbf_core.algorithms.bc import BCConfig, BehaviorCloning
+from parallelcbf_core.algorithms.critic import CriticConfig, CriticResult, warmup_critic
+from parallelcbf_core.algorithms.dagger import DAgger, DAggerConfig
 from parallelcbf_core.algorithms.nominal import (
     goal_seeking_pd,
     random_actions,
@@ -18,11 +21,20 @@ from parallelcbf_core.algorithms.policies import (
     gaussian,
     select_state,
 )
+from parallelcbf_core.algorithms.ppo import KLAnchoredPPO, PPOConfig
 from parallelcbf_core.algorithms.teacher import ScriptedTeacher, TeacherConfig
 
 __all__ = [
     "BACKBONES",
     "Algorithm",
+    "BCConfig",
+    "BehaviorCloning",
+    "CriticConfig",
+    "CriticResult",
+    "DAgger",
+    "DAggerConfig",
+    "KLAnchoredPPO",
+    "PPOConfig",
     "PolicyAlgorithm",
     "PolicyConfig",
     "PolicyNetwork",
@@ -38,4 +50,5 @@ __all__ = [
     "select_state",
     "toward_nearest_obstacle",
     "toward_nearest_wall",
+    "warmup_critic",
 ]

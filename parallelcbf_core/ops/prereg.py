@@ -486,6 +486,8 @@ class PreRegistration(_Section):
         elif stage == "ppo":
             add("ppo-success", "ppo/success_rate", ">=", self.ppo.min_success_rate)
             add("ppo-collisions", "ppo/collisions", "<=", self.ppo.max_collisions)
+            # the per-iteration monitors (approx KL, clip fraction, collisions) all held
+            add("ppo-monitors", "ppo/monitor_halts", "<=", 0)
         else:
             add("stage0-success", "stage0/success_rate", ">=", self.stage0.min_success_rate)
             add("stage0-collisions", "stage0/collisions", "<=", self.stage0.max_collisions)

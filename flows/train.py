@@ -1,0 +1,109 @@
+"""The training flow: BC -> gate -> DAgger -> gate -> critic warmup -> gate -> PPO -> gate ->
+Stage-0 evaluation -> gate, on the audited shards of a committed campaign.
+
+Orchestration only; the stages are in ``tasks.train``. Every gate is built from the committed
+spec and halts the flow (forensics, ``gates`` rows, artifact, flow Failed, nothing downstream).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import time
+from pathlib import Path
+from typing import Any
+
+from prefect import flow, get_run_logger
+from prefect.runtime import flow_run
+
+from flows.collect import publish_ledger_head
+from ledger import Ledger
+from tasks.gate import GateContext, GateHalted, gate
+from tasks.prereg import commit_spec
+from tasks.runs import check_runs_dir, code_version, run_finished
+from tasks.train import (
+    StageContext,
+    bc_stage,
+    critic_stage,
+    dagger_stage,
+    ppo_stage,
+    stage0_stage,
+)
+
+
+def audited_shards(ledger: Ledger, prereg_sha256: str) -> list[str]:
+    """The collection shards recorded for this spec (DAgger's excluded), in plan order."""
+    rows = ledger.query(
+        "SELECT DISTINCT path FROM artifacts WHERE kind = 'shard' AND stage = 'collect' "
+        "AND metadata->>'$.prereg_sha256' = ? ORDER BY path",
+        [prereg_sha256],
+    ).to_pylist()
+    return [str(ledger.resolve_path(r["path"])) for r in rows]
+
+
+def _gate(name: str, result: dict[str, Any], ctx: StageContext, stage: str) -> None:
+    context = GateContext(runs_dir=ctx.runs_dir, run_id=ctx.run_id,
+                          prereg_path=ctx.prereg_path, prereg_sha256=ctx.prereg_sha256,
+                          dataset_sha256=ctx.dataset_sha256,
+                          config={"stage": stage, "policy": result.get("policy_path")})
+    detail = f"Halt reason from the stage's monitors: {result['halt_reason']}\n" \
+        if result.get("halt_reason") else ""
+    gate(name, [stage], result["metrics"], context, history=result.get("history", []),
+         details_markdown=detail)
+
+
+@flow(name="train", log_prints=True)
+def train_flow(campaign: str, runs_dir: str = "runs") -> dict[str, Any]:
+    """Train and evaluate a policy on the campaign's audited shards, gate by gate.
+
+    Args:
+        campaign: path of the campaign spec (YAML); it must already have been collected.
+        runs_dir: directory of the ledger, shards, checkpoints, reports and forensics.
+    """
+    logger = get_run_logger()
+    check_runs_dir(runs_dir)
+    committed = commit_spec(campaign, runs_dir)
+    spec, sha = committed.spec, committed.sha256
+    ledger = Ledger.in_runs_dir(runs_dir)
+    shards = audited_shards(ledger, sha)
+    if not shards:
+        raise ValueError(f"campaign {spec.name!r} ({sha[:12]}) has no collected shards in "
+                         f"{runs_dir}: run the collect flow first")
+    shard_hashes = [r["sha256"] for r in ledger.query(
+        "SELECT sha256 FROM artifacts WHERE kind = 'shard' AND stage = 'collect' "
+        "AND metadata->>'$.prereg_sha256' = ? ORDER BY path", [sha]).to_pylist()]
+    run_id = str(flow_run.get_id() or "local")
+    ctx = StageContext(runs_dir=runs_dir, run_id=run_id, prereg_path=str(committed.path),
+                       prereg_sha256=sha,
+                       dataset_sha256=hashlib.sha256("\n".join(shard_hashes).encode())
+                       .hexdigest())
+    with ledger.writer() as writer:
+        writer.record_run_started(run_id, "train", spec.name, sha,
+                                  {"campaign": campaign, "runs_dir": runs_dir}, code_version())
+    status = "failed"
+    results: dict[str, Any] = {}
+
+    def run(stage: str, task: Any, *args: Any) -> str:
+        started = time.perf_counter()
+        results[stage] = {**task(ctx, *args), "seconds": time.perf_counter() - started}
+        _gate(stage, results[stage], ctx, stage)
+        return str(results[stage]["policy_path"])
+
+    try:
+        policy = run("bc", bc_stage, shards)
+        if spec.dagger is not None and spec.dagger.rounds > 0:
+            policy = run("dagger", dagger_stage, policy, shards)
+        policy = run("critic", critic_stage, policy)
+        policy = run("ppo", ppo_stage, policy)
+        run("stage0", stage0_stage, policy)
+        status = "completed"
+    except GateHalted:
+        status = "halted"
+        raise
+    finally:
+        run_finished(ledger, run_id, status)
+        publish_ledger_head(ledger)
+    logger.info("campaign %s trained: Stage-0 success %.1f %%", spec.name,
+                100 * results["stage0"]["metrics"]["stage0/success_rate"])
+    return {"run_id": run_id, "campaign": spec.name, "prereg_sha256": sha,
+            "ledger": str(ledger.path), "final_policy": results["ppo"]["policy_path"],
+            "report_dir": str(Path(runs_dir) / "reports" / run_id), "stages": results}

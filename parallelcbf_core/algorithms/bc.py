@@ -1,0 +1,334 @@
+"""Behaviour cloning: fit the actor's mean to the executed (filtered) actions of the teacher.
+
+The dataset is the accepted episodes of the collected shards, cut into windows by
+``ShardWindowLoader`` (single steps for an MLP, ``context``-step windows for the GRU and the
+Transformer, which see each window from a fresh state: truncated BPTT). The loss is the masked
+mean squared error between the actor's mean and the label action; only the actor's parameters
+are optimised (Adam), so the critic is left for the critic warm-up.
+
+Every epoch: the mean train loss over the epoch, the validation loss over the held-out episodes
+(split by episode), the metrics to forensics and the watchdogs, then an atomic checkpoint with
+the validation loss as its metric. A watchdog halt (plateau, overfit ratio, a non-finite loss)
+stops training and sets ``halted``; the pipeline's gate turns that into a failed stage, so
+``learn`` never raises for it. A non-finite loss halts even without watchdogs (fail closed), and
+its epoch is not checkpointed (``last`` stays the last good state). At the end the policy holds
+the weights of the best epoch.
+
+Resuming: if ``checkpoint_dir`` already holds a ``last`` checkpoint, ``learn`` restores the
+network, the optimizer, the history and the epoch from it and continues with the next epoch.
+Shuffling and torch's CPU generator are seeded by ``(seed, epoch)``, so a resumed run is
+identical, bit for bit, to one that was never interrupted. The restored epochs are replayed into
+``watchdogs`` (pass a fresh registry), so a plateau is detected at the same epoch either way.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from torch import Tensor
+
+from parallelcbf_core.algorithms.policies import PolicyAlgorithm
+from parallelcbf_core.data.loader import ShardWindowLoader, WindowBatch
+from parallelcbf_core.ops.checkpoint import AtomicCheckpoint
+from parallelcbf_core.ops.forensics import FailureForensics
+from parallelcbf_core.ops.watchdog import DefaultWatchdogRegistry
+
+STAGE = "bc"
+_MASK64 = (1 << 64) - 1
+
+
+@dataclass
+class BCConfig:
+    """Hyper-parameters of behaviour cloning."""
+
+    #: passes over the training split (a resumed run stops at the same total)
+    epochs: int = 20
+    #: windows per batch (steps per batch for the MLP, whose windows are single steps)
+    batch_size: int = 256
+    #: Adam learning rate (constant)
+    learning_rate: float = 3e-4
+    #: Adam weight decay (L2 on the actor's parameters)
+    weight_decay: float = 0.0
+    #: fraction of the episodes held out for validation, split by a hash of (episode id, seed)
+    val_fraction: float = 0.1
+    #: the most windows the loader's shuffle buffer holds (bounds the memory)
+    window_budget: int = 65536
+    #: the largest global gradient norm of the actor's parameters (<= 0: no clipping)
+    grad_clip: float = 1.0
+    #: seeds the split, the per-epoch shuffles and torch's CPU generator (with the epoch)
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("epochs", "batch_size", "window_budget"):
+            value = getattr(self, name)
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"BCConfig.{name} must be an int >= 1, got {value!r}")
+        if not (math.isfinite(self.learning_rate) and self.learning_rate > 0):
+            raise ValueError(f"BCConfig.learning_rate must be > 0, got {self.learning_rate}")
+        if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
+            raise ValueError(f"BCConfig.weight_decay must be >= 0, got {self.weight_decay}")
+        if not 0.0 < self.val_fraction < 1.0:
+            raise ValueError(
+                f"BCConfig.val_fraction must be in (0, 1) (BC needs a validation split), "
+                f"got {self.val_fraction}"
+            )
+        if not math.isfinite(self.grad_clip):
+            raise ValueError(f"BCConfig.grad_clip must be finite, got {self.grad_clip}")
+
+
+def masked_mse(prediction: Tensor, target: Tensor, mask: Tensor) -> Tensor:
+    """Mean squared error over the real steps (``mask`` (B, T)) and every action dimension."""
+    squared = torch.where(mask.unsqueeze(-1), (prediction - target) ** 2, 0.0)
+    count = mask.sum() * prediction.shape[-1]
+    return squared.sum() / count.clamp(min=1)
+
+
+def _epoch_seed(seed: int, epoch: int) -> int:
+    return (seed * 1_000_003 + epoch) & _MASK64
+
+
+class BehaviorCloning:
+    """Behaviour cloning of a ``PolicyAlgorithm`` on collected shards (see the module doc).
+
+    Args:
+        policy: the policy to train (its network is trained in place).
+        config: the hyper-parameters.
+        checkpoint_dir: where the epoch checkpoints go; an existing ``last`` is resumed.
+        watchdogs: the BC monitors (``DefaultWatchdogRegistry.from_preregistration(prereg, "bc",
+            during_training=True)``), updated once per epoch.
+        forensics: records every epoch's metrics (stage ``"bc"``).
+        progress: called with every epoch's metrics.
+    """
+
+    def __init__(
+        self,
+        policy: PolicyAlgorithm,
+        config: BCConfig,
+        checkpoint_dir: str | Path,
+        watchdogs: DefaultWatchdogRegistry | None = None,
+        forensics: FailureForensics | None = None,
+        progress: Callable[[dict[str, float]], None] | None = None,
+    ) -> None:
+        self.policy = policy
+        self.config = config
+        self.watchdogs = watchdogs
+        self.forensics = forensics
+        self.progress = progress
+        self.network = policy.network
+        self.optimizer = torch.optim.Adam(
+            self.network.actor_parameters(),
+            lr=config.learning_rate,
+            weight_decay=config.weight_decay,
+        )
+        self.checkpoint = AtomicCheckpoint(checkpoint_dir, keep=2, mode="min")
+        #: one row per epoch: epoch, bc/train_loss, bc/val_loss, bc/train_val_ratio,
+        #: bc/samples_per_s, bc/lr
+        self.history: list[dict[str, float]] = []
+        self.halted = False
+        self.halt_reason: str | None = None
+        self.best_val_loss = math.inf
+        self.best_epoch: int | None = None
+
+    @property
+    def epochs_run(self) -> int:
+        """Epochs completed, those restored from a checkpoint included."""
+        return len(self.history)
+
+    @property
+    def context(self) -> int:
+        """Steps per training window: 1 for the MLP, the policy's ``context`` otherwise."""
+        policy_config = self.network.config
+        return 1 if policy_config.backbone == "mlp" else policy_config.context
+
+    def learn(self, shard_paths: Sequence[str | Path]) -> BehaviorCloning:
+        """Train on the accepted episodes of ``shard_paths`` (resuming from ``last``)."""
+        cfg = self.config
+        loaders = {
+            split: ShardWindowLoader(
+                shard_paths,
+                context=self.context,
+                batch_size=cfg.batch_size,
+                split=split,
+                val_fraction=cfg.val_fraction,
+                seed=cfg.seed,
+                accepted_only=True,
+                window_budget=cfg.window_budget,
+                shuffle=split == "train",
+            )
+            for split in ("train", "val")
+        }
+        train, val = loaders["train"], loaders["val"]
+        policy_config = self.network.config
+        if (train.obs_dim, train.action_dim) != (policy_config.obs_dim, policy_config.action_dim):
+            raise ValueError(
+                f"the shards have (obs_dim, action_dim) = {(train.obs_dim, train.action_dim)}, "
+                f"the policy {(policy_config.obs_dim, policy_config.action_dim)}"
+            )
+
+        first_epoch = self._resume()
+        for epoch in range(first_epoch, cfg.epochs + 1):
+            if self.halted:
+                break
+            self._run_epoch(epoch, train, val)
+        self._restore_best()
+        self.network.train(False)
+        return self
+
+    def metrics(self) -> dict[str, float]:
+        """The gate's inputs, at the best epoch (NaN if no epoch had a finite loss)."""
+        row = next((r for r in self.history if r["epoch"] == self.best_epoch), None)
+        if row is None:
+            return {
+                "bc/val_loss": math.nan,
+                "bc/train_loss": math.nan,
+                "bc/train_val_ratio": math.nan,
+                "bc/epochs": float(self.epochs_run),
+                "bc/best_epoch": math.nan,
+            }
+        return {
+            "bc/val_loss": row["bc/val_loss"],
+            "bc/train_loss": row["bc/train_loss"],
+            "bc/train_val_ratio": row["bc/train_val_ratio"],
+            "bc/epochs": float(self.epochs_run),
+            "bc/best_epoch": float(row["epoch"]),
+        }
+
+    # ------------------------------------------------------------------ one epoch
+
+    def _run_epoch(self, epoch: int, train: ShardWindowLoader, val: ShardWindowLoader) -> None:
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(_epoch_seed(self.config.seed, epoch))
+            train_loss, steps, seconds = self._train_epoch(epoch, train)
+            val_loss = self._evaluate(val)
+        ratio = val_loss / train_loss if train_loss > 0 else math.inf
+        row: dict[str, float] = {
+            "epoch": epoch,
+            "bc/train_loss": train_loss,
+            "bc/val_loss": val_loss,
+            "bc/train_val_ratio": ratio,
+            "bc/samples_per_s": steps / seconds if seconds > 0 else 0.0,
+            "bc/lr": self.optimizer.param_groups[0]["lr"],
+        }
+        self.history.append(row)
+        if self.forensics is not None:
+            self.forensics.record(row, step=epoch, stage=STAGE)
+        if self.watchdogs is not None:
+            self.watchdogs.update(row, step=epoch)
+        finite = math.isfinite(train_loss) and math.isfinite(val_loss)
+        if self.watchdogs is not None and self.watchdogs.should_halt:
+            self.halted, self.halt_reason = True, self.watchdogs.halt_reason()
+        elif not finite:
+            self.halted = True
+            self.halt_reason = (
+                f"bc loss is not finite at epoch {epoch} (train {train_loss}, val {val_loss})"
+            )
+        if finite:
+            self.checkpoint.save(self._checkpoint_state(epoch), step=epoch, metric=val_loss)
+        if self.progress is not None:
+            self.progress(dict(row))
+
+    def _train_epoch(self, epoch: int, loader: ShardWindowLoader) -> tuple[float, int, float]:
+        """One pass over the train split -> (mean loss, steps trained, seconds).
+
+        A non-finite batch loss ends the epoch before its update, with a NaN mean loss."""
+        self.network.train(True)
+        parameters = self.network.actor_parameters()
+        loader.set_epoch(epoch)
+        total, count = 0.0, 0
+        started = time.perf_counter()
+        for batch in loader:
+            obs, action, mask, episode_start = self._to_device(batch)
+            mean = self.network.forward_sequence(obs, episode_start).mean
+            loss = masked_mse(mean, action, mask)
+            if not bool(torch.isfinite(loss)):
+                total = math.nan
+                break
+            self.optimizer.zero_grad(set_to_none=True)
+            torch.autograd.backward(loss)
+            if self.config.grad_clip > 0:
+                torch.nn.utils.clip_grad_norm_(parameters, self.config.grad_clip)
+            self.optimizer.step()
+            steps = batch.num_steps
+            total += float(loss.detach()) * steps
+            count += steps
+        seconds = time.perf_counter() - started
+        mean_loss = total / count if count > 0 else math.nan
+        return mean_loss, count, seconds
+
+    @torch.no_grad()
+    def _evaluate(self, loader: ShardWindowLoader) -> float:
+        """Masked MSE over the whole validation split."""
+        self.network.train(False)
+        total, count = 0.0, 0
+        for batch in loader:
+            obs, action, mask, episode_start = self._to_device(batch)
+            mean = self.network.forward_sequence(obs, episode_start).mean
+            steps = batch.num_steps
+            total += float(masked_mse(mean, action, mask)) * steps
+            count += steps
+        return total / count if count > 0 else math.nan
+
+    def _to_device(self, batch: WindowBatch) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+        device = next(self.network.parameters()).device
+        return (
+            batch.obs.to(device),
+            batch.action.to(device),
+            batch.mask.to(device),
+            batch.episode_start.to(device),
+        )
+
+    # ------------------------------------------------------------------ checkpoints
+
+    def _resumable_config(self) -> dict[str, Any]:
+        """What a resumed run must share with the run that wrote the checkpoint."""
+        config = asdict(self.config)
+        config.pop("epochs")  # a resumed run may train for longer
+        return {"bc": config, "policy": self.policy.config()}
+
+    def _checkpoint_state(self, epoch: int) -> dict[str, Any]:
+        return {
+            "policy": self.network.state_dict(),
+            "optimizer": self.optimizer.state_dict(),
+            "epoch": epoch,
+            "history": [dict(row) for row in self.history],
+            "halted": self.halted,
+            "halt_reason": self.halt_reason,
+            "config": self._resumable_config(),
+        }
+
+    def _resume(self) -> int:
+        """Restore from ``last`` if there is one; returns the first epoch still to run."""
+        if self.checkpoint.last is None:
+            return 1
+        state = self.checkpoint.load("last")
+        expected = self._resumable_config()
+        if state.get("config") != expected:
+            raise ValueError(
+                f"{self.checkpoint.directory} holds a BC run with config {state.get('config')}, "
+                f"not {expected}: resume with the same config or use a new checkpoint_dir"
+            )
+        self.network.load_state_dict(state["policy"])
+        self.optimizer.load_state_dict(state["optimizer"])
+        self.history = [dict(row) for row in state["history"]]
+        self.halted = bool(state["halted"])
+        self.halt_reason = state["halt_reason"]
+        if self.watchdogs is not None:
+            for row in self.history:
+                self.watchdogs.update(row, step=int(row["epoch"]))
+            if self.watchdogs.should_halt:
+                self.halted, self.halt_reason = True, self.watchdogs.halt_reason()
+        return int(state["epoch"]) + 1
+
+    def _restore_best(self) -> None:
+        """Load the best epoch's weights into the policy (if any epoch had a finite loss)."""
+        best = self.checkpoint.best
+        if best is None or best.metric is None:
+            return
+        self.network.load_state_dict(self.checkpoint.load("best")["policy"])
+        self.best_epoch, self.best_val_loss = best.step, best.metric

@@ -1,0 +1,285 @@
+"""Training stages as coarse tasks: BC, DAgger, critic warmup, KL-anchored PPO, Stage-0.
+
+Each stage re-verifies the committed spec, checks the SHA-256 of every input it reads against
+the ledger (and refuses to start on a mismatch), builds its settings and watchdogs from the
+spec only, checkpoints atomically under a directory per spec and stage (so a stage interrupted
+mid-way restarts from its last checkpoint), saves the resulting policy and records it in the
+ledger with its lineage. It returns plain metrics; the flow's gate decides.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import os
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Any
+
+from prefect import task
+
+from ledger import Ledger
+from parallelcbf_core.algorithms import ScriptedTeacher
+from parallelcbf_core.algorithms.bc import BCConfig, BehaviorCloning
+from parallelcbf_core.algorithms.critic import CriticConfig, warmup_critic
+from parallelcbf_core.algorithms.dagger import DAgger, DAggerConfig
+from parallelcbf_core.algorithms.policies import PolicyAlgorithm
+from parallelcbf_core.algorithms.ppo import KLAnchoredPPO, PPOConfig
+from parallelcbf_core.data.integrity import atomic_write_json, sha256_file
+from parallelcbf_core.envs.toy2d import ACCEL_LIMIT
+from parallelcbf_core.evaluation import evaluate_policy
+from parallelcbf_core.ops.forensics import FailureForensics
+from parallelcbf_core.ops.prereg import PreRegistration
+from parallelcbf_core.ops.watchdog import DefaultWatchdogRegistry
+from tasks.artifacts import publish_table
+
+OBS_DIM, ACTION_DIM = 42, 2
+
+
+class InputIntegrityError(RuntimeError):
+    """A stage input whose bytes no longer match the ledger's record: the stage refuses."""
+
+
+@dataclass(frozen=True)
+class StageContext:
+    """What every training stage needs to find, check and record its work (plain data)."""
+
+    runs_dir: str
+    run_id: str
+    prereg_path: str
+    prereg_sha256: str
+    dataset_sha256: str
+
+    def spec(self) -> PreRegistration:
+        return PreRegistration.verify(self.prereg_path, self.prereg_sha256)
+
+    def ledger(self) -> Ledger:
+        return Ledger.in_runs_dir(self.runs_dir)
+
+    def stage_dir(self, stage: str) -> Path:
+        """``runs/checkpoints/<campaign>-<sha12>/<stage>``: per spec, so reruns resume."""
+        spec = self.spec()
+        return Path(self.runs_dir) / "checkpoints" / f"{spec.name}-{self.prereg_sha256[:12]}" \
+            / stage
+
+    def forensics(self, stage: str) -> FailureForensics:
+        return FailureForensics(
+            Path(self.runs_dir) / "forensics", spec_sha256=self.prereg_sha256,
+            dataset_sha256=self.dataset_sha256, config={"stage": stage, "run_id": self.run_id},
+        )
+
+
+def verify_inputs(ledger: Ledger, paths: Iterable[str | os.PathLike[str]]) -> dict[str, str]:
+    """Hash every input and compare it with the ledger's record of that path; returns
+    ``{path: sha256}``. Raises ``InputIntegrityError`` naming each input that is missing,
+    unrecorded or changed, before anything reads it."""
+    wanted = [Path(p) for p in paths]
+    recorded: dict[str, str] = {}
+    for row in ledger.query("SELECT path, sha256 FROM artifacts").to_pylist():
+        recorded[str(ledger.resolve_path(row["path"]).resolve())] = row["sha256"]
+    problems: list[str] = []
+    hashes: dict[str, str] = {}
+    for path in wanted:
+        key = str(path.resolve())
+        if not path.exists():
+            problems.append(f"{path}: missing")
+        elif key not in recorded:
+            problems.append(f"{path}: not recorded in the ledger")
+        else:
+            actual = sha256_file(path)
+            if actual != recorded[key]:
+                problems.append(f"{path}: sha256 {actual[:12]}… but the ledger records "
+                                f"{recorded[key][:12]}…")
+            hashes[str(path)] = actual
+    if problems:
+        raise InputIntegrityError("refusing to start on inputs that do not verify: "
+                                  + "; ".join(problems))
+    return hashes
+
+
+def make_policy(spec: PreRegistration) -> PolicyAlgorithm:
+    """The spec's policy network for the Toy2D observation and action spaces."""
+    return PolicyAlgorithm(obs_dim=OBS_DIM, action_dim=ACTION_DIM, accel_limit=ACCEL_LIMIT,
+                           **spec.policy.network_config())
+
+
+def _load_policy(path: str) -> PolicyAlgorithm:
+    return PolicyAlgorithm.load(path)
+
+
+def _record_policy(
+    ctx: StageContext, policy: PolicyAlgorithm, stage: str, parents: Sequence[str],
+    metadata: Mapping[str, Any],
+) -> tuple[str, str]:
+    path = ctx.stage_dir(stage) / "policy.pt"
+    sha = policy.save(path)
+    # JSON has no NaN: a diverged metric is recorded as null (its gate row keeps the NaN)
+    metadata = {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
+                for k, v in metadata.items()}
+    with ctx.ledger().writer() as writer:
+        writer.record_artifact(path, "checkpoint", sha256=sha, run_id=ctx.run_id, stage=stage,
+                               parents=list(dict.fromkeys(parents)), metadata=dict(metadata))
+    return str(path), sha
+
+
+def _plain(history: Sequence[Mapping[str, Any]]) -> list[dict[str, float]]:
+    return [{k: float(v) for k, v in row.items() if isinstance(v, (int, float))}
+            for row in history]
+
+
+def bc_stage_fn(ctx: StageContext, shard_paths: Sequence[str]) -> dict[str, Any]:
+    """Behaviour cloning on the accepted episodes of the audited shards."""
+    spec = ctx.spec()
+    hashes = verify_inputs(ctx.ledger(), shard_paths)
+    policy = make_policy(spec)
+    monitors = DefaultWatchdogRegistry.from_preregistration(
+        spec, "bc", committed_sha256=ctx.prereg_sha256, during_training=True
+    )
+    s = spec.bc
+    config = BCConfig(epochs=s.epochs, batch_size=s.batch_size, learning_rate=s.learning_rate,
+                      weight_decay=s.weight_decay, val_fraction=s.val_fraction,
+                      window_budget=s.window_budget, grad_clip=s.grad_clip, seed=spec.seed)
+    bc = BehaviorCloning(policy, config, ctx.stage_dir("bc") / "checkpoints",
+                         watchdogs=monitors, forensics=ctx.forensics("bc")).learn(shard_paths)
+    path, sha = _record_policy(ctx, policy, "bc", [*hashes.values(), ctx.prereg_sha256],
+                               {"backbone": spec.policy.backbone, **bc.metrics()})
+    return {"stage": "bc", "metrics": bc.metrics(), "history": _plain(bc.history),
+            "halt_reason": bc.halt_reason, "policy_path": path, "policy_sha256": sha,
+            "params": policy.network.num_actor_parameters()}
+
+
+def dagger_stage_fn(
+    ctx: StageContext, policy_path: str, shard_paths: Sequence[str]
+) -> dict[str, Any]:
+    """DAgger rounds from the BC policy; every aggregated shard is recorded in the ledger."""
+    spec = ctx.spec()
+    hashes = verify_inputs(ctx.ledger(), [policy_path, *shard_paths])
+    policy = _load_policy(policy_path)
+    d, s = spec.dagger, spec.bc
+    assert d is not None
+    bc_config = BCConfig(epochs=d.epochs_per_round, batch_size=s.batch_size,
+                         learning_rate=s.learning_rate, weight_decay=s.weight_decay,
+                         val_fraction=s.val_fraction, window_budget=s.window_budget,
+                         grad_clip=s.grad_clip, seed=spec.seed)
+    config = DAggerConfig(rounds=d.rounds, num_envs=d.num_envs, scenes=dict(d.scenes),
+                          epochs_per_round=d.epochs_per_round, seed=spec.seed, beta=d.beta)
+    ledger = ctx.ledger()
+    recorded: list[str] = []
+
+    def record_shard(info: Any, round_index: int) -> None:
+        with ledger.writer() as writer:
+            writer.record_artifact(
+                info.path, "shard", sha256=info.sha256, rows=info.rows, run_id=ctx.run_id,
+                stage="dagger", parents=[hashes[policy_path]],
+                metadata={"prereg_sha256": ctx.prereg_sha256, "bucket": info.scene,
+                          "round": round_index, "episodes": info.episodes, "dagger": True},
+            )
+        recorded.append(info.sha256)
+
+    dagger = DAgger(
+        policy, ScriptedTeacher(), config, bc_config, ctx.stage_dir("dagger") / "work",
+        watchdogs_factory=lambda: DefaultWatchdogRegistry.from_preregistration(
+            spec, "bc", committed_sha256=ctx.prereg_sha256, during_training=True),
+        forensics=ctx.forensics("dagger"), on_shard=record_shard,
+    ).learn(shard_paths)
+    parents = [*hashes.values(), *recorded]  # the BC policy, its shards, the DAgger shards
+    path, sha = _record_policy(ctx, policy, "dagger", parents, dagger.metrics())
+    return {"stage": "dagger", "metrics": dagger.metrics(), "history": _plain(dagger.history),
+            "halt_reason": dagger.halt_reason, "policy_path": path, "policy_sha256": sha}
+
+
+def critic_stage_fn(ctx: StageContext, policy_path: str) -> dict[str, Any]:
+    """Fit the value function on rollouts of the frozen policy."""
+    spec = ctx.spec()
+    hashes = verify_inputs(ctx.ledger(), [policy_path])
+    policy = _load_policy(policy_path)
+    c = spec.critic
+    config = CriticConfig(num_envs=c.num_envs, rollout_steps=c.rollout_steps,
+                          iterations=c.iterations, epochs=c.epochs, batch_size=c.batch_size,
+                          learning_rate=c.learning_rate, gamma=c.gamma, gae_lambda=c.gae_lambda,
+                          scenes=dict(c.scenes), seed=spec.seed)
+    result = warmup_critic(policy, config)
+    metrics = result.metrics()
+    path, sha = _record_policy(ctx, policy, "critic", [hashes[policy_path]], metrics)
+    return {"stage": "critic", "metrics": metrics, "history": [],
+            "halt_reason": None, "policy_path": path, "policy_sha256": sha}
+
+
+#: the PPO rollout env factory; tests swap it to inject faults (e.g. a collision)
+ppo_env_factory: Callable[..., Any] | None = None
+
+
+def ppo_stage_fn(ctx: StageContext, policy_path: str) -> dict[str, Any]:
+    """KL-anchored PPO from the warmed-up policy, anchored to a frozen copy of it."""
+    spec = ctx.spec()
+    hashes = verify_inputs(ctx.ledger(), [policy_path])
+    policy = _load_policy(policy_path)
+    anchor = copy.deepcopy(policy)
+    p = spec.ppo
+    config = PPOConfig(iterations=p.iterations, num_envs=p.num_envs,
+                       rollout_steps=p.rollout_steps, update_epochs=p.update_epochs,
+                       num_minibatches=p.num_minibatches, learning_rate=p.learning_rate,
+                       gamma=p.gamma, gae_lambda=p.gae_lambda, clip_coef=p.clip_coef,
+                       vf_coef=p.vf_coef, ent_coef=p.ent_coef, max_grad_norm=p.max_grad_norm,
+                       beta_start=p.beta_start, beta_end=p.beta_end, scenes=dict(p.scenes),
+                       seed=spec.seed)
+    monitors = DefaultWatchdogRegistry.from_preregistration(
+        spec, "ppo", committed_sha256=ctx.prereg_sha256, during_training=True
+    )
+    extra = {} if ppo_env_factory is None else {"make_env": ppo_env_factory}
+    ppo = KLAnchoredPPO(policy, anchor, config, ctx.stage_dir("ppo") / "checkpoints",
+                        watchdogs=monitors, forensics=ctx.forensics("ppo"), **extra).learn()
+    metrics = {**ppo.metrics(), "ppo/monitor_halts": float(len(monitors.events))}
+    path, sha = _record_policy(ctx, policy, "ppo", [hashes[policy_path]], metrics)
+    return {"stage": "ppo", "metrics": metrics, "history": _plain(ppo.history),
+            "halt_reason": ppo.halt_reason, "policy_path": path, "policy_sha256": sha}
+
+
+def stage0_stage_fn(ctx: StageContext, policy_path: str) -> dict[str, Any]:
+    """Stage-0: the final policy, deterministic, filter in the loop, on fresh seeds; the gated
+    scenes and the reported ones."""
+    spec = ctx.spec()
+    hashes = verify_inputs(ctx.ledger(), [policy_path])
+    policy = _load_policy(policy_path)
+    seed = spec.seed + spec.stage0.seed_offset
+    gated = evaluate_policy(policy, spec.stage0.episodes, seed=seed)
+    reported = evaluate_policy(policy, spec.stage0.report_episodes, seed=seed + 7_919) \
+        if sum(spec.stage0.report_episodes.values()) else {}
+    rows = [{"gated": True, **asdict(o)} for o in gated.values()]
+    rows += [{"gated": False, **asdict(o)} for o in reported.values()]
+    for row in rows:
+        row["success_rate"] = row["success"] / max(row["episodes"], 1)
+    ledger = ctx.ledger()
+    report_path = Path(ctx.runs_dir) / "reports" / ctx.run_id / "stage0.json"
+    report_sha = atomic_write_json(report_path, {"policy_sha256": hashes[policy_path],
+                                                 "seed": seed, "scenes": rows})
+    with ledger.writer() as writer:
+        for row in rows:
+            writer.record_evaluation(
+                ctx.run_id, "stage0" if row["gated"] else "stage0-report", row["scene"],
+                row["episodes"], row["success"], row["collision"], row["out_of_arena"],
+                row["timeout"],
+            )
+        writer.record_artifact(report_path, "evaluation", sha256=report_sha, run_id=ctx.run_id,
+                               stage="stage0", parents=[hashes[policy_path]],
+                               metadata={"seed": seed})
+    publish_table("stage0-evaluation", rows, "Stage-0 evaluation per scene (gated and reported)")
+    total = sum(o.episodes for o in gated.values())
+    metrics = {
+        "stage0/success_rate": sum(o.success for o in gated.values()) / max(total, 1),
+        "stage0/collisions": float(sum(o.collision for o in gated.values())),
+        "stage0/out_of_arena": float(sum(o.out_of_arena for o in gated.values())),
+        "stage0/timeouts": float(sum(o.timeout for o in gated.values())),
+        "stage0/episodes": float(total),
+    }
+    return {"stage": "stage0", "metrics": metrics, "rows": rows, "history": [],
+            "halt_reason": None, "policy_path": policy_path,
+            "policy_sha256": hashes[policy_path], "report_path": str(report_path)}
+
+
+bc_stage = task(bc_stage_fn, name="bc")
+dagger_stage = task(dagger_stage_fn, name="dagger")
+critic_stage = task(critic_stage_fn, name="critic-warmup")
+ppo_stage = task(ppo_stage_fn, name="ppo")
+stage0_stage = task(stage0_stage_fn, name="stage0-evaluation")

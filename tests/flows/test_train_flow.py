@@ -1,0 +1,201 @@
+"""The training flow on Prefect: every backbone through PPO, each gate's halt, refused inputs."""
+
+from __future__ import annotations
+
+import json
+import shutil
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import pytest
+import yaml
+from collect_support import CAMPAIGNS
+
+from ledger import Ledger
+
+pytestmark = pytest.mark.usefixtures("prefect_harness")
+
+
+def training_spec(path: Path, **overrides: Any) -> Path:
+    """A tiny collection (120 attempts) with tiny training stages and lenient gates: the
+    plumbing under test, not the policy's quality (``make demo`` shows that)."""
+    data = yaml.safe_load((CAMPAIGNS / "smoke.yaml").read_text())
+    data["name"] = "tiny-train"
+    data["curriculum"].update(total_attempts=120, shard_attempts=60)
+    data["audit"]["scene_tolerance"] = 0.05
+    data["policy"].update(hidden_sizes=[32, 32], hidden_size=16, d_model=16, num_heads=2,
+                          transformer_layers=1, context=8)
+    data["bc"].update(epochs=2, batch_size=128, max_val_loss=10.0, max_train_val_ratio=100.0)
+    data["dagger"].update(rounds=1, num_envs=16, epochs_per_round=1, min_success_rate=0.0)
+    data["critic"].update(num_envs=32, rollout_steps=200, iterations=1, epochs=2,
+                          min_explained_variance=-1e9)
+    data["ppo"].update(iterations=2, num_envs=16, rollout_steps=16, num_minibatches=2,
+                       update_epochs=1, min_success_rate=0.0, max_approx_kl=10.0,
+                       max_clip_fraction=1.0)
+    data["stage0"].update(episodes={"open": 8, "single": 8}, report_episodes={"multi": 4},
+                          min_success_rate=0.0)
+    for key, value in overrides.items():
+        section, field = key.split("__")
+        data[section][field] = value
+    path.write_text(yaml.safe_dump(data))
+    return path
+
+
+@pytest.fixture(scope="module")
+def collected(tmp_path_factory: pytest.TempPathFactory, prefect_harness: None) -> Path:
+    """One collection for the whole module; each test trains on a copy of its runs dir."""
+    from flows.collect import collect_flow
+
+    root = tmp_path_factory.mktemp("collected")
+    spec = training_spec(root / "spec.yaml")
+    collect_flow(str(spec), runs_dir=str(root / "runs"))
+    return root
+
+
+def _copy(collected: Path, tmp_path: Path, **overrides: Any) -> tuple[Path, Path]:
+    runs = tmp_path / "runs"
+    shutil.copytree(collected / "runs", runs)
+    spec = training_spec(tmp_path / "spec.yaml", **overrides)
+    if overrides:  # an edited spec is a new campaign: it needs its own collection
+        from flows.collect import collect_flow
+
+        collect_flow(str(spec), runs_dir=str(runs))
+    return spec, runs
+
+
+@pytest.fixture
+def train(collected: Path, tmp_path: Path) -> Iterator[Any]:
+    from flows.train import train_flow
+
+    def run(**overrides: Any) -> tuple[Any, Path]:
+        spec, runs = _copy(collected, tmp_path, **overrides)
+        state = train_flow(str(spec), runs_dir=str(runs), return_state=True)
+        return state, runs
+
+    yield run
+
+
+@pytest.mark.parametrize(
+    "backbone",
+    ["mlp", pytest.param("gru", marks=pytest.mark.slow),
+     pytest.param("transformer", marks=pytest.mark.slow)],
+)
+def test_every_backbone_runs_the_pipeline_through_ppo(collected: Path, tmp_path: Path,
+                                                       backbone: str) -> None:
+    from flows.train import train_flow
+    from parallelcbf_core.algorithms import load
+
+    spec, runs = _copy(collected, tmp_path)
+    data = yaml.safe_load(spec.read_text())
+    data["policy"]["backbone"] = backbone  # a spec change only
+    spec.write_text(yaml.safe_dump(data))
+    if backbone != "mlp":
+        from flows.collect import collect_flow
+
+        collect_flow(str(spec), runs_dir=str(runs))
+    state = train_flow(str(spec), runs_dir=str(runs), return_state=True)
+    assert state.is_completed(), state
+    summary = state.result()
+    ledger = Ledger.in_runs_dir(runs)
+    assert ledger.verify().ok
+    stages = [r["stage"] for r in ledger.query(
+        "SELECT stage FROM artifacts WHERE kind = 'checkpoint' ORDER BY seq").to_pylist()]
+    assert stages == ["bc", "dagger", "critic", "ppo"]
+    gates = {r["stage"] for r in ledger.query("SELECT stage FROM gates").to_pylist()}
+    assert {"bc", "dagger", "critic", "ppo", "stage0"} <= gates
+    evaluations = ledger.query(
+        "SELECT stage, scene, episodes FROM evaluations ORDER BY scene").to_pylist()
+    assert {(e["stage"], e["scene"]) for e in evaluations} == {
+        ("stage0", "open"), ("stage0", "single"), ("stage0-report", "multi")}
+    # lineage runs from the final checkpoint back to the spec and every collected shard
+    final = ledger.query("SELECT sha256 FROM artifacts WHERE kind = 'checkpoint' "
+                         "AND stage = 'ppo'").column("sha256")[0].as_py()
+    kinds = [a["kind"] for a in ledger.lineage(final)]
+    collected_shards = ledger.query(
+        "SELECT count(*) AS n FROM artifacts WHERE kind = 'shard' AND stage = 'collect' "
+        "AND metadata->>'$.prereg_sha256' = ?", [summary["prereg_sha256"]]
+    ).column("n")[0].as_py()
+    assert "prereg" in kinds and kinds.count("shard") >= collected_shards
+    policy = load(summary["final_policy"])
+    import torch
+
+    obs = torch.zeros(3, 42)
+    action, hidden = policy.predict(obs, episode_start=torch.ones(3, dtype=torch.bool),
+                                    deterministic=True)
+    assert action.shape == (3, 2)
+    again, _ = policy.predict(obs, state=hidden, deterministic=True)
+    assert again.shape == (3, 2)
+
+
+def test_unreachable_bc_criterion_halts_at_the_bc_gate(train: Any) -> None:
+    state, runs = train(bc__max_val_loss=1e-9)
+    assert state.is_failed()
+    ledger = Ledger.in_runs_dir(runs)
+    assert ledger.verify().ok
+    failed = ledger.query("SELECT stage, metric FROM gates WHERE NOT passed").to_pylist()
+    assert failed == [{"stage": "bc", "metric": "bc/val_loss"}]
+    stages = {r["stage"] for r in ledger.query(
+        "SELECT stage FROM artifacts WHERE kind = 'checkpoint'").to_pylist()}
+    assert stages == {"bc"}  # nothing downstream ran
+    dump_path = ledger.query("SELECT path FROM artifacts WHERE kind = 'forensics' "
+                             "AND stage = 'bc'").column("path")[0].as_py()
+    dump = json.loads(ledger.resolve_path(dump_path).read_text())
+    assert dump["dataset_sha256"] and dump["spec_sha256"]
+    curve = [r["metrics"] for r in dump["buffer"] if "bc/val_loss" in r["metrics"]]
+    assert len(curve) >= 2  # the loss curve, epoch by epoch
+
+
+def test_corrupted_shard_makes_training_refuse_to_start(collected: Path, tmp_path: Path) -> None:
+    from flows.train import train_flow
+
+    spec, runs = _copy(collected, tmp_path)
+    shard = next((runs / "shards").rglob("*.parquet"))
+    data = bytearray(shard.read_bytes())
+    data[len(data) // 2] ^= 0x01
+    shard.write_bytes(bytes(data))
+    state = train_flow(str(spec), runs_dir=str(runs), return_state=True)
+    assert state.is_failed()
+    with pytest.raises(Exception, match="refusing to start on inputs that do not verify"):
+        state.result()
+    ledger = Ledger.in_runs_dir(runs)
+    assert ledger.query("SELECT count(*) AS n FROM artifacts WHERE kind = 'checkpoint'"
+                        ).column("n")[0].as_py() == 0
+    assert ledger.query("SELECT status FROM runs WHERE flow = 'train'").to_pylist() == [
+        {"status": "failed"}]
+
+
+@pytest.mark.slow
+def test_injected_ppo_collision_halts_at_the_ppo_gate(
+    train: Any, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import tasks.train as train_tasks
+    from parallelcbf_core.envs.toy2d import Toy2DAvoidanceVecEnv
+    from parallelcbf_core.types import TerminationReason
+
+    class CollidingEnv(Toy2DAvoidanceVecEnv):
+        """Reports a collision in env 0 on the third step: a fault the filter cannot cause
+        in a static scene, injected to prove the watchdog and the gate catch it."""
+
+        steps = 0
+
+        def step(self, actions: Any) -> Any:
+            obs, reward, terminated, truncated, info = super().step(actions)
+            CollidingEnv.steps += 1
+            if CollidingEnv.steps == 3:
+                reason = info["termination_reason"].clone()
+                reason[0] = TerminationReason.COLLISION
+                info["termination_reason"] = reason
+                terminated = terminated.clone()
+                terminated[0] = True
+            return obs, reward, terminated, truncated, info
+
+    def factory(num_envs: int, scene: Any, seed: int) -> Toy2DAvoidanceVecEnv:
+        return CollidingEnv(num_envs, scene=scene, seed=seed)
+
+    monkeypatch.setattr(train_tasks, "ppo_env_factory", factory)
+    state, runs = train()
+    assert state.is_failed()
+    failed = Ledger.in_runs_dir(runs).query(
+        "SELECT stage, metric FROM gates WHERE NOT passed").to_pylist()
+    assert {"stage": "ppo", "metric": "ppo/collisions"} in failed
