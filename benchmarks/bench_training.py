@@ -65,11 +65,12 @@ def bc_rate(shards: list[str], config: dict[str, Any], work: Path) -> tuple[floa
 
 
 def ppo_rate(config: dict[str, Any], num_envs: int, steps: int, work: Path) -> float:
+    """Env-steps/s of one PPO iteration (rollout with policy and filter, then the update)."""
     policy = PolicyAlgorithm(**config)
     anchor = PolicyAlgorithm(**config)
     anchor.load_state_dict(policy.state_dict())
     ppo = KLAnchoredPPO(policy, anchor, PPOConfig(iterations=1, num_envs=num_envs,
-                                                  rollout_steps=steps), work)
+                                                  rollout_steps=steps, eval_episodes=0), work)
     started = time.perf_counter()
     ppo.learn()
     return num_envs * steps / (time.perf_counter() - started)
@@ -103,7 +104,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser.add_argument("--quick", action="store_true", help="small dataset, no stage timing")
     parser.add_argument("--episodes", type=int, default=512)
     args = parser.parse_args(argv)
-    torch.set_num_threads(min(2, os.cpu_count() or 1))
+    torch.set_num_threads(1)  # small-batch RL: one thread beats two contending ones
     smoke = PreRegistration.from_yaml(REPO / "campaigns" / "smoke.yaml")
     paper = PreRegistration.from_yaml(REPO / "campaigns" / "paper.yaml")
     episodes = 128 if args.quick else args.episodes

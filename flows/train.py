@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import torch
 from prefect import flow, get_run_logger
 from prefect.runtime import flow_run
 
@@ -60,6 +61,9 @@ def train_flow(campaign: str, runs_dir: str = "runs") -> dict[str, Any]:
         runs_dir: directory of the ledger, shards, checkpoints, reports and forensics.
     """
     logger = get_run_logger()
+    # small-batch training and rollouts: one intra-op thread beats two contending ones (5-10x
+    # on 2 cores measured); the batch, not the thread pool, is the parallelism here
+    torch.set_num_threads(1)
     check_runs_dir(runs_dir)
     committed = commit_spec(campaign, runs_dir)
     spec, sha = committed.spec, committed.sha256
