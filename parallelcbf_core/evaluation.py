@@ -25,7 +25,7 @@ from parallelcbf_core.algorithms.nominal import (
     toward_nearest_obstacle,
     toward_nearest_wall,
 )
-from parallelcbf_core.data.collection import EnvFactory, toy2d_factory
+from parallelcbf_core.envs.factory import EnvFactory, toy2d_factory
 from parallelcbf_core.envs.scenes import SCENES
 from parallelcbf_core.envs.toy2d import Scene, Toy2DAvoidanceVecEnv
 from parallelcbf_core.safety.base import SafetyFilter

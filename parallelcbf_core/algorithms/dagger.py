@@ -63,7 +63,6 @@ from torch import Tensor
 from parallelcbf_core.algorithms.base import Algorithm, load
 from parallelcbf_core.algorithms.bc import BCConfig, BehaviorCloning
 from parallelcbf_core.algorithms.policies import PolicyAlgorithm
-from parallelcbf_core.data.collection import EnvFactory, nominal_dim, toy2d_factory
 from parallelcbf_core.data.integrity import (
     atomic_write_json,
     canonical_json,
@@ -77,6 +76,7 @@ from parallelcbf_core.data.schema import (
     shard_arrow_schema,
 )
 from parallelcbf_core.data.shards import ShardInfo, shard_path, write_shard
+from parallelcbf_core.envs.factory import EnvFactory, nominal_dim, toy2d_factory
 from parallelcbf_core.envs.scenes import SCENES
 from parallelcbf_core.evaluation import seeded_rng
 from parallelcbf_core.ops.forensics import FailureForensics

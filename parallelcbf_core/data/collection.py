@@ -24,25 +24,11 @@ from parallelcbf_core.data.schema import (
     obs_columns,
     shard_arrow_schema,
 )
-from parallelcbf_core.envs.toy2d import Toy2DAvoidanceVecEnv
+from parallelcbf_core.envs.factory import EnvFactory, nominal_dim, toy2d_factory
 from parallelcbf_core.safety.base import SafetyFilter
 from parallelcbf_core.safety.dual_barrier import DualBarrierCBF
 from parallelcbf_core.safety.wrapper import VectorSafetyWrapper
 from parallelcbf_core.types import TerminationReason
-
-EnvFactory = Callable[[int, str, int], Toy2DAvoidanceVecEnv]
-
-
-def toy2d_factory(num_envs: int, scene: str, seed: int) -> Toy2DAvoidanceVecEnv:
-    return Toy2DAvoidanceVecEnv(num_envs, scene=scene, seed=seed)
-
-
-def nominal_dim(env: VectorSafetyWrapper) -> int:
-    """The action dimension D of a vector env."""
-    shape = env.single_action_space.shape
-    if not shape:
-        raise ValueError("the env's single_action_space must be a Box with a shape")
-    return int(shape[0])
 
 
 @dataclass(frozen=True)
