@@ -2,8 +2,8 @@
 wall times, and the paper profile's wall time extrapolated from measured rates.
 
 * BC: one epoch of ``BehaviorCloning`` per backbone on the same teacher dataset (``--episodes``
-  collected episodes), at the smoke spec's sizes and at the paper's (GRU hidden 128; Transformer
-  d_model 256, 4 layers, 8 heads, context 64). samples/s = training steps (rows) per second.
+  collected episodes), at the smoke spec's sizes for every backbone and at the paper's sizes for
+  the paper's backbone (GRU hidden 128). samples/s = training steps (rows) per second.
 * PPO: one ``KLAnchoredPPO`` iteration per backbone with the policy and the filter in the loop,
   policy inference batched over all envs; env-steps/s of the whole iteration (rollout + update)
   and of the rollout alone.
@@ -116,9 +116,14 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
             result = collect_episodes(scene, episodes // 3, seed=i, first_episode_id=i * 10**6)
             shards.append(write_shard(result.table, shard_path(tmp / "data", scene, "s"),
                                       scene).path)
-        profiles = [("smoke", smoke)] + ([] if args.quick else [("paper", paper)])
-        for profile, spec in profiles:
-            for backbone in ("mlp", "gru", "transformer"):
+        # every backbone at the smoke sizes; at the paper's sizes only the paper's backbone
+        # (the paper-size Transformer recomputes a 64-step window per step: BC at batch 256
+        # needs ~100 GB of activations, far beyond this machine)
+        profiles = [("smoke", smoke, ("mlp", "gru", "transformer"))]
+        if not args.quick:
+            profiles.append(("paper", paper, (paper.policy.backbone,)))
+        for profile, spec, backbones in profiles:
+            for backbone in backbones:
                 config = sizes(spec, backbone)
                 rate, params = bc_rate(shards, config, tmp / f"bc-{profile}-{backbone}")
                 n_envs = 64 if args.quick else 256

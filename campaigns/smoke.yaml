@@ -51,12 +51,13 @@ dagger:
   num_envs: 256
   scenes: {open: 0.3, single: 0.4, multi: 0.3}
   epochs_per_round: 5
+  max_train_val_ratio: 3.0
 critic:
   min_explained_variance: 0.5
-  num_envs: 128
+  num_envs: 256
   rollout_steps: 200
-  iterations: 2
-  epochs: 10
+  iterations: 3
+  epochs: 15
   scenes: {open: 0.5, single: 0.5}
 ppo:
   max_approx_kl: 0.05

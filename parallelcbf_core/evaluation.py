@@ -10,8 +10,7 @@ DAgger's before/after figures): the first episode of every env is counted, nothi
 
 from __future__ import annotations
 
-from collections.abc import Callable, Iterator, Mapping
-from contextlib import AbstractContextManager, contextmanager
+from collections.abc import Callable, Mapping
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -31,6 +30,7 @@ from parallelcbf_core.envs.toy2d import Scene, Toy2DAvoidanceVecEnv
 from parallelcbf_core.safety.base import SafetyFilter
 from parallelcbf_core.safety.dual_barrier import DualBarrierCBF
 from parallelcbf_core.safety.wrapper import VectorSafetyWrapper
+from parallelcbf_core.seeding import seeded_rng
 from parallelcbf_core.types import SafetyState, TerminationReason
 
 Policy = Callable[[Tensor, SafetyState, torch.Generator], Tensor]
@@ -151,24 +151,6 @@ class EpisodeOutcomes:
 def evaluation_seed(seed: int, scene: str) -> int:
     """The env seed of ``scene``'s episodes: ``seed + SCENES.index(scene)``."""
     return seed + SCENES.index(scene)
-
-
-def seeded_rng(seed: int, device: torch.device) -> AbstractContextManager[None]:
-    """A context in which torch's global RNG (CPU, and ``device`` if it is a GPU) is seeded
-    with ``seed``, restored on exit: a policy that samples from the global RNG gives the same
-    actions on every run, and the caller's RNG stream is left untouched."""
-    if device.type == "cuda":
-        context = torch.random.fork_rng(devices=[device.index or 0], device_type="cuda")
-    else:
-        context = torch.random.fork_rng(devices=[])
-
-    @contextmanager
-    def seeded() -> Iterator[None]:
-        with context:
-            torch.manual_seed(seed)
-            yield
-
-    return seeded()
 
 
 def evaluate_policy(

@@ -17,6 +17,7 @@ from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
+import torch
 from prefect import task
 
 from ledger import Ledger
@@ -99,9 +100,12 @@ def verify_inputs(ledger: Ledger, paths: Iterable[str | os.PathLike[str]]) -> di
 
 
 def make_policy(spec: PreRegistration) -> PolicyAlgorithm:
-    """The spec's policy network for the Toy2D observation and action spaces."""
-    return PolicyAlgorithm(obs_dim=OBS_DIM, action_dim=ACTION_DIM, accel_limit=ACCEL_LIMIT,
-                           **spec.policy.network_config())
+    """The spec's policy network for the Toy2D observation and action spaces, initialised
+    from the campaign seed (so a rerun of the pipeline trains the same policy)."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(spec.seed)
+        return PolicyAlgorithm(obs_dim=OBS_DIM, action_dim=ACTION_DIM,
+                               accel_limit=ACCEL_LIMIT, **spec.policy.network_config())
 
 
 def _load_policy(path: str) -> PolicyAlgorithm:
@@ -180,7 +184,7 @@ def dagger_stage_fn(
     dagger = DAgger(
         policy, ScriptedTeacher(), config, bc_config, ctx.stage_dir("dagger") / "work",
         watchdogs_factory=lambda: DefaultWatchdogRegistry.from_preregistration(
-            spec, "bc", committed_sha256=ctx.prereg_sha256, during_training=True),
+            spec, "dagger", committed_sha256=ctx.prereg_sha256, during_training=True),
         forensics=ctx.forensics("dagger"), on_shard=record_shard,
     ).learn(shard_paths)
     parents = [*hashes.values(), *recorded]  # the BC policy, its shards, the DAgger shards

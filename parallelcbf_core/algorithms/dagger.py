@@ -78,12 +78,12 @@ from parallelcbf_core.data.schema import (
 from parallelcbf_core.data.shards import ShardInfo, shard_path, write_shard
 from parallelcbf_core.envs.factory import EnvFactory, nominal_dim, toy2d_factory
 from parallelcbf_core.envs.scenes import SCENES
-from parallelcbf_core.evaluation import seeded_rng
 from parallelcbf_core.ops.forensics import FailureForensics
 from parallelcbf_core.ops.watchdog import DefaultWatchdogRegistry
 from parallelcbf_core.safety.base import SafetyFilter
 from parallelcbf_core.safety.dual_barrier import DualBarrierCBF
 from parallelcbf_core.safety.wrapper import VectorSafetyWrapper
+from parallelcbf_core.seeding import seeded_rng
 from parallelcbf_core.types import TerminationReason
 
 #: episode ids of one round occupy ``[offset + round * ROUND_ID_STRIDE, ... + num_envs)``

@@ -198,6 +198,11 @@ class DAggerCriteria(_Section):
     )
     epochs_per_round: int = Field(default=5, gt=0, description="BC epochs after each round")
     beta: float = Field(default=0.0, ge=0, le=1, description="probability the teacher drives")
+    max_train_val_ratio: float = Field(
+        default=3.0, gt=1,
+        description="retraining halts when val/train loss exceeds this (the aggregated data "
+        "holds the learner's harder states, so it sits above plain BC's)",
+    )
 
     @model_validator(mode="after")
     def _check(self) -> DAggerCriteria:
@@ -478,6 +483,7 @@ class PreRegistration(_Section):
         elif stage == "dagger":
             if self.dagger is not None:
                 add("dagger-success", "dagger/success_rate", ">=", self.dagger.min_success_rate)
+                add("dagger-rounds", "dagger/rounds", ">=", self.dagger.rounds)
         elif stage == "critic":
             add(
                 "critic-explained-variance", "critic/explained_variance", ">=",

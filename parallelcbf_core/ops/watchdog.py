@@ -219,6 +219,7 @@ class DefaultWatchdogRegistry:
     ) -> DefaultWatchdogRegistry:
         """Watchdogs for ``stage``: its gate criteria, or with ``during_training`` the
         per-update monitors of a training stage (``bc``: NaN, plateau, overfit ratio;
+        ``dagger``: the same over each round's retraining, with DAgger's own ratio;
         ``ppo``: approx KL, clip fraction, collisions). With ``committed_sha256`` the spec
         must still hash to it, else ``SpecMismatchError`` and no watchdog starts."""
         actual = prereg.sha256()
@@ -241,6 +242,14 @@ class DefaultWatchdogRegistry:
                 RatioWatchdog("bc-overfit", "bc/val_loss", "bc/train_loss",
                               bc.max_train_val_ratio),
             ]
+        elif stage == "dagger" and prereg.dagger is not None:
+            bc, dagger = prereg.bc, prereg.dagger
+            watchdogs = [
+                PlateauWatchdog("dagger-plateau", "bc/val_loss", bc.plateau_window,
+                                bc.plateau_min_delta),
+                RatioWatchdog("dagger-overfit", "bc/val_loss", "bc/train_loss",
+                              dagger.max_train_val_ratio),
+            ]
         elif stage == "ppo":
             ppo = prereg.ppo
             watchdogs = [
@@ -251,7 +260,7 @@ class DefaultWatchdogRegistry:
             ]
         else:
             raise ValueError(
-                f"stage {stage!r} has no training monitors (only 'bc' and 'ppo'); "
+                f"stage {stage!r} has no training monitors (only 'bc', 'dagger' and 'ppo'); "
                 f"gate stages are {STAGES}"
             )
         return cls(watchdogs, stage, spec_sha256=actual)

@@ -27,7 +27,8 @@ def training_spec(path: Path, **overrides: Any) -> Path:
     data["policy"].update(hidden_sizes=[32, 32], hidden_size=16, d_model=16, num_heads=2,
                           transformer_layers=1, context=8)
     data["bc"].update(epochs=2, batch_size=128, max_val_loss=10.0, max_train_val_ratio=100.0)
-    data["dagger"].update(rounds=1, num_envs=16, epochs_per_round=1, min_success_rate=0.0)
+    data["dagger"].update(rounds=1, num_envs=16, epochs_per_round=1, min_success_rate=0.0,
+                          max_train_val_ratio=100.0)
     data["critic"].update(num_envs=32, rollout_steps=200, iterations=1, epochs=2,
                           min_explained_variance=-1e9)
     data["ppo"].update(iterations=2, num_envs=16, rollout_steps=16, num_minibatches=2,
