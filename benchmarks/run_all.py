@@ -1,8 +1,9 @@
-"""Run every benchmark (filter, env, ledger, audit, campaign, rollout-state filter); ``--quick``
+"""Run every benchmark (filter, env, ledger, audit, campaign, training, rollout-state filter);
+``--quick``
 for a smoke test.
 
 Run: ``python benchmarks/run_all.py [--quick]`` (or ``make bench``); results land in
-``benchmarks/results/{filter,env,ledger,audit,campaign,rollout_filter}.json``.
+``benchmarks/results/{filter,env,ledger,audit,campaign,training,rollout_filter}.json``.
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ import bench_env
 import bench_filter
 import bench_ledger
 import bench_rollout_filter
+import bench_training
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -37,6 +39,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         ("ledger", bench_ledger),
         ("audit", bench_audit),
         ("campaign", bench_campaign),
+        ("training", bench_training),
     )
     for name, bench in benches:
         print(f"=== {name} ===", flush=True)

@@ -183,3 +183,25 @@ def test_edited_spec_refuses_to_start_watchdogs(tmp_path: Path) -> None:
     edited = PreRegistration.from_yaml(path)
     with pytest.raises(SpecMismatchError, match="refusing to start"):
         DefaultWatchdogRegistry.from_preregistration(edited, "ppo", committed_sha256=sha)
+
+
+def test_dagger_monitors_use_dagger_ratio_and_bc_plateau() -> None:
+    spec = _smoke()
+    assert spec.dagger is not None
+    registry = DefaultWatchdogRegistry.from_preregistration(spec, "dagger", during_training=True)
+    ratio = spec.dagger.max_train_val_ratio
+    assert ratio > spec.bc.max_train_val_ratio  # DAgger's aggregated data sits higher
+    between = (spec.bc.max_train_val_ratio + ratio) / 2
+    assert registry.update({"bc/train_loss": 0.1, "bc/val_loss": 0.1 * between}, 0) == []
+    events = registry.update({"bc/train_loss": 0.1, "bc/val_loss": 0.1 * ratio * 1.01}, 1)
+    assert [e.watchdog for e in events] == ["dagger-overfit"]
+
+
+def test_dagger_gate_requires_every_round() -> None:
+    spec = _smoke()
+    assert spec.dagger is not None
+    ok = {"dagger/success_rate": 1.0, "dagger/rounds": spec.dagger.rounds}
+    assert spec.evaluate(ok, "dagger").passed
+    short = dict(ok, **{"dagger/rounds": spec.dagger.rounds - 1})
+    assert [f.criterion.name for f in spec.evaluate(short, "dagger").failures] == [
+        "dagger-rounds"]
