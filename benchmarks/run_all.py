@@ -1,6 +1,5 @@
 """Run every benchmark (filter, env, ledger, audit, campaign, training, rollout-state filter);
-``--quick``
-for a smoke test.
+``--quick`` for a smoke test.
 
 Run: ``python benchmarks/run_all.py [--quick]`` (or ``make bench``); results land in
 ``benchmarks/results/{filter,env,ledger,audit,campaign,training,rollout_filter}.json``.
