@@ -12,6 +12,7 @@ from rich.table import Table
 
 from flows.errors import EXIT_HALTED, cli_errors, err_console
 from flows.ledger_cli import ledger_app
+from flows.report_cli import report
 from flows.run_cli import run_app
 from parallelcbf_core.envs.scenes import SCENES
 from parallelcbf_core.evaluation import POLICIES, filtered_rollout
@@ -33,6 +34,7 @@ prereg_app = typer.Typer(
 app.add_typer(prereg_app, name="prereg")
 app.add_typer(ledger_app, name="ledger")
 app.add_typer(run_app, name="run")
+app.command("report")(report)
 
 RUNS_DIR_OPTION = typer.Option(
     Path("runs"), "--runs-dir", help="Directory holding the ledger, shards, checkpoints, reports."

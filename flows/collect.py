@@ -25,6 +25,13 @@ from tasks import progress
 from tasks.artifacts import publish_markdown, publish_table
 from tasks.collect import ShardPlan, collect_shard, dataset_dir, plan_shards
 from tasks.gate import GateContext, GateHalted, gate
+from tasks.plots import (
+    plot_barriers,
+    plot_trajectories,
+    plot_yields,
+    publish_plots,
+    record_plots,
+)
 from tasks.prereg import CommittedSpec, commit_spec
 from tasks.runs import check_runs_dir, code_version, run_finished
 from tasks.yields import yield_markdown, yield_metrics, yield_table
@@ -162,6 +169,15 @@ def _collect(
             metadata={"passed": report.passed, "failed_checks": report.failed_checks},
         )
     publish_markdown("audit-report", report.to_markdown(), f"Dataset audit of {spec.name}")
+
+    plots_dir = report_dir / "plots"
+    plots = [
+        plot_yields(rows, plots_dir / "yields.png", spec.predicted_yield.tolerance_pp),
+        plot_barriers(shard_paths, plots_dir / "barriers.png"),
+        plot_trajectories(shard_paths, plots_dir / "trajectories.png"),
+    ]
+    record_plots(runs_dir, run_id, "collect", plots, [done[p.path]["sha256"] for p in plans])
+    publish_plots(runs_dir, plots, f"Collection plots of {spec.name}")
 
     dataset_sha = _dataset_digest([done[p.path]["sha256"] for p in plans])
     context = GateContext(

@@ -19,6 +19,7 @@ from prefect.runtime import flow_run
 from flows.collect import publish_ledger_head
 from ledger import Ledger
 from tasks.gate import GateContext, GateHalted, gate
+from tasks.plots import plot_bc, plot_ppo, publish_plots, record_plots
 from tasks.prereg import commit_spec
 from tasks.runs import check_runs_dir, code_version, run_finished
 from tasks.train import (
@@ -86,6 +87,13 @@ def train_flow(campaign: str, runs_dir: str = "runs") -> dict[str, Any]:
     status = "failed"
     results: dict[str, Any] = {}
 
+    plots_dir = Path(runs_dir) / "reports" / run_id / "plots"
+
+    def plot(stage: str, plotter: Any) -> None:
+        path = plotter(results[stage]["history"], plots_dir / f"{stage}.png")
+        record_plots(runs_dir, run_id, stage, [path], [results[stage]["policy_sha256"]])
+        publish_plots(runs_dir, [path], f"{stage} plots of {spec.name}")
+
     def run(stage: str, task: Any, *args: Any) -> str:
         started = time.perf_counter()
         results[stage] = {**task(ctx, *args), "seconds": time.perf_counter() - started}
@@ -94,10 +102,12 @@ def train_flow(campaign: str, runs_dir: str = "runs") -> dict[str, Any]:
 
     try:
         policy = run("bc", bc_stage, shards)
+        plot("bc", plot_bc)
         if spec.dagger is not None and spec.dagger.rounds > 0:
             policy = run("dagger", dagger_stage, policy, shards)
         policy = run("critic", critic_stage, policy)
         policy = run("ppo", ppo_stage, policy)
+        plot("ppo", plot_ppo)
         run("stage0", stage0_stage, policy)
         status = "completed"
     except GateHalted:

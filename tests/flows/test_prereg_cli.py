@@ -59,11 +59,11 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path: Path) -> None:
     malformed.write_text("name: smoke\ncurriculum: {total_attempts: 10\n")
     unknown = tmp_path / "unknown.yaml"
     data = yaml.safe_load((CAMPAIGNS / "smoke.yaml").read_text())
-    data["ppo"]["learning_rate"] = 3e-4
+    data["ppo"]["lerning_rate"] = 3e-4  # a typo: unknown fields are refused
     unknown.write_text(yaml.safe_dump(data))
     cases = {
         malformed: "not valid YAML",
-        unknown: "ppo.learning_rate: Extra inputs are not permitted",
+        unknown: "ppo.lerning_rate: Extra inputs are not permitted",
         tmp_path / "missing.yaml": "no such campaign spec file",
     }
     for spec, message in cases.items():
