@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo safety-demo test test-fast lint typecheck bench clean
+.PHONY: demo safety-demo test test-fast lint typecheck bench server serve clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -31,6 +31,16 @@ test: lint typecheck
 
 test-fast: $(STAMP)
 	$(VENV)/bin/pytest -q -m "not slow"
+
+# a local Prefect server (its SQLite database in ./.prefect, beside the project, so another
+# Prefect install's ~/.prefect never gets in the way) with its dashboard on http://127.0.0.1:4200
+server: $(STAMP)
+	PREFECT_HOME=$(CURDIR)/.prefect PREFECT_SERVER_ANALYTICS_ENABLED=false DO_NOT_TRACK=1 \
+		$(VENV)/bin/prefect server start --host 127.0.0.1 --port 4200
+
+# serve the scheduled deployments (nightly smoke, weekly paper) against that server
+serve: $(STAMP)
+	PREFECT_API_URL=http://127.0.0.1:4200/api DO_NOT_TRACK=1 $(PY) deployments/serve.py
 
 bench: $(STAMP)
 	$(PY) benchmarks/run_all.py
