@@ -58,22 +58,16 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import torch
-from torch import Tensor
 
 from parallelcbf_core.algorithms.base import Algorithm, load
 from parallelcbf_core.algorithms.bc import BCConfig, BehaviorCloning
 from parallelcbf_core.algorithms.policies import PolicyAlgorithm
+from parallelcbf_core.data.episodes import episode_table, outcome_counts
 from parallelcbf_core.data.integrity import (
     atomic_write_json,
     canonical_json,
     sha256_bytes,
     sha256_file,
-)
-from parallelcbf_core.data.schema import (
-    action_columns,
-    nominal_columns,
-    obs_columns,
-    shard_arrow_schema,
 )
 from parallelcbf_core.data.shards import ShardInfo, shard_path, write_shard
 from parallelcbf_core.envs.factory import EnvFactory, nominal_dim, toy2d_factory
@@ -258,45 +252,17 @@ def relabelled_rollout(
             if progress is not None:
                 progress(int(ended_cpu.sum()))
 
-    # rows of each episode, contiguous and in step order: (N, T) masked by t < length
-    steps = torch.arange(t)
-    valid = (steps.unsqueeze(0) < length.unsqueeze(1)).numpy()
-
-    def rows(buf: Tensor) -> np.ndarray:
-        out: np.ndarray = buf[:t].transpose(0, 1).numpy()[valid]
-        return out
-
-    obs_rows, label_rows, nominal_rows = rows(obs_buf), rows(label_buf), rows(nominal_buf)
-    scalars, flags = rows(scalar_buf), rows(flag_buf)
-    episode = np.repeat(np.arange(n, dtype=np.int64), length.numpy())
-    columns: dict[str, np.ndarray] = {
-        "episode_id": episode + first_episode_id,
-        "t": np.broadcast_to(steps.numpy().astype(np.int32), (n, t))[valid],
-    }
-    columns.update({c: obs_rows[:, i] for i, c in enumerate(obs_columns(obs_dim))})
-    columns.update({c: label_rows[:, i] for i, c in enumerate(action_columns(dim))})
-    columns.update({c: nominal_rows[:, i] for i, c in enumerate(nominal_columns(dim))})
-    columns.update(
-        {
-            "reward": scalars[:, 0],
-            "terminated": flags[:, 0],
-            "truncated": flags[:, 1],
-            "termination_reason": rows(reason_buf),
-            "intervened": flags[:, 2],
-            "fallback": flags[:, 3],
-            "h_hard": scalars[:, 1],
-            "h_soft": scalars[:, 2],
-            "accepted": np.ones(episode.size, dtype=np.bool_),
-        }
+    table = episode_table(
+        obs=obs_buf, action=label_buf, nominal=nominal_buf, scalars=scalar_buf,
+        flags=flag_buf, reason=reason_buf, length=length, steps=t,
+        first_episode_id=first_episode_id, scene=scene,
+        accepted=np.ones(n, dtype=np.bool_),  # every relabelled state is training data
     )
-    schema = shard_arrow_schema(obs_dim, dim, scene=scene)
-    table = pa.table({name: columns[name] for name in schema.names}, schema=schema)
-    counts = torch.bincount(final_reason, minlength=len(TerminationReason))
     return RelabelledRollout(
         table=table,
         scene=scene,
         episodes=n,
-        outcomes={r.name.lower(): int(counts[r]) for r in TerminationReason if r},
+        outcomes=outcome_counts(final_reason),
         env_steps=int(length.sum()),
     )
 

@@ -12,18 +12,12 @@ from __future__ import annotations
 from collections.abc import Callable
 from dataclasses import dataclass
 
-import numpy as np
 import pyarrow as pa
 import torch
 
 from parallelcbf_core.algorithms.base import Algorithm
 from parallelcbf_core.algorithms.teacher import ScriptedTeacher
-from parallelcbf_core.data.schema import (
-    action_columns,
-    nominal_columns,
-    obs_columns,
-    shard_arrow_schema,
-)
+from parallelcbf_core.data.episodes import episode_table, outcome_counts
 from parallelcbf_core.envs.factory import EnvFactory, nominal_dim, toy2d_factory
 from parallelcbf_core.safety.base import SafetyFilter
 from parallelcbf_core.safety.dual_barrier import DualBarrierCBF
@@ -111,42 +105,13 @@ def collect_episodes(
         if progress is not None:
             progress(int(ended.sum()))
 
-    # rows of each episode, contiguous and in step order: (N, T) masked by t < length
-    steps = torch.arange(t)
-    valid = (steps.unsqueeze(0) < length.unsqueeze(1)).numpy()  # (N, T)
-
-    def rows(buf: torch.Tensor) -> np.ndarray:
-        out: np.ndarray = buf[:t].transpose(0, 1).numpy()[valid]
-        return out
-
-    obs_rows, action_rows, nominal_rows = rows(obs_buf), rows(action_buf), rows(nominal_buf)
-    scalars, flags = rows(scalar_buf), rows(flag_buf)
     success = (final_reason == TerminationReason.SUCCESS).numpy()
-    episode = np.repeat(np.arange(n, dtype=np.int64), length.numpy())
-    columns: dict[str, np.ndarray] = {
-        "episode_id": episode + first_episode_id,
-        "t": np.broadcast_to(steps.numpy().astype(np.int32), (n, t))[valid],
-    }
-    columns.update({c: obs_rows[:, i] for i, c in enumerate(obs_columns(obs_dim))})
-    columns.update({c: action_rows[:, i] for i, c in enumerate(action_columns(dim))})
-    columns.update({c: nominal_rows[:, i] for i, c in enumerate(nominal_columns(dim))})
-    columns.update(
-        {
-            "reward": scalars[:, 0],
-            "terminated": flags[:, 0],
-            "truncated": flags[:, 1],
-            "termination_reason": rows(reason_buf),
-            "intervened": flags[:, 2],
-            "fallback": flags[:, 3],
-            "h_hard": scalars[:, 1],
-            "h_soft": scalars[:, 2],
-            "accepted": success[episode],
-        }
+    table = episode_table(
+        obs=obs_buf, action=action_buf, nominal=nominal_buf, scalars=scalar_buf,
+        flags=flag_buf, reason=reason_buf, length=length, steps=t,
+        first_episode_id=first_episode_id, scene=scene, accepted=success,
     )
-    schema = shard_arrow_schema(obs_dim, dim, scene=scene)
-    table = pa.table({name: columns[name] for name in schema.names}, schema=schema)
-    counts = torch.bincount(final_reason, minlength=len(TerminationReason))
-    outcomes = {r.name.lower(): int(counts[r]) for r in TerminationReason if r}
+    outcomes = outcome_counts(final_reason)
     return CollectionResult(
         table=table,
         scene=scene,
