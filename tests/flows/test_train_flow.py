@@ -10,37 +10,11 @@ from typing import Any
 
 import pytest
 import yaml
-from collect_support import CAMPAIGNS
+from collect_support import training_spec
 
 from ledger import Ledger
 
 pytestmark = pytest.mark.usefixtures("prefect_harness")
-
-
-def training_spec(path: Path, **overrides: Any) -> Path:
-    """A tiny collection (120 attempts) with tiny training stages and lenient gates: the
-    plumbing under test, not the policy's quality (``make demo`` shows that)."""
-    data = yaml.safe_load((CAMPAIGNS / "smoke.yaml").read_text())
-    data["name"] = "tiny-train"
-    data["curriculum"].update(total_attempts=120, shard_attempts=60)
-    data["audit"]["scene_tolerance"] = 0.05
-    data["policy"].update(hidden_sizes=[32, 32], hidden_size=16, d_model=16, num_heads=2,
-                          transformer_layers=1, context=8)
-    data["bc"].update(epochs=2, batch_size=128, max_val_loss=10.0, max_train_val_ratio=100.0)
-    data["dagger"].update(rounds=1, num_envs=16, epochs_per_round=1, min_success_rate=0.0,
-                          max_train_val_ratio=100.0)
-    data["critic"].update(num_envs=32, rollout_steps=200, iterations=1, epochs=2,
-                          min_explained_variance=-1e9)
-    data["ppo"].update(iterations=2, num_envs=16, rollout_steps=16, num_minibatches=2,
-                       update_epochs=1, min_success_rate=0.0, max_approx_kl=10.0,
-                       max_clip_fraction=1.0)
-    data["stage0"].update(episodes={"open": 8, "single": 8}, report_episodes={"multi": 4},
-                          min_success_rate=0.0)
-    for key, value in overrides.items():
-        section, field = key.split("__")
-        data[section][field] = value
-    path.write_text(yaml.safe_dump(data))
-    return path
 
 
 @pytest.fixture(scope="module")
