@@ -22,7 +22,7 @@ from ledger import Ledger
 from parallelcbf_core.data.integrity import sha256_file
 from parallelcbf_core.ops.audit import DatasetAudit
 from tasks import progress
-from tasks.artifacts import publish_markdown, publish_table
+from tasks.artifacts import RunProgressArtifact, publish_markdown, publish_table
 from tasks.collect import ShardPlan, collect_shard, dataset_dir, plan_shards
 from tasks.gate import GateContext, GateHalted, gate
 from tasks.plots import (
@@ -34,6 +34,7 @@ from tasks.plots import (
 )
 from tasks.prereg import CommittedSpec, commit_spec
 from tasks.runs import check_runs_dir, code_version, run_finished
+from tasks.summary import publish_run_summary
 from tasks.yields import yield_markdown, yield_metrics, yield_table
 
 
@@ -95,6 +96,7 @@ def collect_flow(
     finally:
         run_finished(ledger, run_id, status)
         publish_ledger_head(ledger)
+        publish_run_summary(ledger, run_id)
     return summary
 
 
@@ -126,24 +128,27 @@ def _collect(
             done[plan.path] = {**plan.as_dict(), **reusable[stored]["metadata"],
                                "sha256": reusable[stored]["sha256"]}
     missing: list[ShardPlan] = [p for p in plans if p.path not in done]
-    progress.plan(plans, reused=[done[p.path] for p in plans if p.path in done])
-    logger.info(
-        "campaign %s (%s): %d shards, %d reused from the ledger, %d to collect",
-        spec.name, sha[:12], len(plans), len(done), len(missing),
-    )
-    futures: list[PrefectFuture[dict[str, Any]]] = [
-        collect_shard.submit(p.as_dict(), runs_dir, teacher_path) for p in missing
-    ]
-    for future in as_completed(futures):
-        meta = future.result()
-        with ledger.writer() as writer:  # recorded as it lands: a crash loses no finished shard
-            writer.record_artifact(
-                Path(runs_dir) / meta["path"], "shard", sha256=meta["sha256"],
-                rows=meta["rows"], run_id=run_id, stage="collect", parents=[sha],
-                metadata=_shard_metadata(meta, sha),
-            )
-        done[meta["path"]] = meta
-        progress.shard_done(meta)
+    tracker = RunProgressArtifact("collect-progress", f"Episodes collected for {spec.name}")
+    with progress.listening(tracker):
+        progress.plan(plans, reused=[done[p.path] for p in plans if p.path in done])
+        logger.info(
+            "campaign %s (%s): %d shards, %d reused from the ledger, %d to collect",
+            spec.name, sha[:12], len(plans), len(done), len(missing),
+        )
+        futures: list[PrefectFuture[dict[str, Any]]] = [
+            collect_shard.submit(p.as_dict(), runs_dir, teacher_path) for p in missing
+        ]
+        for future in as_completed(futures):
+            meta = future.result()
+            with ledger.writer() as writer:  # recorded as it lands: a crash loses no shard
+                writer.record_artifact(
+                    Path(runs_dir) / meta["path"], "shard", sha256=meta["sha256"],
+                    rows=meta["rows"], run_id=run_id, stage="collect", parents=[sha],
+                    metadata=_shard_metadata(meta, sha),
+                )
+            done[meta["path"]] = meta
+            progress.shard_done(meta)
+    tracker.finish()
 
     shards = [done[p.path] for p in plans]
     rows = yield_table(spec, shards)

@@ -47,8 +47,9 @@ def _quiet_prefect_defaults() -> None:
     os.environ.setdefault("PREFECT_LOGGING_LEVEL", "CRITICAL")
 
 
-class BucketProgress:
-    """Episodes collected per bucket, as rich progress bars."""
+class RunProgressBars:
+    """Rich progress bars: episodes collected per bucket, and units of work per training
+    stage (epochs, DAgger shards, iterations)."""
 
     def __init__(self, progress: Progress) -> None:
         self.progress = progress
@@ -77,6 +78,12 @@ class BucketProgress:
     def shard_done(self, meta: Mapping[str, Any]) -> None:
         self.finished[meta["bucket"]] += int(meta["attempted"])
         self._show(meta["bucket"])
+
+    def training(self, stage: str, done: int, total: int) -> None:
+        key = f"train {stage}"
+        if key not in self.bars:
+            self.bars[key] = self.progress.add_task(key, total=total)
+        self.progress.update(self.bars[key], completed=done, total=total)
 
     def _show(self, bucket: str) -> None:
         done = max(self.live[bucket], self.finished[bucket])
@@ -145,8 +152,8 @@ def _run(flow_name: str, campaign: Path, runs_dir: Path, runner: str, workers: i
                TimeElapsedColumn())
     collected: Mapping[str, Any] | None = None
     trained: Mapping[str, Any] | None = None
-    with Progress(*columns, console=console, transient=False) as bars:
-        progress_hooks.listen(BucketProgress(bars))
+    with Progress(*columns, console=console, transient=False) as bars, \
+            progress_hooks.listening(RunProgressBars(bars)):
         try:
             if flow_name == "collect":
                 from flows.collect import collect_flow
@@ -175,8 +182,6 @@ def _run(flow_name: str, campaign: Path, runs_dir: Path, runner: str, workers: i
             bars.stop()
             err_console.print(f"[red]refused[/red]: {refused}")
             raise typer.Exit(EXIT_HALTED) from None
-        finally:
-            progress_hooks.listen(None)
     elapsed = time.perf_counter() - started
     summary: Mapping[str, Any] = collected or trained or {}
     if collected is not None:

@@ -18,10 +18,13 @@ from prefect.runtime import flow_run
 
 from flows.collect import publish_ledger_head
 from ledger import Ledger
+from tasks import progress
+from tasks.artifacts import RunProgressArtifact
 from tasks.gate import GateContext, GateHalted, gate
 from tasks.plots import plot_bc, plot_ppo, publish_plots, record_plots
 from tasks.prereg import commit_spec
 from tasks.runs import check_runs_dir, code_version, run_finished
+from tasks.summary import publish_run_summary
 from tasks.train import (
     StageContext,
     bc_stage,
@@ -97,18 +100,24 @@ def train_flow(campaign: str, runs_dir: str = "runs") -> dict[str, Any]:
     def run(stage: str, task: Any, *args: Any) -> str:
         started = time.perf_counter()
         results[stage] = {**task(ctx, *args), "seconds": time.perf_counter() - started}
+        progress.training(stage, 1, 1)
         _gate(stage, results[stage], ctx, stage)
         return str(results[stage]["policy_path"])
 
+    with_dagger = spec.dagger is not None and spec.dagger.rounds > 0
+    stages = ["bc", *(["dagger"] if with_dagger else []), "critic", "ppo", "stage0"]
+    tracker = RunProgressArtifact("train-progress", f"Training stages of {spec.name}", stages)
     try:
-        policy = run("bc", bc_stage, shards)
-        plot("bc", plot_bc)
-        if spec.dagger is not None and spec.dagger.rounds > 0:
-            policy = run("dagger", dagger_stage, policy, shards)
-        policy = run("critic", critic_stage, policy)
-        policy = run("ppo", ppo_stage, policy)
-        plot("ppo", plot_ppo)
-        run("stage0", stage0_stage, policy)
+        with progress.listening(tracker):
+            policy = run("bc", bc_stage, shards)
+            plot("bc", plot_bc)
+            if with_dagger:
+                policy = run("dagger", dagger_stage, policy, shards)
+            policy = run("critic", critic_stage, policy)
+            policy = run("ppo", ppo_stage, policy)
+            plot("ppo", plot_ppo)
+            run("stage0", stage0_stage, policy)
+        tracker.finish()
         status = "completed"
     except GateHalted:
         status = "halted"
@@ -116,6 +125,7 @@ def train_flow(campaign: str, runs_dir: str = "runs") -> dict[str, Any]:
     finally:
         run_finished(ledger, run_id, status)
         publish_ledger_head(ledger)
+        publish_run_summary(ledger, run_id)
     logger.info("campaign %s trained: Stage-0 success %.1f %%", spec.name,
                 100 * results["stage0"]["metrics"]["stage0/success_rate"])
     return {"run_id": run_id, "campaign": spec.name, "prereg_sha256": sha,

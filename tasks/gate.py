@@ -116,7 +116,7 @@ def gate_fn(
             dump = forensics.dump(
                 f"gate {name} halted: {reason}", extra={"gate": name, "criteria": rows}
             )
-            dump_path = dump.path
+            dump_path = str(dump.path)
             writer.record_artifact(
                 dump.path, "forensics", sha256=dump.sha256, run_id=context.run_id, stage=name,
                 parents=[context.prereg_sha256], metadata={"gate": name, "reason": reason},

@@ -16,6 +16,7 @@ import math
 import os
 import re
 from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
 from html import escape
 from pathlib import Path
 from typing import Any
@@ -77,31 +78,53 @@ def _verified_plot(ledger: Ledger, row: Mapping[str, Any]) -> bytes:
     return data
 
 
-def _yields(ledger: Ledger, run: Mapping[str, Any]) -> tuple[list[dict[str, Any]], str]:
+def _yields(ledger: Ledger, run: Mapping[str, Any]) -> tuple[list[dict[str, Any]], str | None]:
     """The run's own yield rows; for a run that recorded none (training), those of the latest
-    collection of the same spec."""
+    collection of the same spec, with that collection's run id."""
     columns = ("bucket, attempts, accepted, observed_yield, predicted_yield, delta_pp, "
                "delta_sigma, run_id")
     rows = ledger.query(f"SELECT {columns} FROM yields WHERE run_id = ? ORDER BY seq",
                         [run["run_id"]]).to_pylist()
     if rows or not run.get("prereg_sha256"):
-        return rows, ""
+        return rows, None
     rows = ledger.query(
         f"SELECT {columns} FROM yields WHERE prereg_sha256 = ? AND run_id = ("
         "SELECT run_id FROM yields WHERE prereg_sha256 = ? ORDER BY seq DESC LIMIT 1) "
         "ORDER BY seq", [run["prereg_sha256"], run["prereg_sha256"]]).to_pylist()
-    note = (f"<p>From collection run <code>{escape(str(rows[0]['run_id']))}</code> of the same "
-            "spec.</p>\n") if rows else ""
-    return rows, note
+    return rows, (str(rows[0]["run_id"]) if rows else None)
 
 
-def render_report(ledger: Ledger, run_id: str) -> str:
-    """The report's HTML (raises ReportError for an unknown run or a plot that fails)."""
+@dataclass(frozen=True)
+class RunRecord:
+    """Everything the ledger holds about one run, as plain rows (the report's and the
+    dashboard summary's single source)."""
+
+    run: dict[str, Any]
+    gates: list[dict[str, Any]]
+    evaluations: list[dict[str, Any]]
+    artifacts: list[dict[str, Any]]
+    yields: list[dict[str, Any]]
+    #: the collection run the yields come from, when it is not this run
+    yields_from: str | None
+
+    @property
+    def status(self) -> str:
+        return str(self.run["status"])
+
+    @property
+    def halting_gates(self) -> list[dict[str, Any]]:
+        """The failed criteria of a halted run (empty otherwise)."""
+        if self.status != "halted":
+            return []
+        return [g for g in self.gates if not g["passed"]]
+
+
+def load_run(ledger: Ledger, run_id: str) -> RunRecord:
+    """The run's rows from the ledger's views (raises ReportError for an unknown run)."""
     runs = ledger.query("SELECT * FROM runs WHERE run_id = ?", [run_id]).to_pylist()
     if not runs:
         raise ReportError(f"no run {run_id!r} in the ledger {ledger.path}")
     run = runs[-1]
-    status = str(run["status"])
     gates = ledger.query(
         "SELECT stage, metric, value, op, threshold, passed, message FROM gates "
         "WHERE run_id = ? ORDER BY seq", [run_id]).to_pylist()
@@ -111,9 +134,20 @@ def render_report(ledger: Ledger, run_id: str) -> str:
     artifacts = ledger.query(
         "SELECT kind, stage, path, bytes, rows, sha256, created_at FROM artifacts "
         "WHERE run_id = ? ORDER BY seq", [run_id]).to_pylist()
+    yields, yields_from = _yields(ledger, run)
+    return RunRecord(run, gates, evaluations, artifacts, yields, yields_from)
+
+
+def render_report(ledger: Ledger, run_id: str) -> str:
+    """The report's HTML (raises ReportError for an unknown run or a plot that fails)."""
+    record = load_run(ledger, run_id)
+    run, status, gates = record.run, record.status, record.gates
+    evaluations, artifacts = record.evaluations, record.artifacts
     plots = [a for a in artifacts if a["kind"] == "plot"]
     images = [(a, _verified_plot(ledger, a)) for a in plots]  # all verified before rendering
-    yields, yields_note = _yields(ledger, run)
+    yields = record.yields
+    yields_note = (f"<p>From collection run <code>{escape(record.yields_from)}</code> of the "
+                   "same spec.</p>\n") if record.yields_from else ""
 
     halted = status == "halted"
 
@@ -133,6 +167,10 @@ def render_report(ledger: Ledger, run_id: str) -> str:
         f"<title>{escape(title)}</title><style>{_STYLE}</style></head><body>",
         f"<h1>{escape(title)}</h1>",
         f"<p>Status: <span class=\"status-{escape(status)}\">{escape(status)}</span></p>",
+        *[f"<p class=\"status-halted\">Halted by the {escape(str(g['stage']))} gate: "
+          f"<code>{escape(str(g['metric']))}</code> = {escape(_text(g['value']))}, needs "
+          f"{escape(str(g['op']))} {escape(_text(g['threshold']))} "
+          f"({escape(str(g['message']))})</p>" for g in record.halting_gates],
         f"<p>Spec (pre-registration) SHA-256: <code>{escape(_text(run['prereg_sha256']))}"
         "</code></p>",
         "<h2>Run</h2>",

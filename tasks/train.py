@@ -33,6 +33,7 @@ from parallelcbf_core.evaluation import evaluate_policy
 from parallelcbf_core.ops.forensics import FailureForensics
 from parallelcbf_core.ops.prereg import PreRegistration
 from parallelcbf_core.ops.watchdog import DefaultWatchdogRegistry
+from tasks import progress
 from tasks.artifacts import publish_table
 
 OBS_DIM, ACTION_DIM = 42, 2
@@ -132,6 +133,20 @@ def _plain(history: Sequence[Mapping[str, Any]]) -> list[dict[str, float]]:
             for row in history]
 
 
+def _units(stage: str, total: int) -> Callable[..., None]:
+    """A progress callback that counts one unit of ``stage`` per call (an epoch, a shard, an
+    iteration), for the CLI's bars and the dashboard's progress artifact."""
+    done = 0
+    progress.training(stage, 0, total)
+
+    def step(*_: Any) -> None:
+        nonlocal done
+        done += 1
+        progress.training(stage, min(done, total), total)
+
+    return step
+
+
 def bc_stage_fn(ctx: StageContext, shard_paths: Sequence[str]) -> dict[str, Any]:
     """Behaviour cloning on the accepted episodes of the audited shards."""
     spec = ctx.spec()
@@ -145,7 +160,8 @@ def bc_stage_fn(ctx: StageContext, shard_paths: Sequence[str]) -> dict[str, Any]
                       weight_decay=s.weight_decay, val_fraction=s.val_fraction,
                       window_budget=s.window_budget, grad_clip=s.grad_clip, seed=spec.seed)
     bc = BehaviorCloning(policy, config, ctx.stage_dir("bc") / "checkpoints",
-                         watchdogs=monitors, forensics=ctx.forensics("bc")).learn(shard_paths)
+                         watchdogs=monitors, forensics=ctx.forensics("bc"),
+                         progress=_units("bc", s.epochs)).learn(shard_paths)
     path, sha = _record_policy(ctx, policy, "bc", [*hashes.values(), ctx.prereg_sha256],
                                {"backbone": spec.policy.backbone, **bc.metrics()})
     return {"stage": "bc", "metrics": bc.metrics(), "history": _plain(bc.history),
@@ -170,6 +186,7 @@ def dagger_stage_fn(
                           epochs_per_round=d.epochs_per_round, seed=spec.seed, beta=d.beta)
     ledger = ctx.ledger()
     recorded: list[str] = []
+    shard_landed = _units("dagger", d.rounds * sum(w > 0 for w in d.scenes.values()))
 
     def record_shard(info: Any, round_index: int) -> None:
         with ledger.writer() as writer:
@@ -180,6 +197,7 @@ def dagger_stage_fn(
                           "round": round_index, "episodes": info.episodes, "dagger": True},
             )
         recorded.append(info.sha256)
+        shard_landed()
 
     dagger = DAgger(
         policy, ScriptedTeacher(), config, bc_config, ctx.stage_dir("dagger") / "work",
@@ -203,7 +221,7 @@ def critic_stage_fn(ctx: StageContext, policy_path: str) -> dict[str, Any]:
                           iterations=c.iterations, epochs=c.epochs, batch_size=c.batch_size,
                           learning_rate=c.learning_rate, gamma=c.gamma, gae_lambda=c.gae_lambda,
                           scenes=dict(c.scenes), seed=spec.seed)
-    result = warmup_critic(policy, config)
+    result = warmup_critic(policy, config, progress=_units("critic", c.iterations))
     metrics = result.metrics()
     path, sha = _record_policy(ctx, policy, "critic", [hashes[policy_path]], metrics)
     return {"stage": "critic", "metrics": metrics, "history": [],
@@ -233,7 +251,8 @@ def ppo_stage_fn(ctx: StageContext, policy_path: str) -> dict[str, Any]:
     )
     extra = {} if ppo_env_factory is None else {"make_env": ppo_env_factory}
     ppo = KLAnchoredPPO(policy, anchor, config, ctx.stage_dir("ppo") / "checkpoints",
-                        watchdogs=monitors, forensics=ctx.forensics("ppo"), **extra).learn()
+                        watchdogs=monitors, forensics=ctx.forensics("ppo"),
+                        progress=_units("ppo", p.iterations), **extra).learn()
     metrics = {**ppo.metrics(), "ppo/monitor_halts": float(len(monitors.events))}
     path, sha = _record_policy(ctx, policy, "ppo", [hashes[policy_path]], metrics)
     return {"stage": "ppo", "metrics": metrics, "history": _plain(ppo.history),

@@ -58,3 +58,17 @@ def training_spec(path: Path, name: str = "tiny-train", **overrides: Any) -> Pat
         data[section][field] = value
     path.write_text(yaml.safe_dump(data))
     return path
+
+
+def latest_artifact(key: str) -> Any:
+    """The newest Prefect artifact under ``key`` on the current API (the test harness)."""
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterKey
+    from prefect.client.schemas.sorting import ArtifactSort
+
+    with get_client(sync_client=True) as client:
+        found = client.read_artifacts(
+            artifact_filter=ArtifactFilter(key=ArtifactFilterKey(any_=[key])),
+            sort=ArtifactSort.CREATED_DESC, limit=1)
+    assert found, f"no artifact {key!r}"
+    return found[0]

@@ -9,7 +9,7 @@ from typing import Any
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
-from collect_support import training_spec
+from collect_support import latest_artifact, training_spec
 from typer.testing import CliRunner
 
 from ledger import Ledger
@@ -126,6 +126,16 @@ def test_collect_and_train_then_report(tmp_path: Path) -> None:
                           "AND stage = 'collect'").column(0).to_pylist()
     assert all((plots[0]["sha256"], s) in edges for s in shards)
 
+    # the dashboard: each flow's summary and progress, built from the same ledger
+    train_summary = latest_artifact("train-summary")
+    assert str(train_summary.flow_run_id) == trained["run_id"]
+    assert train_summary.data.startswith("# train run of `tiny-report`: completed")
+    assert "| stage0 | open | 8 |" in train_summary.data
+    assert f"From collection run `{collected['run_id']}`" in train_summary.data
+    assert "| bc | bc/val_loss |" in train_summary.data
+    assert latest_artifact("train-progress").data == 100.0
+    assert "| audit | audit/failed_checks | 0 |" in latest_artifact("collect-summary").data
+
     runner = CliRunner()
     for run_id, expected in ((collected["run_id"], 3), (trained["run_id"], 2)):
         result = runner.invoke(app, ["report", run_id, "--runs-dir", str(runs)])
@@ -162,5 +172,7 @@ def test_report_highlights_the_halting_gate_and_escapes_text(tmp_path: Path) -> 
         w.record_run_finished("run-9", "halted")
     html = write_report(tmp_path, "run-9").read_text()
     assert html.count('<tr class="halt">') == 1
+    assert ("Halted by the bc gate: <code>bc/train_val_ratio</code> = inf, needs &lt;= 3 "
+            "(&lt;script&gt;alert(1)&lt;/script&gt;)") in html
     assert "<script>" not in html and "&lt;script&gt;" in html and "&lt;camp&gt;" in html
     assert "a" * 64 in html and "<p><em>none recorded</em></p>" in html

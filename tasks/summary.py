@@ -1,0 +1,107 @@
+"""The dashboard's per-run summary: one markdown artifact built from the ledger alone.
+
+It holds what a user opens a run for: the spec hash, the yield table, the audit report, each
+gate's verdict (metric, value, threshold), the Stage-0 breakdown, the plots and the ledger head.
+A halted run leads with the gate that halted it and why. Published under a stable key per flow
+(``collect-summary``, ``train-summary``) so the dashboard shows its history across runs.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+from ledger import Ledger
+from parallelcbf_core.data.integrity import sha256_file
+from parallelcbf_core.ops.audit import AuditReport
+from tasks.artifacts import publish_markdown
+from tasks.report import RunRecord, load_run
+
+
+def _cell(value: Any) -> str:
+    if value is None:
+        return "—"
+    if isinstance(value, bool):
+        return "pass" if value else "**halt**"
+    if isinstance(value, float):
+        return "NaN" if math.isnan(value) else f"{value:.6g}"
+    return str(value).replace("|", "\\|").replace("\n", " ")
+
+
+def _table(rows: Sequence[Mapping[str, Any]], columns: Sequence[str]) -> str:
+    if not rows:
+        return "_none recorded_\n"
+    lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
+    lines += ["| " + " | ".join(_cell(r.get(c)) for c in columns) + " |" for r in rows]
+    return "\n".join(lines) + "\n"
+
+
+def _audit(ledger: Ledger, record: RunRecord) -> str:
+    """The run's audit report, or for a training run that of the collection it trains on;
+    shown only if its file still hashes to the ledger's record."""
+    run_ids = [record.run["run_id"], *([record.yields_from] if record.yields_from else [])]
+    rows = ledger.query(
+        "SELECT run_id, path, sha256 FROM artifacts WHERE kind = 'audit_report' "
+        "AND run_id IN (SELECT unnest(?)) ORDER BY seq DESC LIMIT 1", [run_ids]).to_pylist()
+    if not rows:
+        return "_no audit report recorded_\n"
+    row = rows[0]
+    file = ledger.resolve_path(row["path"])
+    if not file.is_file() or sha256_file(file) != row["sha256"]:
+        return f"**The audit report `{row['path']}` no longer verifies against the ledger.**\n"
+    source = "" if row["run_id"] == record.run["run_id"] else \
+        f"From collection run `{row['run_id']}`.\n\n"
+    return source + AuditReport.read(file).to_markdown()
+
+
+def summary_markdown(ledger: Ledger, run_id: str) -> str:
+    """The run's summary as markdown (raises ``ReportError`` for an unknown run)."""
+    return _render(ledger, load_run(ledger, run_id))
+
+
+def _render(ledger: Ledger, record: RunRecord) -> str:
+    run = record.run
+    run_id = str(run["run_id"])
+    parts = [f"# {run['flow']} run of `{run['campaign']}`: {record.status}\n"]
+    for g in record.halting_gates:
+        parts.append(
+            f"> **Halted by the `{g['stage']}` gate**: `{g['metric']}` = {_cell(g['value'])}, "
+            f"needs {g['op']} {_cell(g['threshold'])} ({_cell(g['message'])})\n"
+        )
+    parts += [
+        f"- run: `{run_id}`",
+        f"- spec (pre-registration) SHA-256: `{run['prereg_sha256']}`",
+        f"- started {run['started_at']}, finished {run.get('finished_at') or '—'}",
+        f"- code version: `{run.get('code_version') or '—'}`\n",
+        "## Yields\n",
+        f"From collection run `{record.yields_from}`.\n" if record.yields_from else "",
+        _table(record.yields, ["bucket", "attempts", "accepted", "observed_yield",
+                               "predicted_yield", "delta_pp", "delta_sigma"]),
+        "## Dataset audit\n",
+        _audit(ledger, record),
+        "## Gates\n",
+        _table(record.gates, ["stage", "metric", "value", "op", "threshold", "passed",
+                              "message"]),
+        "## Stage-0 evaluation\n",
+        _table(record.evaluations, ["stage", "scene", "episodes", "success", "collision",
+                                    "out_of_arena", "timeout"]),
+        "## Plots\n",
+    ]
+    plots = [a for a in record.artifacts if a["kind"] == "plot"]
+    parts.append("\n".join(f"- [{a['path']}]({a['path']}) (`{a['sha256'][:16]}…`)"
+                           for a in plots) + "\n" if plots else "_none recorded_\n")
+    head = ledger.head()
+    parts += ["## Ledger head\n",
+              f"`{ledger.path}`: seq {head[0]}, entry hash `{head[1]}`\n" if head
+              else "_empty ledger_\n",
+              f"Report: `parallelcbf report {run_id} --runs-dir <runs_dir>`\n"]
+    return "\n".join(parts)
+
+
+def publish_run_summary(ledger: Ledger, run_id: str) -> str:
+    """Publish the run's summary as the ``<flow>-summary`` artifact; returns the markdown."""
+    record = load_run(ledger, run_id)
+    markdown, flow = _render(ledger, record), record.run["flow"]
+    publish_markdown(f"{flow}-summary", markdown, f"Summary of {flow} run {run_id}")
+    return markdown
