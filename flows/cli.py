@@ -10,7 +10,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from flows.errors import EXIT_HALTED, cli_errors, err_console
+from flows.errors import EXIT_HALTED, cli_errors, err_console, set_debug
 from flows.ledger_cli import ledger_app
 from flows.report_cli import report
 from flows.run_cli import run_app
@@ -42,9 +42,13 @@ RUNS_DIR_OPTION = typer.Option(
 
 
 @app.callback()
-def main() -> None:
+def main(
+    debug: Annotated[bool, typer.Option(
+        "--debug", help="Show the full traceback of an error instead of one line.")] = False,
+) -> None:
     """ParallelCBF command line. Exit codes: 0 done, 1 a check failed (a gate halted, a hash
-    differs), 2 bad input."""
+    differs), 2 bad input. Errors are one line; --debug shows the traceback."""
+    set_debug(debug)
 
 
 @prereg_app.command("commit")

@@ -17,7 +17,7 @@ from rich.console import Console
 from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 from rich.table import Table
 
-from flows.errors import EXIT_HALTED, cli_errors, err_console
+from flows.errors import EXIT_HALTED, cli_errors, debugging, err_console
 
 run_app = typer.Typer(
     help="Run a campaign's flows: collect (and audit), train (and evaluate), or both.",
@@ -41,10 +41,12 @@ DaskAddress = Annotated[
 def _quiet_prefect_defaults() -> None:
     """Offline-friendly defaults unless the user set them: no analytics, and Prefect's own
     console logging off (the progress bars say what is happening, a halt is reported in one
-    line, and every run's logs are still in Prefect's database and dashboard)."""
+    line, and every run's logs are still in Prefect's database and dashboard); ``--debug``
+    keeps them."""
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     os.environ.setdefault("DO_NOT_TRACK", "1")
-    os.environ.setdefault("PREFECT_LOGGING_LEVEL", "CRITICAL")
+    if not debugging():  # --debug keeps Prefect's own logs too
+        os.environ.setdefault("PREFECT_LOGGING_LEVEL", "CRITICAL")
 
 
 class RunProgressBars:
@@ -152,7 +154,7 @@ def _run(flow_name: str, campaign: Path, runs_dir: Path, runner: str, workers: i
                TimeElapsedColumn())
     collected: Mapping[str, Any] | None = None
     trained: Mapping[str, Any] | None = None
-    with Progress(*columns, console=console, transient=False) as bars, \
+    with cli_errors(), Progress(*columns, console=console, transient=False) as bars, \
             progress_hooks.listening(RunProgressBars(bars)):
         try:
             if flow_name == "collect":
