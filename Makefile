@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo safety-demo test test-fast lint typecheck bench server serve clean
+.PHONY: demo safety-demo test test-fast lint typecheck bench server serve deploy worker clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -38,9 +38,20 @@ server: $(STAMP)
 	PREFECT_HOME=$(CURDIR)/.prefect PREFECT_SERVER_ANALYTICS_ENABLED=false DO_NOT_TRACK=1 \
 		$(VENV)/bin/prefect server start --host 127.0.0.1 --port 4200
 
+API := PREFECT_API_URL=http://127.0.0.1:4200/api DO_NOT_TRACK=1
+
 # serve the scheduled deployments (nightly smoke, weekly paper) against that server
 serve: $(STAMP)
-	PREFECT_API_URL=http://127.0.0.1:4200/api DO_NOT_TRACK=1 $(PY) deployments/serve.py
+	$(API) $(PY) deployments/serve.py
+
+# or register the same deployments for a `process` work pool (deployments/prefect.yaml) ...
+deploy: $(STAMP)
+	$(API) $(VENV)/bin/prefect work-pool create parallelcbf-process --type process --overwrite
+	$(API) $(VENV)/bin/prefect --no-prompt deploy --all --prefect-file deployments/prefect.yaml
+
+# ... and start a worker that runs them
+worker: $(STAMP)
+	$(API) $(VENV)/bin/prefect worker start --pool parallelcbf-process
 
 bench: $(STAMP)
 	$(PY) benchmarks/run_all.py

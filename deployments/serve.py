@@ -1,10 +1,11 @@
 """Serve the project's scheduled deployments from this process (``make serve``).
 
-The same two deployments as a work-pool setup would register: the smoke pipeline nightly and
-the paper campaign weekly, each with its cron schedule and parameters. ``serve`` runs the flows
-in subprocesses of this one; ``pause_on_shutdown=False`` keeps the schedules active when it
-stops (Prefect pauses them otherwise). Point ``PREFECT_API_URL`` at a server first
-(``make server``), or the runs will only exist in an ephemeral API.
+The deployments are those of ``deployments/prefect.yaml`` (the work-pool setup, ``make
+deploy``), read from it so the two never drift: the smoke pipeline nightly and the paper
+campaign weekly, each with its cron schedule and parameters. ``serve`` runs the flows in
+subprocesses of this one; ``pause_on_shutdown=False`` keeps the schedules active when it stops
+(Prefect pauses them otherwise). Point ``PREFECT_API_URL`` at a server first (``make server``),
+or the runs will only exist in an ephemeral API.
 """
 
 from __future__ import annotations
@@ -13,34 +14,46 @@ import sys
 from pathlib import Path
 from typing import Any
 
+import yaml
+
 REPO = Path(__file__).resolve().parents[1]
+PREFECT_YAML = REPO / "deployments" / "prefect.yaml"
 if str(REPO) not in sys.path:  # run as a script from anywhere
     sys.path.insert(0, str(REPO))
 
-#: (deployment name, campaign spec, cron, description)
-SCHEDULES = (
-    ("nightly-smoke", "campaigns/smoke.yaml", "0 2 * * *",
-     "The smoke campaign's whole pipeline, every night at 02:00 UTC."),
-    ("weekly-paper", "campaigns/paper.yaml", "0 3 * * 0",
-     "The paper's 50,000-attempt campaign, every Sunday at 03:00 UTC."),
-)
+
+def deployment_specs() -> list[dict[str, Any]]:
+    """The ``deployments`` entries of prefect.yaml, each checked for what serving needs."""
+    specs = yaml.safe_load(PREFECT_YAML.read_text())["deployments"]
+    for spec in specs:
+        if spec.get("entrypoint") != "flows/pipeline.py:pipeline_flow":
+            raise ValueError(f"{PREFECT_YAML}: deployment {spec.get('name')!r} must have the "
+                             "entrypoint flows/pipeline.py:pipeline_flow")
+        crons = [s.get("cron") for s in spec.get("schedules", [])]
+        if not crons or not all(crons):
+            raise ValueError(f"{PREFECT_YAML}: deployment {spec['name']!r} needs a cron schedule")
+    return list(specs)
 
 
 def build_deployments(runs_dir: str | None = None) -> list[Any]:
-    """The scheduled deployments of the pipeline flow (``RunnerDeployment`` objects)."""
+    """The scheduled deployments of the pipeline flow (``RunnerDeployment`` objects), with the
+    campaign and runs paths made absolute (a served run's working directory is not the repo)."""
+    from prefect.client.schemas.schedules import CronSchedule
+
     from flows.pipeline import pipeline_flow
 
-    runs = runs_dir or str(REPO / "runs")
-    return [
-        pipeline_flow.to_deployment(
-            name=name,
-            cron=cron,
-            parameters={"campaign": str(REPO / campaign), "runs_dir": runs},
-            description=description,
-            tags=["parallelcbf", name.split("-")[1]],
-        )
-        for name, campaign, cron, description in SCHEDULES
-    ]
+    deployments = []
+    for spec in deployment_specs():
+        parameters = dict(spec.get("parameters", {}))
+        parameters["campaign"] = str(REPO / parameters["campaign"])
+        parameters["runs_dir"] = runs_dir or str(REPO / parameters.get("runs_dir", "runs"))
+        schedules = [CronSchedule(cron=s["cron"], timezone=s.get("timezone"))
+                     for s in spec["schedules"]]
+        deployments.append(pipeline_flow.to_deployment(
+            name=spec["name"], schedules=schedules, parameters=parameters,
+            description=spec.get("description"), tags=spec.get("tags"),
+        ))
+    return deployments
 
 
 def main() -> None:
