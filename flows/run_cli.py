@@ -45,8 +45,9 @@ def _quiet_prefect_defaults() -> None:
     keeps them."""
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     os.environ.setdefault("DO_NOT_TRACK", "1")
-    if not debugging():  # --debug keeps Prefect's own logs too
-        os.environ.setdefault("PREFECT_LOGGING_LEVEL", "CRITICAL")
+    if not debugging():  # --debug keeps Prefect's console logs too
+        # the console handler only: a lower logger level would keep the logs from the API too
+        os.environ.setdefault("PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL", "CRITICAL")
 
 
 class RunProgressBars:

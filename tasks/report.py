@@ -112,6 +112,14 @@ class RunRecord:
         return str(self.run["status"])
 
     @property
+    def halted_by(self) -> str | None:
+        """The name of the gate that halted the run (its forensics dump is recorded under it)."""
+        if self.status != "halted":
+            return None
+        gates = [a["stage"] for a in self.artifacts if a["kind"] == "forensics"]
+        return str(gates[-1]) if gates else None
+
+    @property
     def halting_gates(self) -> list[dict[str, Any]]:
         """The failed criteria of a halted run (empty otherwise)."""
         if self.status != "halted":
@@ -167,7 +175,8 @@ def render_report(ledger: Ledger, run_id: str) -> str:
         f"<title>{escape(title)}</title><style>{_STYLE}</style></head><body>",
         f"<h1>{escape(title)}</h1>",
         f"<p>Status: <span class=\"status-{escape(status)}\">{escape(status)}</span></p>",
-        *[f"<p class=\"status-halted\">Halted by the {escape(str(g['stage']))} gate: "
+        *[f"<p class=\"status-halted\">Halted by gate {escape(record.halted_by or '?')} "
+          f"({escape(str(g['stage']))} criterion): "
           f"<code>{escape(str(g['metric']))}</code> = {escape(_text(g['value']))}, needs "
           f"{escape(str(g['op']))} {escape(_text(g['threshold']))} "
           f"({escape(str(g['message']))})</p>" for g in record.halting_gates],

@@ -52,7 +52,10 @@ def _audit(ledger: Ledger, record: RunRecord) -> str:
         return f"**The audit report `{row['path']}` no longer verifies against the ledger.**\n"
     source = "" if row["run_id"] == record.run["run_id"] else \
         f"From collection run `{row['run_id']}`.\n\n"
-    return source + AuditReport.read(file).to_markdown()
+    markdown = AuditReport.read(file).to_markdown()
+    # nested under this summary's "Dataset audit" heading
+    return source + "\n".join("##" + line if line.startswith("#") else line
+                               for line in markdown.splitlines()) + "\n"
 
 
 def summary_markdown(ledger: Ledger, run_id: str) -> str:
@@ -66,7 +69,8 @@ def _render(ledger: Ledger, record: RunRecord) -> str:
     parts = [f"# {run['flow']} run of `{run['campaign']}`: {record.status}\n"]
     for g in record.halting_gates:
         parts.append(
-            f"> **Halted by the `{g['stage']}` gate**: `{g['metric']}` = {_cell(g['value'])}, "
+            f"> **Halted by gate `{record.halted_by or '?'}`** ({g['stage']} criterion): "
+            f"`{g['metric']}` = {_cell(g['value'])}, "
             f"needs {g['op']} {_cell(g['threshold'])} ({_cell(g['message'])})\n"
         )
     parts += [

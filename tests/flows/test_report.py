@@ -164,15 +164,19 @@ def test_report_highlights_the_halting_gate_and_escapes_text(tmp_path: Path) -> 
     from tasks.report import write_report
 
     ledger = Ledger.in_runs_dir(tmp_path)
+    dump = tmp_path / "dump.json"
+    dump.write_text("{}")
     with ledger.writer() as w:
         w.record_run_started("run-9", "train", "<camp>", "a" * 64, {}, None)
+        w.record_artifact(dump, "forensics", run_id="run-9", stage="bc")
         w.record_gate("run-9", "bc", "bc/val_loss", 0.5, 1.0, True, op="<=")
         w.record_gate("run-9", "bc", "bc/train_val_ratio", math.inf, 3.0, False, op="<=",
                       message="<script>alert(1)</script>")
         w.record_run_finished("run-9", "halted")
     html = write_report(tmp_path, "run-9").read_text()
     assert html.count('<tr class="halt">') == 1
-    assert ("Halted by the bc gate: <code>bc/train_val_ratio</code> = inf, needs &lt;= 3 "
+    assert ("Halted by gate bc (bc criterion): <code>bc/train_val_ratio</code> = inf, "
+            "needs &lt;= 3 "
             "(&lt;script&gt;alert(1)&lt;/script&gt;)") in html
     assert "<script>" not in html and "&lt;script&gt;" in html and "&lt;camp&gt;" in html
     assert "a" * 64 in html and "<p><em>none recorded</em></p>" in html

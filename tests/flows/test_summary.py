@@ -18,8 +18,12 @@ from tasks.summary import summary_markdown
 
 def _halted_ledger(tmp_path: Path) -> Ledger:
     ledger = Ledger.in_runs_dir(tmp_path)
+    dump = tmp_path / "forensics" / "dump.json"
+    dump.parent.mkdir()
+    dump.write_text("{}")
     with ledger.writer() as w:
         w.record_run_started("run-7", "train", "camp", "b" * 64, {}, "abc123")
+        w.record_artifact(dump, "forensics", run_id="run-7", stage="bc-gate")
         w.record_gate("run-7", "bc", "bc/val_loss", 0.5, 1.0, True, op="<=")
         w.record_gate("run-7", "bc", "bc/train_val_ratio", math.inf, 3.0, False, op="<=",
                       message="ratio | too high")
@@ -32,7 +36,8 @@ def test_summary_of_a_halted_run_leads_with_the_halting_gate(tmp_path: Path) -> 
     md = summary_markdown(ledger, "run-7")
     first = md.splitlines()
     assert first[0] == "# train run of `camp`: halted"
-    assert "> **Halted by the `bc` gate**: `bc/train_val_ratio` = inf, needs <= 3" in md
+    assert ("> **Halted by gate `bc-gate`** (bc criterion): `bc/train_val_ratio` = inf, "
+            "needs <= 3") in md
     assert "ratio \\| too high" in md  # a pipe in a message cannot break the table
     assert "b" * 64 in md
     assert "| bc | bc/val_loss | 0.5 | <= | 1 | pass | — |" in md
@@ -110,7 +115,7 @@ def test_a_halted_collection_publishes_its_summary_and_progress(tmp_path: Path) 
     assert str(summary.flow_run_id) == run_id
     md = summary.data
     assert md.startswith("# collect run of `tiny`: halted")
-    assert "> **Halted by the `collection` gate**: `yield/open` = 0" in md
+    assert "> **Halted by gate `audit`** (collection criterion): `yield/open` = 0" in md
     assert "## Yields" in md and "| open |" in md
     assert "## Dataset audit" in md and "## Gates" in md and "## Ledger head" in md
     assert md == summary_markdown(Ledger.in_runs_dir(tmp_path / "runs"), run_id)
