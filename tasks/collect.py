@@ -19,6 +19,7 @@ from prefect import task
 from parallelcbf_core.algorithms import Algorithm, ScriptedTeacher, load
 from parallelcbf_core.data.collection import collect_episodes
 from parallelcbf_core.data.shards import shard_path, write_shard
+from parallelcbf_core.envs.factory import environment
 from parallelcbf_core.envs.scenes import SCENES
 from parallelcbf_core.ops.prereg import PreRegistration
 from tasks import progress
@@ -35,6 +36,8 @@ class ShardPlan:
     first_episode_id: int
     #: path relative to the runs directory
     path: str
+    #: the simulator (``toy2d`` or ``mujoco_uav``), from the spec
+    environment: str = "toy2d"
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -70,14 +73,17 @@ def plan_shards(spec: PreRegistration, prereg_sha256: str) -> list[ShardPlan]:
                     seed=shard_seed(spec.seed, bucket, index),
                     first_episode_id=first_id,
                     path=str(shard_path(root, bucket, f"shard-{index:05d}")),
+                    environment=spec.environment,
                 )
             )
             first_id += n
     return plans
 
 
-def _teacher(teacher_path: str | None) -> Algorithm:
-    return ScriptedTeacher() if teacher_path is None else load(teacher_path)
+def _teacher(teacher_path: str | None, environment_name: str) -> Algorithm:
+    if teacher_path is None:
+        return ScriptedTeacher.for_environment(environment_name)
+    return load(teacher_path)
 
 
 def collect_shard_fn(
@@ -91,7 +97,8 @@ def collect_shard_fn(
         shard.attempts,
         seed=shard.seed,
         first_episode_id=shard.first_episode_id,
-        teacher=_teacher(teacher_path),
+        teacher=_teacher(teacher_path, shard.environment),
+        make_env=environment(shard.environment).make,
         progress=lambda n: progress.episodes(shard.bucket, n),
     )
     info = write_shard(result.table, Path(runs_dir) / shard.path, scene=shard.bucket)

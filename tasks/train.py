@@ -28,15 +28,13 @@ from parallelcbf_core.algorithms.dagger import DAgger, DAggerConfig
 from parallelcbf_core.algorithms.policies import PolicyAlgorithm
 from parallelcbf_core.algorithms.ppo import KLAnchoredPPO, PPOConfig
 from parallelcbf_core.data.integrity import atomic_write_json, sha256_file
-from parallelcbf_core.envs.toy2d import ACCEL_LIMIT
+from parallelcbf_core.envs.factory import environment
 from parallelcbf_core.evaluation import evaluate_policy
 from parallelcbf_core.ops.forensics import FailureForensics
 from parallelcbf_core.ops.prereg import PreRegistration
 from parallelcbf_core.ops.watchdog import DefaultWatchdogRegistry
 from tasks import progress
 from tasks.artifacts import publish_table
-
-OBS_DIM, ACTION_DIM = 42, 2
 
 
 class InputIntegrityError(RuntimeError):
@@ -101,12 +99,13 @@ def verify_inputs(ledger: Ledger, paths: Iterable[str | os.PathLike[str]]) -> di
 
 
 def make_policy(spec: PreRegistration) -> PolicyAlgorithm:
-    """The spec's policy network for the Toy2D observation and action spaces, initialised
-    from the campaign seed (so a rerun of the pipeline trains the same policy)."""
+    """The spec's policy network for its environment's observation and action spaces,
+    initialised from the campaign seed (so a rerun of the pipeline trains the same policy)."""
+    env = environment(spec.environment)
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(spec.seed)
-        return PolicyAlgorithm(obs_dim=OBS_DIM, action_dim=ACTION_DIM,
-                               accel_limit=ACCEL_LIMIT, **spec.policy.network_config())
+        return PolicyAlgorithm(obs_dim=env.obs_dim, action_dim=env.dim,
+                               accel_limit=env.accel_limit, **spec.policy.network_config())
 
 
 def _load_policy(path: str) -> PolicyAlgorithm:
@@ -200,10 +199,12 @@ def dagger_stage_fn(
         shard_landed()
 
     dagger = DAgger(
-        policy, ScriptedTeacher(), config, bc_config, ctx.stage_dir("dagger") / "work",
+        policy, ScriptedTeacher.for_environment(spec.environment), config, bc_config,
+        ctx.stage_dir("dagger") / "work",
         watchdogs_factory=lambda: DefaultWatchdogRegistry.from_preregistration(
             spec, "dagger", committed_sha256=ctx.prereg_sha256, during_training=True),
         forensics=ctx.forensics("dagger"), on_shard=record_shard,
+        make_env=environment(spec.environment).make,
     ).learn(shard_paths)
     parents = [*hashes.values(), *recorded]  # the BC policy, its shards, the DAgger shards
     path, sha = _record_policy(ctx, policy, "dagger", parents, dagger.metrics())
@@ -221,7 +222,8 @@ def critic_stage_fn(ctx: StageContext, policy_path: str) -> dict[str, Any]:
                           iterations=c.iterations, epochs=c.epochs, batch_size=c.batch_size,
                           learning_rate=c.learning_rate, gamma=c.gamma, gae_lambda=c.gae_lambda,
                           scenes=dict(c.scenes), seed=spec.seed)
-    result = warmup_critic(policy, config, progress=_units("critic", c.iterations))
+    result = warmup_critic(policy, config, make_env=environment(spec.environment).make,
+                           progress=_units("critic", c.iterations))
     metrics = result.metrics()
     path, sha = _record_policy(ctx, policy, "critic", [hashes[policy_path]], metrics)
     return {"stage": "critic", "metrics": metrics, "history": [],
@@ -249,10 +251,10 @@ def ppo_stage_fn(ctx: StageContext, policy_path: str) -> dict[str, Any]:
     monitors = DefaultWatchdogRegistry.from_preregistration(
         spec, "ppo", committed_sha256=ctx.prereg_sha256, during_training=True
     )
-    extra = {} if ppo_env_factory is None else {"make_env": ppo_env_factory}
+    make_env = ppo_env_factory or environment(spec.environment).make
     ppo = KLAnchoredPPO(policy, anchor, config, ctx.stage_dir("ppo") / "checkpoints",
                         watchdogs=monitors, forensics=ctx.forensics("ppo"),
-                        progress=_units("ppo", p.iterations), **extra).learn()
+                        progress=_units("ppo", p.iterations), make_env=make_env).learn()
     metrics = {**ppo.metrics(), "ppo/monitor_halts": float(len(monitors.events))}
     path, sha = _record_policy(ctx, policy, "ppo", [hashes[policy_path]], metrics)
     return {"stage": "ppo", "metrics": metrics, "history": _plain(ppo.history),
@@ -266,8 +268,10 @@ def stage0_stage_fn(ctx: StageContext, policy_path: str) -> dict[str, Any]:
     hashes = verify_inputs(ctx.ledger(), [policy_path])
     policy = _load_policy(policy_path)
     seed = spec.seed + spec.stage0.seed_offset
-    gated = evaluate_policy(policy, spec.stage0.episodes, seed=seed)
-    reported = evaluate_policy(policy, spec.stage0.report_episodes, seed=seed + 7_919) \
+    make_env = environment(spec.environment).make
+    gated = evaluate_policy(policy, spec.stage0.episodes, seed=seed, make_env=make_env)
+    reported = evaluate_policy(policy, spec.stage0.report_episodes, seed=seed + 7_919,
+                               make_env=make_env) \
         if sum(spec.stage0.report_episodes.values()) else {}
     rows = [{"gated": True, **asdict(o)} for o in gated.values()]
     rows += [{"gated": False, **asdict(o)} for o in reported.values()]

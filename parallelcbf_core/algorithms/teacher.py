@@ -15,7 +15,8 @@ collection flow always runs it through ``SafetyWrapper``.
 Observation layout (as the envs document it)::
 
     [position (D), velocity (D), goal - position (D),
-     per slot: obstacle - position (D), obstacle velocity (D), clearance radius R, mask]
+     per slot: obstacle - position (D), obstacle velocity (D), clearance radius R, mask,
+               then any env-specific extras (``slot_size`` counts them; they are ignored)]
 """
 
 from __future__ import annotations
@@ -55,6 +56,8 @@ class TeacherConfig:
     repulsion_gain: float = 0.5
     #: weight of the robot's lateral velocity when choosing the side to pass on (s)
     hysteresis: float = 0.5
+    #: observation entries per obstacle slot (default 2 D + 2: no extras)
+    slot_size: int | None = None
 
 
 class ScriptedTeacher(Algorithm):
@@ -66,6 +69,20 @@ class ScriptedTeacher(Algorithm):
         self.settings = TeacherConfig(**config)
         if self.settings.dim not in (2, 3):
             raise ValueError(f"dim must be 2 or 3, got {self.settings.dim}")
+        base = 2 * self.settings.dim + 2
+        if self.settings.slot_size is not None and self.settings.slot_size < base:
+            raise ValueError(f"slot_size must be >= 2 D + 2 = {base}, got "
+                             f"{self.settings.slot_size}")
+
+    @classmethod
+    def for_environment(cls, name: str, **config: Any) -> ScriptedTeacher:
+        """The teacher for a simulator by name (``toy2d``, ``mujoco_uav``): its D, actuator
+        box and observation layout."""
+        from parallelcbf_core.envs.factory import environment
+
+        info = environment(name)
+        return cls(dim=info.dim, accel_limit=info.accel_limit, slot_size=info.slot_size,
+                   **config)
 
     def config(self) -> dict[str, Any]:
         return asdict(self.settings)
@@ -83,7 +100,7 @@ class ScriptedTeacher(Algorithm):
         """(N, obs_dim) observations -> (N, D) nominal actions inside the actuator box."""
         c = self.settings
         d = c.dim
-        slot = 2 * d + 2
+        slot = c.slot_size or 2 * d + 2
         if observation.ndim != 2 or (observation.shape[1] - 3 * d) % slot:
             raise ValueError(
                 f"observation must be (N, {3 * d} + {slot} * M) for D = {d}, "
