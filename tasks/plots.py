@@ -224,9 +224,20 @@ def record_plots(runs_dir: PathLike, run_id: str, stage: str, paths: Iterable[Pa
 
 
 def publish_plots(runs_dir: PathLike, paths: Sequence[PathLike], description: str) -> None:
-    """A ``plots`` markdown artifact listing the plot files (no-op outside a run)."""
+    """A ``plots`` markdown artifact with each PNG embedded (a data URI: the dashboard shows the
+    plots themselves, no file server needed), captioned with its path and SHA-256 (no-op
+    outside a run)."""
+    import base64
+    import hashlib
+
     from tasks.artifacts import publish_markdown
 
     ledger = Ledger.in_runs_dir(runs_dir)
-    lines = [f"- `{ledger.stored_path(p)}`" for p in paths]
-    publish_markdown("plots", "# Plots\n\n" + "\n".join(lines) + "\n", description)
+    parts = ["# Plots\n"]
+    for path in paths:
+        data = Path(path).read_bytes()
+        stored = ledger.stored_path(path)
+        parts.append(f"![{Path(path).stem}](data:image/png;base64,"
+                     f"{base64.b64encode(data).decode('ascii')})\n\n"
+                     f"`{stored}` (sha256 `{hashlib.sha256(data).hexdigest()}`)\n")
+    publish_markdown("plots", "\n".join(parts), description)

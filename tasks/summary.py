@@ -93,8 +93,9 @@ def _render(ledger: Ledger, record: RunRecord) -> str:
         "## Plots\n",
     ]
     plots = [a for a in record.artifacts if a["kind"] == "plot"]
-    parts.append("\n".join(f"- [{a['path']}]({a['path']}) (`{a['sha256'][:16]}…`)"
-                           for a in plots) + "\n" if plots else "_none recorded_\n")
+    parts.append("The images are in this run's `plots` artifact.\n\n"
+                 + "\n".join(f"- `{a['path']}` (`{a['sha256'][:16]}…`)" for a in plots) + "\n"
+                 if plots else "_none recorded_\n")
     head = ledger.head()
     parts += ["## Ledger head\n",
               f"`{ledger.path}`: seq {head[0]}, entry hash `{head[1]}`\n" if head

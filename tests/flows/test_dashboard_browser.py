@@ -117,9 +117,13 @@ def _open_run(page: Any, base: str, run_id: str) -> None:
         skip.first.click()
 
 
-def _open_summary(page: Any) -> str:
+def _open_artifact(page: Any, key: str) -> None:
     page.locator("li#artifacts").click()
-    page.get_by_text("collect-summary", exact=True).first.click()
+    page.get_by_text(key, exact=True).first.click()
+
+
+def _open_summary(page: Any) -> str:
+    _open_artifact(page, "collect-summary")
     page.get_by_text("Ledger head", exact=True).wait_for(timeout=60_000)
     return str(page.inner_text("body"))
 
@@ -161,6 +165,16 @@ def test_dashboard_shows_runs_states_and_summaries(server_env: dict[str, str],
         assert "yield/multi" in text and "audit/failed_checks" in text  # gate verdicts
         assert "Halted by" not in text
 
+        _open_run(page, base, completed)
+        _open_artifact(page, "plots")
+        page.locator("img[alt=trajectories]").wait_for(timeout=60_000)
+        widths = page.evaluate(
+            "Array.from(document.images).filter(i => i.src.startsWith('data:image/png'))"
+            ".map(i => [i.alt, i.naturalWidth])")
+        assert sorted(alt for alt, _ in widths) == ["barriers", "trajectories", "yields"]
+        assert all(width > 100 for _, width in widths)  # decoded, not broken images
+        page.screenshot(path=str(SCREENSHOTS / "completed-plots.png"), full_page=True)
+
         _open_run(page, base, halted)
         page.get_by_text("Failed", exact=True).first.wait_for(timeout=60_000)
         page.screenshot(path=str(SCREENSHOTS / "halted-run.png"), full_page=True)
@@ -170,4 +184,5 @@ def test_dashboard_shows_runs_states_and_summaries(server_env: dict[str, str],
         assert "Halted by gate audit (collection criterion): yield/open = 1, needs <= 0.6" in text
         browser.close()
     assert all((SCREENSHOTS / f"{n}.png").stat().st_size > 10_000 for n in
-               ("completed-run", "completed-summary", "halted-run", "halted-summary"))
+               ("completed-run", "completed-summary", "completed-plots", "halted-run",
+                "halted-summary"))
