@@ -21,6 +21,7 @@ import bench_campaign
 import bench_env
 import bench_filter
 import bench_ledger
+import bench_mujoco_env
 import bench_rollout_filter
 import bench_training
 
@@ -35,6 +36,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     benches = (
         ("filter", bench_filter),
         ("env", bench_env),
+        ("mujoco_env", bench_mujoco_env),
         ("ledger", bench_ledger),
         ("audit", bench_audit),
         ("campaign", bench_campaign),

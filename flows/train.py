@@ -100,7 +100,6 @@ def train_flow(campaign: str, runs_dir: str = "runs") -> dict[str, Any]:
     def run(stage: str, task: Any, *args: Any) -> str:
         started = time.perf_counter()
         results[stage] = {**task(ctx, *args), "seconds": time.perf_counter() - started}
-        progress.training(stage, 1, 1)
         _gate(stage, results[stage], ctx, stage)
         return str(results[stage]["policy_path"])
 

@@ -269,10 +269,14 @@ def stage0_stage_fn(ctx: StageContext, policy_path: str) -> dict[str, Any]:
     policy = _load_policy(policy_path)
     seed = spec.seed + spec.stage0.seed_offset
     make_env = environment(spec.environment).make
+    with_report = sum(spec.stage0.report_episodes.values()) > 0
+    evaluated = _units("stage0", 2 if with_report else 1)  # the gated scenes, the reported
     gated = evaluate_policy(policy, spec.stage0.episodes, seed=seed, make_env=make_env)
+    evaluated()
     reported = evaluate_policy(policy, spec.stage0.report_episodes, seed=seed + 7_919,
-                               make_env=make_env) \
-        if sum(spec.stage0.report_episodes.values()) else {}
+                               make_env=make_env) if with_report else {}
+    if with_report:
+        evaluated()
     rows = [{"gated": True, **asdict(o)} for o in gated.values()]
     rows += [{"gated": False, **asdict(o)} for o in reported.values()]
     for row in rows:

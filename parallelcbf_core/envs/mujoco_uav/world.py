@@ -1,0 +1,460 @@
+"""Batched state and physics of N quadrotor episodes on ``mujoco.batch``; no gymnasium API.
+
+One env step (``DT`` = 0.05 s, as Toy2D) is 5 MuJoCo steps of the model's 10 ms timestep; the
+tracking controller is recomputed before every substep (100 Hz; 200 Hz tracked no better).
+
+The safety contract: a tube around a certified reference
+-------------------------------------------------------
+The action is an acceleration command ``a`` in the box ``|a_i| <= ACCEL_LIMIT``. The env keeps a
+reference state ``(p_ref, v_ref)`` that integrates it with ``dynamics.double_integrator_step``
+(float32 torch, bit-identical to the filter's prediction), and the drone's rotors track that
+reference (``controller``). ``safety_state()`` reports the reference, so the filter's
+discrete-time guarantee holds for it exactly, with every barrier inflated by
+``TRACKING_MARGIN``: obstacle clearance radii grow by it and the keep-in box shrinks by it. The
+physical drone stays within ``TRACKING_MARGIN`` of the reference (the tests measure this on
+the worst command sequences of the box), so a certified reference keeps the drone's bounding
+sphere (``robot_radius``) off every obstacle, wall, floor and ceiling.
+
+Pillars are vertical cylinders from floor to ceiling; the filter sees each as an obstacle at
+the reference's own height moving with its vertical velocity, so the barrier distance is the
+horizontal one. (The filter's prediction then lifts the drone off that height by
+``a_z dt^2 / 2``, which overstates the next horizontal gap by at most
+``(ACCEL_LIMIT dt^2 / 2)^2 / (2 R)`` ~ 2e-6 m: far inside the margin.) Spheres are 3-D.
+
+Ground truth comes from MuJoCo: the drone is the only body whose geoms collide, the model's
+contact sensors count its contacts with the floor and with the walls or ceiling, and the rest of
+``ncon`` are contacts with obstacles. Every substep state (and the final one) is checked.
+"""
+
+from __future__ import annotations
+
+import os
+import secrets
+from collections.abc import Mapping
+from dataclasses import dataclass
+from pathlib import Path
+
+import mujoco
+import mujoco.batch
+import numpy as np
+import torch
+from torch import Tensor
+
+from parallelcbf_core.dynamics import double_integrator_step
+from parallelcbf_core.envs.mujoco_uav.controller import (
+    QuadrotorParams,
+    TrackingController,
+)
+from parallelcbf_core.envs.scenes import (
+    SCENE_IDS,
+    SceneConfig,
+    sample_layouts,
+    sample_scene_ids,
+    scene_weights,
+)
+from parallelcbf_core.types import ConstraintViolations, SafetyState, TerminationReason
+
+MODEL_PATH = Path(__file__).resolve().parent / "assets" / "uav.xml"
+
+DT = 0.05
+ACCEL_LIMIT = 1.0
+MAX_STEPS = 200
+GOAL_RADIUS = 0.15
+ARENA_HALF_WIDTH = 3.0
+ARENA_HEIGHT = 3.0
+#: Bound on the distance between the drone and its reference, metres: more than twice the
+#: worst tracking error measured over the box's worst command sequences (22 mm).
+TRACKING_MARGIN = 0.05
+#: Heights of spawns, goals and sphere centres (the 2-D scene sampler places x and y)
+SPAWN_HEIGHT = (0.6, 2.4)
+#: Moving spheres get a vertical speed uniform in +-this (m/s) on top of Toy2D's planar one
+SPHERE_VERTICAL_SPEED = 0.2
+NUM_SLOTS = 6
+NUM_SPHERES = 3
+#: Observation length: 3 D + 9 M with D = 3, M = 6
+OBS_DIM = 9 + 9 * NUM_SLOTS
+
+Scene = str | Mapping[str, float]
+
+
+def load_model() -> mujoco.MjModel:
+    """The packaged MJCF model (``assets/uav.xml``)."""
+    return mujoco.MjModel.from_xml_path(str(MODEL_PATH))
+
+
+def bounding_radius(model: mujoco.MjModel) -> float:
+    """Radius about the drone's centre of mass of a sphere holding all its collision geoms."""
+    body = model.body("drone").id
+    geoms = np.flatnonzero((model.geom_bodyid == body) & (model.geom_contype > 0))
+    reach = np.linalg.norm(model.geom_pos[geoms] - model.body_ipos[body], axis=1)
+    return float((reach + model.geom_rbound[geoms]).max())
+
+
+def available_threads() -> int:
+    """CPUs this process may run on."""
+    if hasattr(os, "sched_getaffinity"):
+        return len(os.sched_getaffinity(0))
+    return os.cpu_count() or 1
+
+
+@dataclass(frozen=True)
+class ContactFlags:
+    """Which envs' drones touched what during the last step (any substep), each (N,) bool."""
+
+    obstacle: Tensor
+    floor: Tensor
+    walls: Tensor  # walls or ceiling
+
+
+class UAVWorld:
+    """N quadrotor episodes: scene sampling, batched MuJoCo physics, termination, ground truth.
+
+    Positions are world metres with the floor at z = 0; the arena is
+    ``[-3, 3] x [-3, 3] x [0, 3]``.
+    """
+
+    def __init__(
+        self,
+        num_envs: int,
+        scene: Scene = "single",
+        seed: int | None = None,
+        nthread: int | None = None,
+    ):
+        if not isinstance(num_envs, int) or isinstance(num_envs, bool) or num_envs < 1:
+            raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
+        self.num_envs = n = num_envs
+        self.dim = 3
+        self.dtype = torch.float32
+        self.device = torch.device("cpu")
+        self.weights = scene_weights(scene)
+        self.generator = torch.Generator()
+        self.generator.manual_seed(secrets.randbits(63) if seed is None else int(seed))
+
+        self.model = load_model()
+        substeps = DT / self.model.opt.timestep
+        self.substeps = round(substeps)
+        if abs(substeps - self.substeps) > 1e-9:
+            raise ValueError(f"model timestep must divide DT={DT}, got {self.model.opt.timestep}")
+        self.params = QuadrotorParams.from_model(self.model)
+        self.controller = TrackingController(self.params)
+        self.robot_radius = bounding_radius(self.model)
+        #: the 2-D sampler's robot radius carries the margin, so spawns are certified for it
+        self.scene_config = SceneConfig(
+            dim=2,
+            arena_half_width=ARENA_HALF_WIDTH,
+            robot_radius=self.robot_radius + TRACKING_MARGIN,
+        )
+        threads = min(nthread or available_threads(), n)
+        self.batch = mujoco.batch.Batch(self.model, nsim=n, nthread=threads)
+        self._bind_model()
+
+        inset = self.robot_radius + TRACKING_MARGIN
+        self.arena_low = torch.tensor([-ARENA_HALF_WIDTH, -ARENA_HALF_WIDTH, 0.0]) + inset
+        self.arena_high = torch.tensor([ARENA_HALF_WIDTH, ARENA_HALF_WIDTH, ARENA_HEIGHT]) - inset
+        self._box_low = np.array([-ARENA_HALF_WIDTH, -ARENA_HALF_WIDTH, 0.0])
+        self._box_high = np.array([ARENA_HALF_WIDTH, ARENA_HALF_WIDTH, ARENA_HEIGHT])
+
+        m, zeros = NUM_SLOTS, torch.zeros
+        self.p_ref = zeros(n, 3)
+        self.v_ref = zeros(n, 3)
+        self.goal = zeros(n, 3)
+        self.obstacle_position = zeros(n, m, 3)  # pillars: z is the cylinder's mid-height
+        self.obstacle_velocity = zeros(n, m, 3)
+        self.obstacle_radius = zeros(n, m)  # physical
+        self.obstacle_mask = zeros(n, m, dtype=torch.bool)
+        self.is_pillar = zeros(n, m, dtype=torch.bool)
+        self.scene_id = zeros(n, dtype=torch.long)
+        self.t = zeros(n, dtype=torch.int32)
+        self.last_violations = ConstraintViolations(
+            collision=zeros(n, dtype=torch.bool), out_of_arena=zeros(n, dtype=torch.bool)
+        )
+        self.last_contacts = ContactFlags(*(zeros(n, dtype=torch.bool) for _ in range(3)))
+        self.counts = {
+            name: 0 for name in ("episodes", "success", "collision", "out_of_arena", "timeout")
+        }
+        self.contact_counts = {"obstacle": 0, "floor": 0, "walls": 0}
+        self.h_hard_min = float("inf")
+        self.clearance_min = float("inf")
+        self.tracking_error_max = 0.0
+
+    def _bind_model(self) -> None:
+        b, model = self.batch, self.model
+        self._qpos = b.bind("qpos")
+        self._qvel = b.bind("qvel")
+        self._ctrl = b.bind("ctrl")
+        self._act = b.bind("act")
+        self._mocap = b.bind("mocap_pos")
+        self._sensordata = b.bind("sensordata")
+        self._ncon = b.bind("ncon")
+        self._geom_size = b.expand("geom_size")
+        self._geom_rbound = b.expand("geom_rbound")
+        self._geom_aabb = b.expand("geom_aabb")
+
+        def mocap(name: str) -> int:
+            return int(model.body_mocapid[model.body(name).id])
+
+        self._pillar_mocap = np.array([mocap(f"pillar{i}") for i in range(NUM_SLOTS)])
+        self._sphere_mocap = np.array([mocap(f"sphere{i}") for i in range(NUM_SPHERES)])
+        self._pillar_geom = np.array([model.geom(f"pillar{i}").id for i in range(NUM_SLOTS)])
+        self._sphere_geom = np.array([model.geom(f"sphere{i}").id for i in range(NUM_SPHERES)])
+        self._pillar_half_height = float(model.geom_size[self._pillar_geom[0], 1])
+        bodies = np.flatnonzero(model.body_mocapid >= 0)
+        self._parked = np.empty((model.nmocap, 3))  # the model's (outside-the-arena) places
+        self._parked[model.body_mocapid[bodies]] = model.body_pos[bodies]
+        self._floor_sensor = int(model.sensor_adr[model.sensor("floor").id])
+        self._arena_sensor = int(model.sensor_adr[model.sensor("arena").id])
+
+    def seed(self, seed: int) -> None:
+        self.generator.manual_seed(int(seed))
+
+    def respawn(self, idx: Tensor | None = None) -> None:
+        """New episodes in the envs ``idx`` (sorted; all when None) from the scene weights."""
+        if idx is None:
+            idx = torch.arange(self.num_envs)
+        n = int(idx.numel())
+        if n == 0:
+            return
+        g = self.generator
+        ids = sample_scene_ids(self.weights, n, g)
+        layout = sample_layouts(ids, self.scene_config, g, self.dtype)
+        lo, hi = SPAWN_HEIGHT
+        heights = lo + (hi - lo) * torch.rand(n, 2 + NUM_SLOTS, generator=g)
+        vz = SPHERE_VERTICAL_SPEED * (2.0 * torch.rand(n, NUM_SLOTS, generator=g) - 1.0)
+
+        slot = torch.arange(NUM_SLOTS).unsqueeze(0)
+        sphere = (
+            layout.obstacle_mask & (ids.unsqueeze(1) == SCENE_IDS["dynamic"]) & (slot < NUM_SPHERES)
+        )
+        pillar = layout.obstacle_mask & ~sphere
+        z = torch.where(sphere, heights[:, 2:], torch.full_like(vz, self._pillar_half_height))
+        velocity = torch.cat(
+            [layout.obstacle_velocity, torch.where(sphere, vz, 0.0).unsqueeze(-1)], dim=-1
+        )
+        self.p_ref[idx] = torch.cat([layout.start, heights[:, :1]], dim=1)
+        self.v_ref[idx] = 0.0
+        self.goal[idx] = torch.cat([layout.goal, heights[:, 1:2]], dim=1)
+        self.obstacle_position[idx] = torch.cat([layout.obstacle_position, z.unsqueeze(-1)], -1)
+        self.obstacle_velocity[idx] = velocity
+        self.obstacle_radius[idx] = layout.obstacle_radius
+        self.obstacle_mask[idx] = layout.obstacle_mask
+        self.is_pillar[idx] = pillar
+        self.scene_id[idx] = ids
+        self.t[idx] = 0
+        self._place(idx.numpy())
+
+    def _place(self, sims: np.ndarray) -> None:
+        """Reset the MuJoCo state of ``sims`` to hover at the reference, obstacles in place."""
+        self.batch.reset(sims, stage=mujoco.mjtStage.mjSTAGE_NONE)
+        hover = self.params.hover_thrust
+        self._qpos[sims, 0:3] = self.p_ref[sims].double().numpy()
+        self._qpos[sims, 3:7] = (1.0, 0.0, 0.0, 0.0)
+        self._qvel[sims] = 0.0
+        self._act[sims] = hover
+        self._ctrl[sims] = hover
+        pos = self.obstacle_position[sims].double().numpy()
+        radius = self.obstacle_radius[sims].double().numpy()
+        pillar = self.is_pillar[sims].numpy()
+        sphere = (self.obstacle_mask[sims] & ~self.is_pillar[sims])[:, :NUM_SPHERES].numpy()
+        mocap = np.broadcast_to(self._parked, (len(sims), *self._parked.shape)).copy()
+        mocap[:, self._pillar_mocap] = np.where(
+            pillar[..., None], pos, mocap[:, self._pillar_mocap]
+        )
+        mocap[:, self._sphere_mocap] = np.where(
+            sphere[..., None], pos[:, :NUM_SPHERES], mocap[:, self._sphere_mocap]
+        )
+        self._mocap[sims] = mocap
+        self._resize(sims, self._pillar_geom, np.where(pillar, radius, 0.0), pillar=True)
+        self._resize(sims, self._sphere_geom, np.where(sphere, radius[:, :NUM_SPHERES], 0.0))
+
+    def _resize(
+        self, sims: np.ndarray, geoms: np.ndarray, radius: np.ndarray, pillar: bool = False
+    ) -> None:
+        """Per-simulation radii of the obstacle geoms (and the bounds collision culling uses);
+        slots of radius 0 are parked and keep their size."""
+        keep = radius > 0
+        rows = np.broadcast_to(sims[:, None], radius.shape)[keep]
+        cols = np.broadcast_to(geoms, radius.shape)[keep]
+        r = radius[keep]
+        half = self._pillar_half_height if pillar else r
+        self._geom_size[rows, cols, 0] = r
+        self._geom_aabb[rows, cols, 3] = r
+        self._geom_aabb[rows, cols, 4] = r
+        self._geom_aabb[rows, cols, 5] = half
+        self._geom_rbound[rows, cols] = np.hypot(r, half) if pillar else r
+
+    def advance(self, action: Tensor) -> tuple[Tensor, Tensor]:
+        """One env step of every env; returns ``(reward, termination_reason)``, each (N,)."""
+        action = torch.clamp(action, -ACCEL_LIMIT, ACCEL_LIMIT)
+        dist_before = torch.linalg.vector_norm(self.goal - self.position(), dim=-1)
+        a = action.double().numpy()
+        p0 = self.p_ref.double().numpy()
+        v0 = self.v_ref.double().numpy()
+        sphere_p = self.obstacle_position[:, :NUM_SPHERES].double().numpy()
+        sphere_v = self.obstacle_velocity[:, :NUM_SPHERES].double().numpy()
+        spheres_on = (self.obstacle_mask & ~self.is_pillar)[:, :NUM_SPHERES].numpy()[..., None]
+        any_sphere = bool(spheres_on.any())
+        h = self.model.opt.timestep
+        hits = np.zeros((self.num_envs, 3), dtype=np.int64)  # obstacle, floor, walls
+        for j in range(self.substeps):
+            t = j * h
+            self._ctrl[:] = self.controller(
+                self._qpos, self._qvel, p0 + v0 * t + (0.5 * t * t) * a, v0 + a * t, a
+            )
+            if any_sphere:
+                spheres = self._mocap[:, self._sphere_mocap]
+                self._mocap[:, self._sphere_mocap] = np.where(
+                    spheres_on, sphere_p + sphere_v * t, spheres
+                )
+            self.batch.step()  # its contact outputs describe the substep's starting state
+            hits += self._contacts()
+        self.p_ref, self.v_ref = double_integrator_step(self.p_ref, self.v_ref, action, DT)
+        self._move_obstacles()
+        if any_sphere:
+            spheres = self._mocap[:, self._sphere_mocap]
+            end = self.obstacle_position[:, :NUM_SPHERES].double().numpy()
+            self._mocap[:, self._sphere_mocap] = np.where(spheres_on, end, spheres)
+        self.batch.forward(stage=mujoco.mjtStage.mjSTAGE_POS)  # contacts of the final state
+        hits += self._contacts()
+        self.t += 1
+        return self._judge(hits, dist_before)
+
+    def _contacts(self) -> np.ndarray:
+        """(N, 3) bool: the drone touches an obstacle, the floor, the walls or ceiling."""
+        floor = self._sensordata[:, self._floor_sensor]
+        walls = self._sensordata[:, self._arena_sensor]
+        obstacle = self._ncon - floor - walls
+        return np.stack([obstacle, floor, walls], axis=1) > 0
+
+    def _judge(self, hits: np.ndarray, dist_before: Tensor) -> tuple[Tensor, Tensor]:
+        flags = torch.from_numpy(hits > 0)
+        self.last_contacts = ContactFlags(flags[:, 0], flags[:, 1], flags[:, 2])
+        for k, name in enumerate(("obstacle", "floor", "walls")):
+            self.contact_counts[name] += int(hits[:, k].sum())
+        qpos = self._qpos[:, 0:3]
+        outside = ((qpos < self._box_low) | (qpos > self._box_high)).any(1)
+        position = self.position()
+        collision = self.last_contacts.obstacle
+        out = self.last_contacts.floor | self.last_contacts.walls | torch.from_numpy(outside)
+        dist = torch.linalg.vector_norm(self.goal - position, dim=-1)
+        success = dist <= GOAL_RADIUS
+        timeout = self.t >= MAX_STEPS
+        reason = torch.zeros(self.num_envs, dtype=torch.long)
+        for code, flag in (
+            (TerminationReason.TIMEOUT, timeout),
+            (TerminationReason.SUCCESS, success),
+            (TerminationReason.OUT_OF_ARENA, out),
+            (TerminationReason.COLLISION, collision),
+        ):  # later entries take precedence
+            reason = torch.where(flag, torch.full_like(reason, code), reason)
+        self.last_violations = ConstraintViolations(collision=collision, out_of_arena=out)
+        self._record_margins(position)
+        reward = (dist_before - dist) + success.to(self.dtype) - (collision | out).to(self.dtype)
+        return reward, reason
+
+    def _record_margins(self, position: Tensor) -> None:
+        """Running minima of the physical barriers and maximum of the tracking error."""
+        rel = self._relative(position)
+        dist = torch.linalg.vector_norm(rel, dim=-1)
+        reach = self.obstacle_radius + self.robot_radius
+        h_hard = torch.where(self.obstacle_mask, dist * dist - reach * reach, torch.inf)
+        gap = torch.where(self.obstacle_mask, dist - reach, torch.inf).amin(1)
+        lo = torch.from_numpy(self._box_low).to(self.dtype)
+        hi = torch.from_numpy(self._box_high).to(self.dtype)
+        walls = torch.cat([position - lo, hi - position], dim=1).amin(1) - self.robot_radius
+        self.clearance_min = min(self.clearance_min, float(torch.minimum(gap, walls).min()))
+        if h_hard.numel():
+            self.h_hard_min = min(self.h_hard_min, float(h_hard.min()))
+        self.tracking_error_max = max(self.tracking_error_max, float(self.tracking_error().max()))
+
+    def _move_obstacles(self) -> None:
+        """Spheres: constant velocity, reflecting off the walls, floor and ceiling (as Toy2D)."""
+        pos = self.obstacle_position + self.obstacle_velocity * DT
+        r = self.obstacle_radius.unsqueeze(-1)
+        high = torch.tensor([ARENA_HALF_WIDTH, ARENA_HALF_WIDTH, ARENA_HEIGHT]) - r
+        low = torch.tensor([-ARENA_HALF_WIDTH, -ARENA_HALF_WIDTH, 0.0]) + r
+        vel = self.obstacle_velocity
+        vel = torch.where(((pos > high) & (vel > 0)) | ((pos < low) & (vel < 0)), -vel, vel)
+        self.obstacle_position, self.obstacle_velocity = pos, vel
+
+    def record(self, reason: Tensor) -> None:
+        """Add finished episodes to the running counts."""
+        counts = torch.bincount(reason, minlength=len(TerminationReason)).tolist()
+        self.counts["episodes"] += sum(counts[1:])
+        for member in TerminationReason:
+            if member is not TerminationReason.RUNNING:
+                self.counts[member.name.lower()] += counts[member]
+
+    def position(self) -> Tensor:
+        """(N, 3) the drones' physical positions (centre of mass)."""
+        return torch.from_numpy(self._qpos[:, 0:3].astype(np.float32))
+
+    def velocity(self) -> Tensor:
+        """(N, 3) the drones' physical linear velocities."""
+        return torch.from_numpy(self._qvel[:, 0:3].astype(np.float32))
+
+    def tracking_error(self) -> Tensor:
+        """(N,) distance between each drone and its reference, metres."""
+        error: Tensor = torch.linalg.vector_norm(self.position() - self.p_ref, dim=-1)
+        return error
+
+    def _relative(self, position: Tensor) -> Tensor:
+        """(N, M, 3) obstacle minus ``position``; horizontal (z = 0) for pillars."""
+        rel = self.obstacle_position - position.unsqueeze(1)
+        return torch.where(self.is_pillar.unsqueeze(-1), rel * torch.tensor([1.0, 1.0, 0.0]), rel)
+
+    def observation(self) -> Tensor:
+        position = self.position()
+        mask = self.obstacle_mask.unsqueeze(-1)
+        clearance = torch.where(self.obstacle_mask, self.obstacle_radius + self.robot_radius, 0.0)
+        slots = torch.cat(
+            [
+                self._relative(position) * mask,
+                self.obstacle_velocity,
+                clearance.unsqueeze(-1),
+                mask.to(self.dtype),
+                self.is_pillar.unsqueeze(-1).to(self.dtype),
+            ],
+            dim=-1,
+        )
+        return torch.cat(
+            [position, self.velocity(), self.goal - position, slots.flatten(1)], dim=-1
+        )
+
+    def safety_state(self) -> SafetyState:
+        pillar = self.is_pillar.unsqueeze(-1)
+        at_height = self.obstacle_position.clone()
+        at_height[..., 2] = self.p_ref[:, 2:3]
+        climbing = torch.zeros_like(self.obstacle_velocity)
+        climbing[..., 2] = self.v_ref[:, 2:3]
+        return SafetyState(
+            position=self.p_ref,
+            velocity=self.v_ref,
+            obstacle_position=torch.where(pillar, at_height, self.obstacle_position),
+            obstacle_velocity=torch.where(pillar, climbing, self.obstacle_velocity),
+            obstacle_radius=torch.where(
+                self.obstacle_mask,
+                self.obstacle_radius + self.robot_radius + TRACKING_MARGIN,
+                0.0,
+            ),
+            obstacle_mask=self.obstacle_mask,
+            arena_low=self.arena_low,
+            arena_high=self.arena_high,
+            accel_limit=ACCEL_LIMIT,
+            dt=DT,
+        )
+
+    def safety_metrics(self) -> dict[str, float]:
+        """Episode counts and rates, and the ground truth: ``h_hard_min`` and ``clearance_min``
+        (the bounding sphere's least distance to an obstacle, wall, floor or ceiling) of the
+        physical drone, ``tracking_error_max``, and ``*_contacts``, the number of MuJoCo
+        contact checks (every substep state) that found the drone touching that class."""
+        episodes = max(self.counts["episodes"], 1)
+        metrics: dict[str, float] = {k: float(v) for k, v in self.counts.items()}
+        for name in ("success", "collision", "out_of_arena", "timeout"):
+            metrics[f"{name}_rate"] = self.counts[name] / episodes
+        metrics["h_hard_min"] = self.h_hard_min
+        metrics["clearance_min"] = self.clearance_min
+        metrics["tracking_error_max"] = self.tracking_error_max
+        for name, count in self.contact_counts.items():
+            metrics[f"{name}_contacts"] = float(count)
+        return metrics
