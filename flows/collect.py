@@ -179,7 +179,8 @@ def _collect(
     plots = [
         plot_yields(rows, plots_dir / "yields.png", spec.predicted_yield.tolerance_pp),
         plot_barriers(shard_paths, plots_dir / "barriers.png"),
-        plot_trajectories(shard_paths, plots_dir / "trajectories.png"),
+        plot_trajectories(shard_paths, plots_dir / "trajectories.png",
+                          environment=spec.environment),
     ]
     record_plots(runs_dir, run_id, "collect", plots, [done[p.path]["sha256"] for p in plans])
     publish_plots(runs_dir, plots, f"Collection plots of {spec.name}")

@@ -26,9 +26,6 @@ from ledger import Ledger
 from parallelcbf_core.data.integrity import atomic_write_bytes, sha256_file
 from parallelcbf_core.data.schema import META_SCENE
 
-#: obstacle slots in the Toy2D observation: slot k starts at column 6 + 6 k
-_OBSTACLE_BASE, _OBSTACLE_STRIDE = 6, 6
-
 PathLike = str | os.PathLike[str]
 
 
@@ -147,66 +144,120 @@ def plot_ppo(history: Sequence[Mapping[str, Any]], path: PathLike) -> Path:
     return _save(fig, path)
 
 
-def plot_trajectories(shard_paths: Iterable[PathLike], path: PathLike, per_scene: int = 4) -> Path:
+def _obstacle_columns(dim: int, slot_size: int, names: Sequence[str]) -> list[list[str]]:
+    """Per obstacle slot present in the shard: its offset (D), clearance radius, mask and, for
+    the UAV, the pillar flag, as observation column names."""
+    slots = []
+    for k in range(64):
+        base = 3 * dim + slot_size * k
+        fields = [*range(base, base + dim), base + 2 * dim, base + 2 * dim + 1]
+        if slot_size > 2 * dim + 2:
+            fields.append(base + 2 * dim + 2)
+        columns = [f"obs_{i}" for i in fields]
+        if not all(c in names for c in columns):
+            break
+        slots.append(columns)
+    return slots
+
+
+def _read_episodes(shard: PathLike, dim: int, slot_size: int,
+                   wanted: int) -> list[dict[str, Any]]:
+    """The first ``wanted`` episodes of a shard: positions, intervention flags, and the
+    obstacle slots of their first step."""
+    schema = pq.read_schema(shard)
+    slots = _obstacle_columns(dim, slot_size, schema.names)
+    position = [f"obs_{i}" for i in range(dim)]
+    obstacle = [c for slot in slots for c in slot]
+    table = pq.read_table(shard, columns=["episode_id", "t", *position, "intervened",
+                                          *obstacle]).to_pydict()
+    episodes: dict[int, dict[str, Any]] = {}
+    for i, episode in enumerate(table["episode_id"]):
+        if episode not in episodes:
+            if len(episodes) >= wanted:
+                continue
+            episodes[episode] = {"t": [], "xyz": [], "hit": [], "first": [], "t0": None}
+        rec = episodes[episode]
+        if rec["t0"] is None or table["t"][i] < rec["t0"]:
+            rec["t0"] = table["t"][i]
+            rec["first"] = [[table[c][i] for c in slot] for slot in slots]
+        rec["xyz"].append([table[c][i] for c in position])
+        rec["hit"].append(bool(table["intervened"][i]))
+    return list(episodes.values())
+
+
+def plot_trajectories(shard_paths: Iterable[PathLike], path: PathLike, per_scene: int = 4,
+                      environment: str = "toy2d") -> Path:
     """The first ``per_scene`` episodes of each scene: path, obstacles (from the first step's
-    obstacle slots) and the steps where the filter intervened."""
-    by_scene: dict[str, list[dict[str, list[Any]]]] = {}
+    obstacle slots, drawn at their clearance radius) and the steps where the filter
+    intervened; a 3-D view for the UAV (pillars as vertical cylinders, spheres)."""
+    from parallelcbf_core.envs.factory import environment as environment_info
+
+    info = environment_info(environment)
+    by_scene: dict[str, list[dict[str, Any]]] = {}
     for shard in shard_paths:
-        scene = _scene(shard)
-        episodes = by_scene.setdefault(scene, [])
-        if len(episodes) >= per_scene:
-            continue
-        schema = pq.read_schema(shard)
-        slots = [k for k in range(64)
-                 if f"obs_{_OBSTACLE_BASE + _OBSTACLE_STRIDE * k + 5}" in schema.names]
-        obstacle_cols = [f"obs_{_OBSTACLE_BASE + _OBSTACLE_STRIDE * k + j}"
-                         for k in slots for j in (0, 1, 4, 5)]
-        columns = ["episode_id", "t", "obs_0", "obs_1", "intervened", *obstacle_cols]
-        table = pq.read_table(shard, columns=columns).to_pydict()
-        order: dict[int, dict[str, list[Any]]] = {}
-        for i, episode in enumerate(table["episode_id"]):
-            if episode not in order:
-                if len(episodes) + len(order) >= per_scene:
-                    continue
-                order[episode] = {"t": [], "x": [], "y": [], "hit": [], "first": []}
-            rec = order[episode]
-            if not rec["t"] or table["t"][i] < rec["t"][0]:
-                rec["first"] = [table[c][i] for c in obstacle_cols]
-            rec["t"].append(table["t"][i])
-            rec["x"].append(table["obs_0"][i])
-            rec["y"].append(table["obs_1"][i])
-            rec["hit"].append(bool(table["intervened"][i]))
-        episodes.extend(order.values())
+        episodes = by_scene.setdefault(_scene(shard), [])
+        if len(episodes) < per_scene:
+            episodes.extend(_read_episodes(shard, info.dim, info.slot_size,
+                                           per_scene - len(episodes)))
     scenes = sorted(by_scene)
-    fig, axes = plt.subplots(1, max(len(scenes), 1), figsize=(4 * max(len(scenes), 1), 4),
-                             squeeze=False)
-    for ax, scene in zip(axes[0], scenes, strict=False):
+    columns = max(len(scenes), 1)
+    fig = plt.figure(figsize=(4.2 * columns, 4.2))
+    for index, scene in enumerate(scenes):
+        if info.dim == 3:
+            ax = fig.add_subplot(1, columns, index + 1, projection="3d")
+        else:
+            ax = fig.add_subplot(1, columns, index + 1)
         labelled = False
         for n, ep in enumerate(by_scene[scene]):
             color = f"C{n % 10}"
-            ax.plot(ep["x"], ep["y"], color=color, linewidth=1)
-            hx = [x for x, h in zip(ep["x"], ep["hit"], strict=True) if h]
-            hy = [y for y, h in zip(ep["y"], ep["hit"], strict=True) if h]
-            if hx:
-                ax.scatter(hx, hy, color="red", s=8, zorder=3,
+            coords = list(zip(*ep["xyz"], strict=True))
+            if not coords:
+                continue
+            ax.plot(*coords, color=color, linewidth=1)
+            hits = [p for p, h in zip(ep["xyz"], ep["hit"], strict=True) if h]
+            if hits:
+                ax.scatter(*zip(*hits, strict=True), color="red", s=8, zorder=3,
                            label=None if labelled else "intervened")
                 labelled = True
-            if not ep["x"]:
-                continue
-            x0, y0 = ep["x"][0], ep["y"][0]
-            ax.plot([x0], [y0], marker="o", color=color)
-            first = ep["first"]
-            for k in range(0, len(first), 4):
-                dx, dy, radius, mask = first[k:k + 4]
-                if mask and mask > 0.5 and radius and radius > 0:
-                    ax.add_patch(Circle((x0 + dx, y0 + dy), radius, color=color,
-                                            alpha=0.15))
-        ax.set_aspect("equal", adjustable="datalim")
+            start = ep["xyz"][0]
+            ax.plot(*[[c] for c in start], marker="o", color=color)
+            for slot in ep["first"]:
+                offset, radius, mask = slot[:info.dim], slot[info.dim], slot[info.dim + 1]
+                if not (mask and mask > 0.5 and radius and radius > 0):
+                    continue
+                centre = [s0 + d for s0, d in zip(start, offset, strict=True)]
+                if info.dim == 2:
+                    ax.add_patch(Circle((centre[0], centre[1]), radius, color=color,
+                                        alpha=0.15))
+                else:
+                    _draw_obstacle_3d(ax, centre, radius, pillar=bool(slot[-1] > 0.5)
+                                      if len(slot) > info.dim + 2 else False, color=color)
+        if info.dim == 2:
+            ax.set_aspect("equal", adjustable="datalim")
         ax.set_title(f"{scene}: {len(by_scene[scene])} episodes")
         if labelled:
             ax.legend(loc="upper right", fontsize=7)
     fig.suptitle("Sample trajectories (red: filter intervened)")
     return _save(fig, path)
+
+
+def _draw_obstacle_3d(ax: Any, centre: Sequence[float], radius: float, pillar: bool,
+                      color: str) -> None:
+    """A translucent vertical cylinder over the arena's height (a pillar) or a sphere."""
+    import numpy as np
+
+    theta = np.linspace(0.0, 2.0 * np.pi, 24)
+    if pillar:
+        z = np.array([0.0, 3.0])
+        t, zz = np.meshgrid(theta, z)
+        ax.plot_surface(centre[0] + radius * np.cos(t), centre[1] + radius * np.sin(t), zz,
+                        color=color, alpha=0.15, linewidth=0)
+    else:
+        phi = np.linspace(0.0, np.pi, 12)
+        t, p = np.meshgrid(theta, phi)
+        ax.plot_surface(centre[0] + radius * np.cos(t) * np.sin(p),
+                        centre[1] + radius * np.sin(t) * np.sin(p),
+                        centre[2] + radius * np.cos(p), color=color, alpha=0.15, linewidth=0)
 
 
 def record_plots(runs_dir: PathLike, run_id: str, stage: str, paths: Iterable[PathLike],

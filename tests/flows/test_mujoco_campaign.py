@@ -46,6 +46,11 @@ def test_collect_and_train_on_the_mujoco_uav(tmp_path: Path) -> None:
         schema = pq.read_schema(ledger.resolve_path(row["path"]))
         assert dims_from_metadata(schema.metadata) == (63, 3)  # UAV observation, 3-D action
 
+    plots = ledger.query("SELECT path FROM artifacts WHERE kind = 'plot' AND run_id = ?",
+                         [collected["run_id"]]).to_pylist()
+    assert sorted(Path(p["path"]).name for p in plots) == [
+        "barriers.png", "trajectories.png", "yields.png"]  # the trajectories in 3-D
+
     trained = train_flow(str(spec), runs_dir=str(runs))
     assert ledger.verify().ok
     evaluations = ledger.query(

@@ -69,6 +69,23 @@ def test_plot_functions_write_pngs(tmp_path: Path) -> None:
     assert not list((tmp_path / "p").glob(".*.tmp"))  # atomic: no temporary left behind
 
 
+def test_uav_trajectories_render_in_3d(tmp_path: Path) -> None:
+    from parallelcbf_core.algorithms import ScriptedTeacher
+    from parallelcbf_core.data.collection import collect_episodes
+    from parallelcbf_core.data.shards import write_shard
+    from parallelcbf_core.envs.factory import environment
+    from tasks.plots import plot_trajectories
+
+    uav = environment("mujoco_uav")
+    result = collect_episodes("single", 3, seed=3, make_env=uav.make,
+                              teacher=ScriptedTeacher.for_environment("mujoco_uav"))
+    shard = write_shard(result.table, tmp_path / "scene=single" / "s.parquet", scene="single")
+    path = plot_trajectories([shard.path], tmp_path / "uav.png", environment="mujoco_uav")
+    assert _is_png(path)
+    with pytest.raises(ValueError, match="environment must be one of"):
+        plot_trajectories([shard.path], tmp_path / "bad.png", environment="nope")
+
+
 def test_record_plots_records_each_png_in_one_block(tmp_path: Path) -> None:
     from tasks.plots import plot_bc, record_plots
 
