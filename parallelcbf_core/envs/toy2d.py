@@ -16,19 +16,19 @@ from __future__ import annotations
 
 import secrets
 from collections.abc import Mapping
-from typing import Any
 
-import numpy as np
 import torch
-from gymnasium import spaces
-from gymnasium.vector import AutoresetMode
-from gymnasium.vector.utils import batch_space
 from torch import Tensor
 
 from parallelcbf_core.dynamics import double_integrator_step, step_obstacles
-from parallelcbf_core.envs.base import SafeEnv, SafetyAPI, SafeVectorEnv
+from parallelcbf_core.envs.batched import (
+    WorldEnv,
+    WorldVecEnv,
+    count_finished,
+    episode_rates,
+    new_counts,
+)
 from parallelcbf_core.envs.scenes import (
-    SCENES,
     SceneConfig,
     sample_layouts,
     sample_scene_ids,
@@ -83,9 +83,7 @@ class Toy2DWorld:
             collision=zeros(n, dtype=torch.bool, device=self.device),
             out_of_arena=zeros(n, dtype=torch.bool, device=self.device),
         )
-        self.counts = {
-            name: 0 for name in ("episodes", "success", "collision", "out_of_arena", "timeout")
-        }
+        self.counts = new_counts()
         self.h_hard_min = float("inf")
 
     def seed(self, seed: int) -> None:
@@ -144,11 +142,7 @@ class Toy2DWorld:
 
     def record(self, reason: Tensor) -> None:
         """Add finished episodes to the running counts."""
-        counts = torch.bincount(reason, minlength=len(TerminationReason)).tolist()
-        self.counts["episodes"] += sum(counts[1:])
-        for member in TerminationReason:
-            if member is not TerminationReason.RUNNING:
-                self.counts[member.name.lower()] += counts[member]
+        count_finished(self.counts, reason)
 
     def _move_obstacles(self) -> None:
         """Constant velocity, reflecting off the arena walls (moving obstacles only)."""
@@ -199,62 +193,20 @@ class Toy2DWorld:
         )
 
     def safety_metrics(self) -> dict[str, float]:
-        episodes = max(self.counts["episodes"], 1)
-        metrics: dict[str, float] = {k: float(v) for k, v in self.counts.items()}
-        for name in ("success", "collision", "out_of_arena", "timeout"):
-            metrics[f"{name}_rate"] = self.counts[name] / episodes
-        metrics["h_hard_min"] = self.h_hard_min
-        return metrics
+        return {**episode_rates(self.counts), "h_hard_min": self.h_hard_min}
 
 
-def _as_action(action: Any, world: Toy2DWorld) -> Tensor:
-    tensor = torch.as_tensor(action, dtype=world.dtype, device=world.device)
-    expected = (world.num_envs, world.dim)
-    if tuple(tensor.shape) != expected:
-        tensor = (
-            tensor.reshape(expected) if tensor.numel() == world.num_envs * world.dim else tensor
-        )
-    if tuple(tensor.shape) != expected:
-        raise ValueError(f"action must have shape {expected}, got {tuple(tensor.shape)}")
-    # A non-finite command cannot be executed: the actuator holds still (zero acceleration).
-    return torch.nan_to_num(tensor, nan=0.0, posinf=0.0, neginf=0.0)
-
-
-class _WorldSafety(SafetyAPI):
-    """The SafetyAPI of an env backed by a ``Toy2DWorld``."""
-
-    world: Toy2DWorld
-
-    def safety_state(self) -> SafetyState:
-        return self.world.safety_state()
-
-    def safety_metrics(self) -> dict[str, float]:
-        return self.world.safety_metrics()
-
-    def hard_constraint_violations(self) -> ConstraintViolations:
-        return self.world.last_violations
-
-
-class Toy2DAvoidanceVecEnv(_WorldSafety, SafeVectorEnv):
-    """N Toy2D episodes stepped as one batch, with same-step autoreset.
+class Toy2DAvoidanceVecEnv(WorldVecEnv):
+    """N Toy2D episodes stepped as one batch, with same-step autoreset (``WorldVecEnv``).
 
     Args:
         num_envs: batch size N.
         scene: ``open``, ``single``, ``multi``, ``dynamic``, or a dict of weights over them.
         seed: seed of the env's torch generator (``reset(seed=...)`` reseeds it).
         device: torch device of every tensor the env returns.
-
-    ``step`` returns torch tensors; ``info["termination_reason"]`` is (N,) ``TerminationReason``
-    codes, ``info["scene"]`` the (N,) scene ids of the step's episodes, and where an episode ended
-    ``info["final_obs"]`` holds its last observation (``info["_final_obs"]`` the mask).
     """
 
-    metadata: dict[str, Any] = {  # noqa: RUF012 (gymnasium declares it per instance)
-        "autoreset_mode": AutoresetMode.SAME_STEP,
-        "render_modes": [],
-    }
-    #: every episode ends (timeout) after at most this many steps
-    max_episode_steps: int = MAX_STEPS
+    world: Toy2DWorld
 
     def __init__(
         self,
@@ -263,93 +215,17 @@ class Toy2DAvoidanceVecEnv(_WorldSafety, SafeVectorEnv):
         seed: int | None = None,
         device: str | torch.device = "cpu",
     ):
-        self.world = Toy2DWorld(num_envs, scene=scene, seed=seed, device=device)
-        self.num_envs = num_envs
-        self.device = self.world.device
-        self.scene = scene
-        self.single_observation_space = spaces.Box(
-            -np.inf, np.inf, shape=(self.world.obs_dim,), dtype=np.float32
-        )
-        self.single_action_space = spaces.Box(
-            -ACCEL_LIMIT, ACCEL_LIMIT, shape=(self.world.dim,), dtype=np.float32
-        )
-        self.observation_space = batch_space(self.single_observation_space, num_envs)
-        self.action_space = batch_space(self.single_action_space, num_envs)
-        self.world.respawn()
-
-    def reset(
-        self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[Tensor, dict[str, Any]]:
-        if seed is not None:
-            if not isinstance(seed, (int, np.integer)):
-                raise ValueError(f"seed must be an int or None, got {type(seed).__name__}")
-            self.world.seed(int(seed))
-        self.world.respawn()
-        return self.world.observation(), {"scene": self.world.scene_id.clone()}
-
-    def step(self, actions: Any) -> tuple[Tensor, Tensor, Tensor, Tensor, dict[str, Any]]:
-        world = self.world
-        scene = world.scene_id.clone()
-        reward, reason = world.advance(_as_action(actions, world))
-        terminated = (
-            (reason == TerminationReason.SUCCESS)
-            | (reason == TerminationReason.COLLISION)
-            | (reason == TerminationReason.OUT_OF_ARENA)
-        )
-        truncated = reason == TerminationReason.TIMEOUT
-        done = terminated | truncated
-        info: dict[str, Any] = {"termination_reason": reason, "scene": scene}
-        if bool(done.any()):
-            info["final_obs"] = world.observation()
-            info["_final_obs"] = done
-            world.record(reason)
-            world.respawn(done.nonzero().squeeze(-1))
-        return world.observation(), reward, terminated, truncated, info
+        super().__init__(Toy2DWorld(num_envs, scene=scene, seed=seed, device=device), scene,
+                         accel_limit=ACCEL_LIMIT, max_episode_steps=MAX_STEPS)
 
 
-class Toy2DAvoidanceEnv(_WorldSafety, SafeEnv):
-    """One Toy2D episode with the gymnasium single-env API (numpy in and out, no autoreset).
+class Toy2DAvoidanceEnv(WorldEnv):
+    """One Toy2D episode with the gymnasium single-env API (``WorldEnv``)."""
 
-    ``safety_state()`` is the batch of one, as for the vector env.
-    """
-
-    metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 (gymnasium: per instance)
+    world: Toy2DWorld
 
     def __init__(
         self, scene: Scene = "single", seed: int | None = None, device: str | torch.device = "cpu"
     ):
-        self.world = Toy2DWorld(1, scene=scene, seed=seed, device=device)
-        self.observation_space = spaces.Box(
-            -np.inf, np.inf, shape=(self.world.obs_dim,), dtype=np.float32
-        )
-        self.action_space = spaces.Box(
-            -ACCEL_LIMIT, ACCEL_LIMIT, shape=(self.world.dim,), dtype=np.float32
-        )
-        self.world.respawn()
-
-    def reset(
-        self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[np.ndarray, dict[str, Any]]:
-        super().reset(seed=seed)
-        if seed is not None:
-            self.world.seed(seed)
-        self.world.respawn()
-        return self._obs(), {"scene": SCENES[int(self.world.scene_id[0])]}
-
-    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        scene = SCENES[int(self.world.scene_id[0])]
-        reward, reason = self.world.advance(_as_action(action, self.world))
-        code = TerminationReason(int(reason[0]))
-        if code is not TerminationReason.RUNNING:
-            self.world.record(reason)
-        terminated = code in (
-            TerminationReason.SUCCESS,
-            TerminationReason.COLLISION,
-            TerminationReason.OUT_OF_ARENA,
-        )
-        info = {"termination_reason": code, "scene": scene}
-        return self._obs(), float(reward[0]), terminated, code is TerminationReason.TIMEOUT, info
-
-    def _obs(self) -> np.ndarray:
-        obs: np.ndarray = self.world.observation()[0].cpu().numpy()
-        return obs
+        super().__init__(Toy2DWorld(1, scene=scene, seed=seed, device=device),
+                         accel_limit=ACCEL_LIMIT, max_episode_steps=MAX_STEPS)

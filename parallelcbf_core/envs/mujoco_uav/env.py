@@ -22,68 +22,22 @@ from __future__ import annotations
 
 from typing import Any
 
-import numpy as np
-import torch
-from gymnasium import spaces
-from gymnasium.vector import AutoresetMode
-from gymnasium.vector.utils import batch_space
 from torch import Tensor
 
-from parallelcbf_core.envs.base import SafeEnv, SafetyAPI, SafeVectorEnv
+from parallelcbf_core.envs.batched import WorldEnv, WorldVecEnv
 from parallelcbf_core.envs.mujoco_uav.world import (
     ACCEL_LIMIT,
     MAX_STEPS,
-    OBS_DIM,
     ContactFlags,
     Scene,
     UAVWorld,
 )
-from parallelcbf_core.envs.scenes import SCENES
-from parallelcbf_core.types import ConstraintViolations, SafetyState, TerminationReason
 
 
-def _as_action(action: Any, world: UAVWorld) -> Tensor:
-    """The (N, 3) float32 command; a wrong shape or a non-real dtype raises ``ValueError``."""
-    dtype = getattr(action, "dtype", None)
-    if dtype is not None and not _is_real(dtype):
-        raise ValueError(f"action must hold real numbers, got dtype {dtype}")
-    try:
-        tensor = torch.as_tensor(action, dtype=world.dtype)
-    except (TypeError, ValueError, RuntimeError) as err:
-        raise ValueError(f"action must be a numeric array, got {type(action).__name__}") from err
-    expected = (world.num_envs, world.dim)
-    if tuple(tensor.shape) != expected and tensor.numel() == world.num_envs * world.dim:
-        tensor = tensor.reshape(expected)
-    if tuple(tensor.shape) != expected:
-        raise ValueError(f"action must have shape {expected}, got {tuple(tensor.shape)}")
-    # A non-finite command cannot be executed: the reference holds its velocity.
-    return torch.nan_to_num(tensor, nan=0.0, posinf=0.0, neginf=0.0)
-
-
-def _is_real(dtype: Any) -> bool:
-    if isinstance(dtype, torch.dtype):
-        return dtype.is_floating_point or not (dtype.is_complex or dtype == torch.bool)
-    kind = np.dtype(dtype).kind
-    return kind in "fiu"
-
-
-def _contacts_info(flags: ContactFlags) -> dict[str, Tensor]:
-    return {"obstacle": flags.obstacle, "floor": flags.floor, "walls": flags.walls}
-
-
-class _WorldSafety(SafetyAPI):
-    """The SafetyAPI of an env backed by a ``UAVWorld``, plus its MuJoCo ground truth."""
+class _GroundTruth:
+    """MuJoCo's view of the last step beside the filter's: contacts and tracking error."""
 
     world: UAVWorld
-
-    def safety_state(self) -> SafetyState:
-        return self.world.safety_state()
-
-    def safety_metrics(self) -> dict[str, float]:
-        return self.world.safety_metrics()
-
-    def hard_constraint_violations(self) -> ConstraintViolations:
-        return self.world.last_violations
 
     def contact_collision(self) -> ContactFlags:
         """MuJoCo's contacts of the last step (any substep), per class: the ground truth."""
@@ -94,8 +48,9 @@ class _WorldSafety(SafetyAPI):
         return self.world.tracking_error()
 
 
-class MuJoCoUAVVecEnv(_WorldSafety, SafeVectorEnv):
-    """N quadrotors in 3-D scenes, stepped as one ``mujoco.batch.Batch``, same-step autoreset.
+class MuJoCoUAVVecEnv(_GroundTruth, WorldVecEnv):
+    """N quadrotors in 3-D scenes, stepped as one ``mujoco.batch.Batch``, same-step autoreset
+    (``WorldVecEnv``).
 
     Args:
         num_envs: batch size N.
@@ -104,16 +59,11 @@ class MuJoCoUAVVecEnv(_WorldSafety, SafeVectorEnv):
         nthread: threads of the MuJoCo batch (default: the CPUs this process may use).
 
     ``step`` takes the commanded acceleration (N, 3) in ``[-1, 1]^3`` m/s^2 and returns torch
-    tensors; ``info`` holds ``termination_reason`` and ``scene`` (N,), ``contacts`` (per class,
-    (N,) bool) and, where an episode ended, ``final_obs`` with its mask ``_final_obs``.
+    tensors; besides ``WorldVecEnv``'s, ``info["contacts"]`` holds the step's contact flags per
+    class (``obstacle``, ``floor``, ``walls``; (N,) bool).
     """
 
-    metadata: dict[str, Any] = {  # noqa: RUF012 (gymnasium declares it per instance)
-        "autoreset_mode": AutoresetMode.SAME_STEP,
-        "render_modes": [],
-    }
-    #: every episode ends (timeout) after at most this many steps
-    max_episode_steps: int = MAX_STEPS
+    world: UAVWorld
 
     def __init__(
         self,
@@ -122,99 +72,26 @@ class MuJoCoUAVVecEnv(_WorldSafety, SafeVectorEnv):
         seed: int | None = None,
         nthread: int | None = None,
     ):
-        self.world = UAVWorld(num_envs, scene=scene, seed=seed, nthread=nthread)
-        self.num_envs = num_envs
-        self.device = self.world.device
-        self.scene = scene
-        self.single_observation_space = spaces.Box(
-            -np.inf, np.inf, shape=(OBS_DIM,), dtype=np.float32
-        )
-        self.single_action_space = spaces.Box(
-            -ACCEL_LIMIT, ACCEL_LIMIT, shape=(self.world.dim,), dtype=np.float32
-        )
-        self.observation_space = batch_space(self.single_observation_space, num_envs)
-        self.action_space = batch_space(self.single_action_space, num_envs)
-        self.world.respawn()
+        super().__init__(UAVWorld(num_envs, scene=scene, seed=seed, nthread=nthread), scene,
+                         accel_limit=ACCEL_LIMIT, max_episode_steps=MAX_STEPS)
 
-    def reset(
-        self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[Tensor, dict[str, Any]]:
-        if seed is not None:
-            if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool):
-                raise ValueError(f"seed must be an int or None, got {type(seed).__name__}")
-            self.world.seed(int(seed))
-        self.world.respawn()
-        return self.world.observation(), {"scene": self.world.scene_id.clone()}
-
-    def step(self, actions: Any) -> tuple[Tensor, Tensor, Tensor, Tensor, dict[str, Any]]:
-        world = self.world
-        scene = world.scene_id.clone()
-        reward, reason = world.advance(_as_action(actions, world))
-        terminated = (
-            (reason == TerminationReason.SUCCESS)
-            | (reason == TerminationReason.COLLISION)
-            | (reason == TerminationReason.OUT_OF_ARENA)
-        )
-        truncated = reason == TerminationReason.TIMEOUT
-        done = terminated | truncated
-        info: dict[str, Any] = {
-            "termination_reason": reason,
-            "scene": scene,
-            "contacts": _contacts_info(world.last_contacts),
-        }
-        if bool(done.any()):
-            info["final_obs"] = world.observation()
-            info["_final_obs"] = done
-            world.record(reason)
-            world.respawn(done.nonzero().squeeze(-1))
-        return world.observation(), reward, terminated, truncated, info
+    def step_info(self) -> dict[str, Any]:
+        flags = self.world.last_contacts
+        return {"contacts": {"obstacle": flags.obstacle, "floor": flags.floor,
+                             "walls": flags.walls}}
 
 
-class MuJoCoUAVEnv(_WorldSafety, SafeEnv):
-    """One quadrotor episode with the gymnasium single-env API (numpy in and out, no autoreset).
+class MuJoCoUAVEnv(_GroundTruth, WorldEnv):
+    """One quadrotor episode with the gymnasium single-env API (``WorldEnv``);
+    ``info["contacts"]`` holds the step's contact flags per class as bools."""
 
-    ``safety_state()`` is the batch of one, as for the vector env.
-    """
-
-    metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 (gymnasium: per instance)
-    max_episode_steps: int = MAX_STEPS
+    world: UAVWorld
 
     def __init__(self, scene: Scene = "single", seed: int | None = None):
-        self.world = UAVWorld(1, scene=scene, seed=seed, nthread=1)
-        self.observation_space = spaces.Box(-np.inf, np.inf, shape=(OBS_DIM,), dtype=np.float32)
-        self.action_space = spaces.Box(
-            -ACCEL_LIMIT, ACCEL_LIMIT, shape=(self.world.dim,), dtype=np.float32
-        )
-        self.world.respawn()
+        super().__init__(UAVWorld(1, scene=scene, seed=seed, nthread=1),
+                         accel_limit=ACCEL_LIMIT, max_episode_steps=MAX_STEPS)
 
-    def reset(
-        self, *, seed: int | None = None, options: dict[str, Any] | None = None
-    ) -> tuple[np.ndarray, dict[str, Any]]:
-        super().reset(seed=seed)
-        if seed is not None:
-            self.world.seed(seed)
-        self.world.respawn()
-        return self._obs(), {"scene": SCENES[int(self.world.scene_id[0])]}
-
-    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
-        scene = SCENES[int(self.world.scene_id[0])]
-        reward, reason = self.world.advance(_as_action(action, self.world))
-        code = TerminationReason(int(reason[0]))
-        if code is not TerminationReason.RUNNING:
-            self.world.record(reason)
-        terminated = code in (
-            TerminationReason.SUCCESS,
-            TerminationReason.COLLISION,
-            TerminationReason.OUT_OF_ARENA,
-        )
-        contacts = self.world.last_contacts
-        info = {
-            "termination_reason": code,
-            "scene": scene,
-            "contacts": {k: bool(v[0]) for k, v in _contacts_info(contacts).items()},
-        }
-        return self._obs(), float(reward[0]), terminated, code is TerminationReason.TIMEOUT, info
-
-    def _obs(self) -> np.ndarray:
-        obs: np.ndarray = self.world.observation()[0].numpy()
-        return obs
+    def step_info(self) -> dict[str, Any]:
+        flags = self.world.last_contacts
+        return {"contacts": {"obstacle": bool(flags.obstacle[0]), "floor": bool(flags.floor[0]),
+                             "walls": bool(flags.walls[0])}}

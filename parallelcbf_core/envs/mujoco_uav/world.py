@@ -41,6 +41,7 @@ import torch
 from torch import Tensor
 
 from parallelcbf_core.dynamics import double_integrator_step
+from parallelcbf_core.envs.batched import count_finished, episode_rates, new_counts
 from parallelcbf_core.envs.mujoco_uav.controller import (
     QuadrotorParams,
     TrackingController,
@@ -113,6 +114,9 @@ class UAVWorld:
     ``[-3, 3] x [-3, 3] x [0, 3]``.
     """
 
+    #: length of one observation
+    obs_dim: int = OBS_DIM
+
     def __init__(
         self,
         num_envs: int,
@@ -169,9 +173,7 @@ class UAVWorld:
             collision=zeros(n, dtype=torch.bool), out_of_arena=zeros(n, dtype=torch.bool)
         )
         self.last_contacts = ContactFlags(*(zeros(n, dtype=torch.bool) for _ in range(3)))
-        self.counts = {
-            name: 0 for name in ("episodes", "success", "collision", "out_of_arena", "timeout")
-        }
+        self.counts = new_counts()
         self.contact_counts = {"obstacle": 0, "floor": 0, "walls": 0}
         self.h_hard_min = float("inf")
         self.clearance_min = float("inf")
@@ -378,11 +380,7 @@ class UAVWorld:
 
     def record(self, reason: Tensor) -> None:
         """Add finished episodes to the running counts."""
-        counts = torch.bincount(reason, minlength=len(TerminationReason)).tolist()
-        self.counts["episodes"] += sum(counts[1:])
-        for member in TerminationReason:
-            if member is not TerminationReason.RUNNING:
-                self.counts[member.name.lower()] += counts[member]
+        count_finished(self.counts, reason)
 
     def position(self) -> Tensor:
         """(N, 3) the drones' physical positions (centre of mass)."""
@@ -448,11 +446,7 @@ class UAVWorld:
         (the bounding sphere's least distance to an obstacle, wall, floor or ceiling) of the
         physical drone, ``tracking_error_max``, and ``*_contacts``, the number of MuJoCo
         contact checks (every substep state) that found the drone touching that class."""
-        episodes = max(self.counts["episodes"], 1)
-        metrics: dict[str, float] = {k: float(v) for k, v in self.counts.items()}
-        for name in ("success", "collision", "out_of_arena", "timeout"):
-            metrics[f"{name}_rate"] = self.counts[name] / episodes
-        metrics["h_hard_min"] = self.h_hard_min
+        metrics = {**episode_rates(self.counts), "h_hard_min": self.h_hard_min}
         metrics["clearance_min"] = self.clearance_min
         metrics["tracking_error_max"] = self.tracking_error_max
         for name, count in self.contact_counts.items():

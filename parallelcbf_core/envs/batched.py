@@ -1,0 +1,219 @@
+"""Gymnasium envs composed over a batched world: vectorisation and autoreset live here, once,
+not in each simulator.
+
+A *world* (``Toy2DWorld``, ``UAVWorld``) holds N episodes as tensors and knows only physics,
+scenes and termination: ``advance`` one step, ``respawn`` some envs, ``observation``,
+``record`` finished episodes. ``WorldVecEnv`` turns one into a ``gymnasium.vector.VectorEnv``
+with same-step autoreset, and ``WorldEnv`` into the single-env view (the batch of one).
+"""
+
+from __future__ import annotations
+
+from typing import Any, Protocol
+
+import numpy as np
+import torch
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode
+from gymnasium.vector.utils import batch_space
+from torch import Tensor
+
+from parallelcbf_core.envs.base import SafeEnv, SafetyAPI, SafeVectorEnv
+from parallelcbf_core.envs.scenes import SCENES
+from parallelcbf_core.types import ConstraintViolations, SafetyState, TerminationReason
+
+_ENDS_EPISODE = (TerminationReason.SUCCESS, TerminationReason.COLLISION,
+                 TerminationReason.OUT_OF_ARENA)
+
+
+class World(Protocol):
+    """What the env wrappers need from a batched simulator."""
+
+    num_envs: int
+    dim: int
+    dtype: torch.dtype
+    device: torch.device
+    scene_id: Tensor
+    last_violations: ConstraintViolations
+
+    @property
+    def obs_dim(self) -> int: ...
+    def seed(self, seed: int) -> None: ...
+    def respawn(self, idx: Tensor | None = None) -> None: ...
+    def observation(self) -> Tensor: ...
+    def advance(self, action: Tensor) -> tuple[Tensor, Tensor]: ...
+    def record(self, reason: Tensor) -> None: ...
+    def safety_state(self) -> SafetyState: ...
+    def safety_metrics(self) -> dict[str, float]: ...
+
+
+def new_counts() -> dict[str, int]:
+    """Running episode counts, by termination reason."""
+    return {"episodes": 0, **{m.name.lower(): 0 for m in TerminationReason
+                              if m is not TerminationReason.RUNNING}}
+
+
+def count_finished(counts: dict[str, int], reason: Tensor) -> None:
+    """Add the episodes that ``reason`` (N,) says ended to ``counts``."""
+    per_reason = torch.bincount(reason, minlength=len(TerminationReason)).tolist()
+    counts["episodes"] += sum(per_reason[1:])
+    for member in TerminationReason:
+        if member is not TerminationReason.RUNNING:
+            counts[member.name.lower()] += per_reason[member]
+
+
+def episode_rates(counts: dict[str, int]) -> dict[str, float]:
+    """The counts, and each outcome's rate per finished episode."""
+    episodes = max(counts["episodes"], 1)
+    metrics: dict[str, float] = {k: float(v) for k, v in counts.items()}
+    for name in ("success", "collision", "out_of_arena", "timeout"):
+        metrics[f"{name}_rate"] = counts[name] / episodes
+    return metrics
+
+
+def _is_real(dtype: Any) -> bool:
+    if isinstance(dtype, torch.dtype):
+        return dtype.is_floating_point or not (dtype.is_complex or dtype == torch.bool)
+    return np.dtype(dtype).kind in "fiu"
+
+
+def as_action(action: Any, world: World) -> Tensor:
+    """The (N, D) command in the world's dtype and device; a wrong shape or a non-real dtype
+    raises ``ValueError`` naming the action. A non-finite entry becomes 0 (no acceleration):
+    an actuator cannot execute it."""
+    dtype = getattr(action, "dtype", None)
+    if dtype is not None and not _is_real(dtype):
+        raise ValueError(f"action must hold real numbers, got dtype {dtype}")
+    try:
+        tensor = torch.as_tensor(action, dtype=world.dtype, device=world.device)
+    except (TypeError, ValueError, RuntimeError) as err:
+        raise ValueError(f"action must be a numeric array, got {type(action).__name__}") from err
+    expected = (world.num_envs, world.dim)
+    if tuple(tensor.shape) != expected and tensor.numel() == world.num_envs * world.dim:
+        tensor = tensor.reshape(expected)
+    if tuple(tensor.shape) != expected:
+        raise ValueError(f"action must have shape {expected}, got {tuple(tensor.shape)}")
+    return torch.nan_to_num(tensor, nan=0.0, posinf=0.0, neginf=0.0)
+
+
+class WorldSafety(SafetyAPI):
+    """The SafetyAPI of an env backed by a world."""
+
+    world: World
+
+    def safety_state(self) -> SafetyState:
+        return self.world.safety_state()
+
+    def safety_metrics(self) -> dict[str, float]:
+        return self.world.safety_metrics()
+
+    def hard_constraint_violations(self) -> ConstraintViolations:
+        return self.world.last_violations
+
+
+class WorldVecEnv(WorldSafety, SafeVectorEnv):
+    """N episodes of a world stepped as one batch, with same-step autoreset.
+
+    ``step`` returns torch tensors; ``info["termination_reason"]`` is (N,) ``TerminationReason``
+    codes, ``info["scene"]`` the (N,) scene ids of the step's episodes, and where an episode
+    ended ``info["final_obs"]`` holds its last observation (``info["_final_obs"]`` the mask).
+    Subclasses build the world and may add to ``info`` in ``step_info``.
+    """
+
+    metadata: dict[str, Any] = {  # noqa: RUF012 (gymnasium declares it per instance)
+        "autoreset_mode": AutoresetMode.SAME_STEP,
+        "render_modes": [],
+    }
+
+    def __init__(self, world: World, scene: Any, accel_limit: float, max_episode_steps: int):
+        self.world = world
+        self.num_envs = world.num_envs
+        self.device = world.device
+        self.scene = scene
+        #: every episode ends (timeout) after at most this many steps
+        self.max_episode_steps = max_episode_steps
+        self.single_observation_space = spaces.Box(
+            -np.inf, np.inf, shape=(world.obs_dim,), dtype=np.float32
+        )
+        self.single_action_space = spaces.Box(
+            -accel_limit, accel_limit, shape=(world.dim,), dtype=np.float32
+        )
+        self.observation_space = batch_space(self.single_observation_space, world.num_envs)
+        self.action_space = batch_space(self.single_action_space, world.num_envs)
+        world.respawn()
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[Tensor, dict[str, Any]]:
+        if seed is not None:
+            if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool):
+                raise ValueError(f"seed must be an int or None, got {type(seed).__name__}")
+            self.world.seed(int(seed))
+        self.world.respawn()
+        return self.world.observation(), {"scene": self.world.scene_id.clone()}
+
+    def step(self, actions: Any) -> tuple[Tensor, Tensor, Tensor, Tensor, dict[str, Any]]:
+        world = self.world
+        scene = world.scene_id.clone()
+        reward, reason = world.advance(as_action(actions, world))
+        terminated = torch.zeros_like(reason, dtype=torch.bool)
+        for code in _ENDS_EPISODE:
+            terminated |= reason == code
+        truncated = reason == TerminationReason.TIMEOUT
+        done = terminated | truncated
+        info: dict[str, Any] = {"termination_reason": reason, "scene": scene, **self.step_info()}
+        if bool(done.any()):
+            info["final_obs"] = world.observation()
+            info["_final_obs"] = done
+            world.record(reason)
+            world.respawn(done.nonzero().squeeze(-1))
+        return world.observation(), reward, terminated, truncated, info
+
+    def step_info(self) -> dict[str, Any]:
+        """Extra ``info`` entries about the step just taken (before any autoreset)."""
+        return {}
+
+
+class WorldEnv(WorldSafety, SafeEnv):
+    """One episode of a world with the gymnasium single-env API (numpy in and out, no
+    autoreset). ``safety_state()`` is the batch of one, as for the vector env."""
+
+    metadata: dict[str, Any] = {"render_modes": []}  # noqa: RUF012 (gymnasium: per instance)
+
+    def __init__(self, world: World, accel_limit: float, max_episode_steps: int):
+        self.world = world
+        self.max_episode_steps = max_episode_steps
+        self.observation_space = spaces.Box(
+            -np.inf, np.inf, shape=(world.obs_dim,), dtype=np.float32
+        )
+        self.action_space = spaces.Box(
+            -accel_limit, accel_limit, shape=(world.dim,), dtype=np.float32
+        )
+        world.respawn()
+
+    def reset(
+        self, *, seed: int | None = None, options: dict[str, Any] | None = None
+    ) -> tuple[np.ndarray, dict[str, Any]]:
+        super().reset(seed=seed)
+        if seed is not None:
+            self.world.seed(seed)
+        self.world.respawn()
+        return self._obs(), {"scene": SCENES[int(self.world.scene_id[0])]}
+
+    def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
+        scene = SCENES[int(self.world.scene_id[0])]
+        reward, reason = self.world.advance(as_action(action, self.world))
+        code = TerminationReason(int(reason[0]))
+        if code is not TerminationReason.RUNNING:
+            self.world.record(reason)
+        info = {"termination_reason": code, "scene": scene, **self.step_info()}
+        return (self._obs(), float(reward[0]), code in _ENDS_EPISODE,
+                code is TerminationReason.TIMEOUT, info)
+
+    def step_info(self) -> dict[str, Any]:
+        """Extra ``info`` entries about the step just taken."""
+        return {}
+
+    def _obs(self) -> np.ndarray:
+        obs: np.ndarray = self.world.observation()[0].cpu().numpy()
+        return obs
