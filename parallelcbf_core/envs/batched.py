@@ -96,6 +96,12 @@ def as_action(action: Any, world: World) -> Tensor:
     return torch.nan_to_num(tensor, nan=0.0, posinf=0.0, neginf=0.0)
 
 
+def single_spaces(world: World, accel_limit: float) -> tuple[spaces.Box, spaces.Box]:
+    """One env's observation and action spaces: real vectors, the action in the actuator box."""
+    return (spaces.Box(-np.inf, np.inf, shape=(world.obs_dim,), dtype=np.float32),
+            spaces.Box(-accel_limit, accel_limit, shape=(world.dim,), dtype=np.float32))
+
+
 class WorldSafety(SafetyAPI):
     """The SafetyAPI of an env backed by a world."""
 
@@ -132,12 +138,8 @@ class WorldVecEnv(WorldSafety, SafeVectorEnv):
         self.scene = scene
         #: every episode ends (timeout) after at most this many steps
         self.max_episode_steps = max_episode_steps
-        self.single_observation_space = spaces.Box(
-            -np.inf, np.inf, shape=(world.obs_dim,), dtype=np.float32
-        )
-        self.single_action_space = spaces.Box(
-            -accel_limit, accel_limit, shape=(world.dim,), dtype=np.float32
-        )
+        self.single_observation_space, self.single_action_space = single_spaces(world,
+                                                                                accel_limit)
         self.observation_space = batch_space(self.single_observation_space, world.num_envs)
         self.action_space = batch_space(self.single_action_space, world.num_envs)
         world.respawn()
@@ -183,12 +185,7 @@ class WorldEnv(WorldSafety, SafeEnv):
     def __init__(self, world: World, accel_limit: float, max_episode_steps: int):
         self.world = world
         self.max_episode_steps = max_episode_steps
-        self.observation_space = spaces.Box(
-            -np.inf, np.inf, shape=(world.obs_dim,), dtype=np.float32
-        )
-        self.action_space = spaces.Box(
-            -accel_limit, accel_limit, shape=(world.dim,), dtype=np.float32
-        )
+        self.observation_space, self.action_space = single_spaces(world, accel_limit)
         world.respawn()
 
     def reset(
