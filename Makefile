@@ -4,7 +4,7 @@ VENV := .venv
 PY := $(VENV)/bin/python
 STAMP := $(VENV)/.installed
 
-.PHONY: demo safety-demo test test-fast lint typecheck bench server serve deploy worker clean
+.PHONY: demo demo-uav safety-demo test test-fast lint typecheck bench server serve deploy worker clean
 
 $(STAMP): pyproject.toml
 	test -x $(PY) || $(PYTHON) -m venv $(VENV)
@@ -15,6 +15,10 @@ $(STAMP): pyproject.toml
 # the smoke campaign's pipeline on Prefect's embedded mode: collection, ledger, audit gate
 demo: $(STAMP)
 	$(VENV)/bin/parallelcbf run pipeline --campaign campaigns/smoke.yaml --runs-dir runs
+
+# the same gated pipeline on the 3-D MuJoCo quadrotor (about 3 minutes on 2 cores)
+demo-uav: $(STAMP)
+	$(VENV)/bin/parallelcbf run pipeline --campaign campaigns/mujoco-smoke.yaml --runs-dir runs
 
 # filtered rollouts of naive nominal policies in every scene (the safety layer alone)
 safety-demo: $(STAMP)
