@@ -33,7 +33,7 @@ from tasks.plots import (
     record_plots,
 )
 from tasks.prereg import CommittedSpec, commit_spec
-from tasks.runs import check_runs_dir, code_version, run_finished
+from tasks.runs import check_runs_dir, code_version, parent_run_id, run_finished
 from tasks.summary import publish_run_summary
 from tasks.yields import yield_markdown, yield_metrics, yield_table
 
@@ -83,7 +83,8 @@ def collect_flow(
     with ledger.writer() as writer:
         writer.record_run_started(
             run_id, "collect", committed.spec.name, committed.sha256,
-            {"campaign": campaign, "runs_dir": runs_dir, "teacher_path": teacher_path},
+            {"campaign": campaign, "runs_dir": runs_dir, "teacher_path": teacher_path,
+             "parent_run_id": parent_run_id()},
             code_version(),
         )
     status = "failed"

@@ -5,10 +5,13 @@ from __future__ import annotations
 from typing import Any
 
 from prefect import flow
+from prefect.runtime import flow_run
 
 from flows.collect import collect_flow
 from flows.runners import make_task_runner
 from flows.train import train_flow
+from ledger import Ledger
+from tasks.summary import publish_pipeline_summary
 
 
 @flow(name="pipeline", log_prints=True)
@@ -29,6 +32,9 @@ def pipeline_flow(
         dask_address: an existing Dask scheduler (with ``task_runner="dask"``).
     """
     runner = make_task_runner(task_runner, workers, dask_address)
-    collected = collect_flow.with_options(task_runner=runner)(campaign, runs_dir=runs_dir)
-    trained = train_flow(campaign, runs_dir=runs_dir)
+    try:
+        collected = collect_flow.with_options(task_runner=runner)(campaign, runs_dir=runs_dir)
+        trained = train_flow(campaign, runs_dir=runs_dir)
+    finally:  # completed or halted, the pipeline run shows its stages' summaries too
+        publish_pipeline_summary(Ledger.in_runs_dir(runs_dir), str(flow_run.get_id()))
     return {"collect": collected, "train": trained}

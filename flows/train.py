@@ -23,7 +23,7 @@ from tasks.artifacts import RunProgressArtifact
 from tasks.gate import GateContext, GateHalted, gate
 from tasks.plots import plot_bc, plot_ppo, publish_plots, record_plots
 from tasks.prereg import commit_spec
-from tasks.runs import check_runs_dir, code_version, run_finished
+from tasks.runs import check_runs_dir, code_version, parent_run_id, run_finished
 from tasks.summary import publish_run_summary
 from tasks.train import (
     StageContext,
@@ -86,7 +86,8 @@ def train_flow(campaign: str, runs_dir: str = "runs") -> dict[str, Any]:
                        .hexdigest())
     with ledger.writer() as writer:
         writer.record_run_started(run_id, "train", spec.name, sha,
-                                  {"campaign": campaign, "runs_dir": runs_dir}, code_version())
+                                  {"campaign": campaign, "runs_dir": runs_dir,
+                                   "parent_run_id": parent_run_id()}, code_version())
     status = "failed"
     results: dict[str, Any] = {}
 

@@ -49,3 +49,12 @@ def run_finished(ledger: Ledger, run_id: str, status: str) -> None:
     """Record a run's final status."""
     with ledger.writer() as writer:
         writer.record_run_finished(run_id, status)
+
+
+def parent_run_id() -> str | None:
+    """The flow run this one is a subflow of (the pipeline), if any: recorded with the run so
+    the pipeline's summary can find its stages."""
+    from prefect.runtime import flow_run
+
+    parent = flow_run.parent_flow_run_id
+    return str(parent) if parent else None

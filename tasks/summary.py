@@ -52,10 +52,14 @@ def _audit(ledger: Ledger, record: RunRecord) -> str:
         return f"**The audit report `{row['path']}` no longer verifies against the ledger.**\n"
     source = "" if row["run_id"] == record.run["run_id"] else \
         f"From collection run `{row['run_id']}`.\n\n"
-    markdown = AuditReport.read(file).to_markdown()
     # nested under this summary's "Dataset audit" heading
-    return source + "\n".join("##" + line if line.startswith("#") else line
-                               for line in markdown.splitlines()) + "\n"
+    return source + _nest(AuditReport.read(file).to_markdown(), 2)
+
+
+def _nest(markdown: str, levels: int) -> str:
+    """``markdown`` with every heading ``levels`` deeper, to sit under another heading."""
+    return "\n".join("#" * levels + line if line.startswith("#") else line
+                      for line in markdown.splitlines()) + "\n"
 
 
 def summary_markdown(ledger: Ledger, run_id: str) -> str:
@@ -109,4 +113,20 @@ def publish_run_summary(ledger: Ledger, run_id: str) -> str:
     record = load_run(ledger, run_id)
     markdown, flow = _render(ledger, record), record.run["flow"]
     publish_markdown(f"{flow}-summary", markdown, f"Summary of {flow} run {run_id}")
+    return markdown
+
+
+def publish_pipeline_summary(ledger: Ledger, pipeline_run_id: str) -> str:
+    """Publish ``pipeline-summary``: the summaries of the pipeline's subflow runs (found by
+    the parent run id they record), in order; returns the markdown."""
+    runs = ledger.query(
+        "SELECT run_id FROM runs WHERE parameters->>'$.parent_run_id' = ? ORDER BY started_at",
+        [pipeline_run_id]).to_pylist() if ledger.path.exists() else []
+    records = [load_run(ledger, r["run_id"]) for r in runs]
+    status = next((r.status for r in records if r.status != "completed"),
+                  "completed" if records else "not started")
+    parts = [f"# Pipeline run `{pipeline_run_id}`: {status}\n",
+             *[_nest(_render(ledger, r), 1) for r in records]]
+    markdown = "\n---\n\n".join(parts)
+    publish_markdown("pipeline-summary", markdown, f"Summary of pipeline run {pipeline_run_id}")
     return markdown

@@ -7,7 +7,7 @@ from pathlib import Path
 
 import pytest
 import torch
-from collect_support import latest_artifact, tiny_spec
+from collect_support import latest_artifact, tiny_spec, training_spec
 
 from ledger import Ledger
 from parallelcbf_core.algorithms import ScriptedTeacher
@@ -121,3 +121,22 @@ def test_a_halted_collection_publishes_its_summary_and_progress(tmp_path: Path) 
     assert md == summary_markdown(Ledger.in_runs_dir(tmp_path / "runs"), run_id)
     collected = latest_artifact("collect-progress")
     assert str(collected.flow_run_id) == run_id and collected.data == 100.0
+
+
+@pytest.mark.slow
+@pytest.mark.usefixtures("prefect_harness")
+def test_a_halted_pipeline_summarises_its_stages(tmp_path: Path) -> None:
+    from flows.pipeline import pipeline_flow
+
+    spec = training_spec(tmp_path / "spec.yaml", name="tiny-halt", bc__max_val_loss=1e-9)
+    state = pipeline_flow(str(spec), runs_dir=str(tmp_path / "runs"), return_state=True)
+    assert state.is_failed(), state
+    summary = latest_artifact("pipeline-summary")
+    assert str(summary.flow_run_id) == str(state.state_details.flow_run_id)
+    md = summary.data
+    assert md.startswith(f"# Pipeline run `{summary.flow_run_id}`: halted")
+    collect_at, train_at = md.index("## collect run of `tiny-halt`: completed"), \
+        md.index("## train run of `tiny-halt`: halted")
+    assert collect_at < train_at
+    assert "> **Halted by gate `bc`** (bc criterion): `bc/val_loss`" in md
+    assert "### Yields" in md and "#### Dataset audit: PASSED" in md
