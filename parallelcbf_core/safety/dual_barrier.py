@@ -40,7 +40,11 @@ from parallelcbf_core.safety.barriers import (
 from parallelcbf_core.safety.base import SafetyFilter
 from parallelcbf_core.safety.osqp_backend import OSQPBatchSolver
 from parallelcbf_core.safety.qp import solve_box_qp
-from parallelcbf_core.safety.validation import validate_inputs
+from parallelcbf_core.safety.validation import (
+    state_values_ok,
+    validate_structure,
+    validate_values,
+)
 from parallelcbf_core.types import SafetyFilterResult, SafetyState
 
 Backend = Literal["torch", "osqp"]
@@ -61,12 +65,16 @@ def screen_nominal(
     accel_limit: float,
     dt: float,
     gamma: float,
-) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor, Tensor]:
-    """The full-batch pass of every call: current barriers and the exact check of the nominal.
+) -> tuple[Tensor, ...]:
+    """The full-batch pass of every call: the state's values checked, current barriers and
+    the exact check of the nominal.
 
-    Returns ``(finite, target, h_now, cbf_ok, h_hard_next, h_soft_next)``; ``target`` is the
-    nominal with non-finite rows zeroed. One fixed structure for every call, so it is what
-    ``compile=True`` fuses.
+    Returns ``(state_ok, all_ok, finite, target, action, h_now, cbf_ok, h_hard_next,
+    h_soft_next, intervened)``: ``state_ok`` a 0-d bool (every state value finite, radii
+    >= 0), ``all_ok`` a 0-d bool (that, and every nominal certified: the call is done),
+    ``target`` the nominal with non-finite rows zeroed, ``action`` it clipped to the box, and
+    ``intervened`` where that differs from the nominal. One fixed structure for every call, so
+    it is what ``compile=True`` fuses.
     """
     fields = (
         position,
@@ -78,22 +86,42 @@ def screen_nominal(
         arena_low,
         arena_high,
     )
+    state_ok = state_values_ok(fields[:5] + fields[6:], obstacle_radius)
     finite = torch.isfinite(nominal).all(1)
     target = torch.where(finite.unsqueeze(1), nominal, torch.zeros_like(nominal))
     h_now = torch.cat(barrier_rows(*fields, accel_limit, dt), dim=1)
     cbf_ok, h_hard, h_soft = evaluate_step(*fields, target, h_now, accel_limit, dt, gamma)
-    return finite, target, h_now, cbf_ok & finite, h_hard, h_soft
+    accepted = cbf_ok & finite
+    action = torch.clamp(target, -accel_limit, accel_limit)
+    intervened = (action != nominal).any(1) | ~finite
+    return (state_ok, state_ok & accepted.all(), finite, target, action, h_now, accepted,
+            h_hard, h_soft, intervened)
 
 
 _COMPILED: dict[str, Callable[..., Any]] = {}
 
 
 def _compiled(fn: Callable[..., Any]) -> Callable[..., Any]:
-    """One ``torch.compile`` of ``fn`` per process (dynamic shapes), shared by every filter."""
+    """One ``torch.compile`` of ``fn`` per process, shared by every filter: specialised to the
+    first batch size (the fastest code for a fixed N), and dynamic in N from the second."""
     name = fn.__name__
     if name not in _COMPILED:
-        _COMPILED[name] = torch.compile(fn, dynamic=True)
+        _COMPILED[name] = torch.compile(fn, dynamic=None)
     return _COMPILED[name]
+
+
+def _result(
+    action: Tensor, nominal: Tensor, nominal_action: Tensor, accepted: Tensor, finite: Tensor,
+    h_hard: Tensor, h_soft: Tensor,
+) -> SafetyFilterResult:
+    """The filter's answer: envs not ``accepted`` (certified) executed the backup."""
+    return SafetyFilterResult(
+        action=action,
+        nominal_action=nominal_action,
+        intervened=(action != nominal).any(1) | ~finite,
+        fallback=~accepted,
+        barriers={"h_hard": h_hard, "h_soft": h_soft},
+    )
 
 
 def _rows(fields: Fields, idx: Tensor) -> Fields:
@@ -110,7 +138,8 @@ class DualBarrierCBF(SafetyFilter):
         refinements: re-linearise-and-solve passes for envs whose QP action fails verification.
         compile: fuse the full-batch pass (current barriers and the nominal check) with
             ``torch.compile``: 2-6x faster for that pass at every N; the first calls in a
-            process compile for 10-20 s. The per-env QP path stays eager either way.
+            process compile for 10-20 s (once more at the first new batch size). The per-env QP
+            path stays eager either way.
     """
 
     def __init__(
@@ -140,7 +169,7 @@ class DualBarrierCBF(SafetyFilter):
     def filter_action(
         self, observation: Tensor | None, nominal_action: Tensor, safety_state: SafetyState
     ) -> SafetyFilterResult:
-        validate_inputs(nominal_action, safety_state)
+        validate_structure(nominal_action, safety_state)
         st = safety_state
         n, d = st.position.shape
         a = st.accel_limit
@@ -155,15 +184,19 @@ class DualBarrierCBF(SafetyFilter):
             st.arena_high.expand(n, d),
         )
         nominal = nominal_action.to(st.position.dtype)
-        finite, target, h_now, accepted, h_hard, h_soft = self._screen(
-            *fields, nominal, a, st.dt, self.gamma
-        )
-        action = torch.clamp(target, -a, a)
+        (state_ok, all_ok, finite, target, action, h_now, accepted, h_hard, h_soft,
+         intervened) = self._screen(*fields, nominal, a, st.dt, self.gamma)
+        if bool(all_ok):  # every nominal action certified as it is: nothing to solve
+            return SafetyFilterResult(action=action, nominal_action=nominal_action,
+                                      intervened=intervened, fallback=~accepted,
+                                      barriers={"h_hard": h_hard, "h_soft": h_soft})
+        if not bool(state_ok):
+            validate_values(st)  # raises, naming the field
 
         brake = braking_action(st.velocity, a, st.dt)
+        pending = (~accepted & finite).nonzero().squeeze(1)
         at_brake = torch.zeros_like(accepted)  # re-linearised at the braking action already
         candidate = torch.zeros_like(accepted)  # action holds a QP answer awaiting verification
-        pending = (~accepted & finite).nonzero().squeeze(1)
         half = h_now.shape[1] // 2  # hard rows, then soft rows
         passes = self.refinements + 2  # QP solves; one more pass verifies the last answers
         for k in range(passes + 1):
@@ -196,22 +229,14 @@ class DualBarrierCBF(SafetyFilter):
             at_brake[pending[retry_at_brake]] = True
             pending = pending[qp_ok | retry_at_brake]
 
-        fallback = ~accepted
-        backup = fallback.nonzero().squeeze(1)
+        backup = (~accepted).nonzero().squeeze(1)
         if backup.numel():
             sub = _rows(fields, backup)
             action[backup] = brake[backup]
             _, h_hard[backup], h_soft[backup] = self._evaluate(
                 *sub, brake[backup], h_now[backup], a, st.dt, 1.0
             )
-        intervened = (action != nominal).any(1) | ~finite
-        return SafetyFilterResult(
-            action=action,
-            nominal_action=nominal_action,
-            intervened=intervened,
-            fallback=fallback,
-            barriers={"h_hard": h_hard, "h_soft": h_soft},
-        )
+        return _result(action, nominal, nominal_action, accepted, finite, h_hard, h_soft)
 
     def _solve(self, target: Tensor, G: Tensor, b: Tensor, a: float) -> tuple[Tensor, Tensor]:
         if self._osqp is not None:

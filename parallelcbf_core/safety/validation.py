@@ -11,8 +11,9 @@ from torch import Tensor
 from parallelcbf_core.types import SafetyState
 
 
-def validate_inputs(nominal_action: Tensor, state: SafetyState) -> None:
-    """Raise ``ValueError`` naming the first field whose shape, dtype or values are wrong."""
+def validate_structure(nominal_action: Tensor, state: SafetyState) -> None:
+    """Raise ``ValueError`` naming the first field whose type, shape or dtype is wrong (no
+    tensor data is read: no host sync)."""
     position = _tensor("safety_state.position", state.position)
     if position.dim() != 2 or position.shape[1] not in (2, 3):
         raise ValueError(
@@ -59,22 +60,26 @@ def validate_inputs(nominal_action: Tensor, state: SafetyState) -> None:
     nominal = _tensor("nominal_action", nominal_action)
     if tuple(nominal.shape) != (n, d):
         raise ValueError(f"nominal_action must have shape {(n, d)}, got {tuple(nominal.shape)}")
-    fields = (
-        "position",
-        "velocity",
-        "obstacle_position",
-        "obstacle_velocity",
-        "obstacle_radius",
-        "arena_low",
-        "arena_high",
-    )
-    # One reduction per field and a single host sync: a NaN or inf anywhere makes its sum
-    # non-finite. Only then look field by field, to name the culprit.
-    sums = torch.stack([getattr(state, name).sum().double() for name in fields])
-    if not bool(torch.isfinite(sums).all()):
-        for name in fields:
-            if not bool(torch.isfinite(getattr(state, name)).all()):
-                raise ValueError(f"safety_state.{name} must be finite (found NaN or inf)")
+
+
+#: the float fields of a SafetyState whose values must be finite
+VALUE_FIELDS = ("position", "velocity", "obstacle_position", "obstacle_velocity",
+                "obstacle_radius", "arena_low", "arena_high")
+
+
+def state_values_ok(state_fields: tuple[Tensor, ...], obstacle_radius: Tensor) -> Tensor:
+    """A 0-d bool tensor: every value finite and every radius >= 0. Cheap (one reduction per
+    field, no host sync) so the filter can fuse it into its first pass and look closer, with
+    ``validate_values``, only when it is False."""
+    finite = torch.stack([torch.isfinite(f).all() for f in state_fields]).all()
+    return finite & (obstacle_radius >= 0).all()
+
+
+def validate_values(state: SafetyState) -> None:
+    """Raise ``ValueError`` naming the first field with a NaN, an inf or a negative radius."""
+    for name in VALUE_FIELDS:
+        if not bool(torch.isfinite(getattr(state, name)).all()):
+            raise ValueError(f"safety_state.{name} must be finite (found NaN or inf)")
     if bool((state.obstacle_radius < 0).any()):
         raise ValueError("safety_state.obstacle_radius must be >= 0")
 
