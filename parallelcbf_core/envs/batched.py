@@ -47,6 +47,20 @@ class World(Protocol):
     def safety_metrics(self) -> dict[str, float]: ...
 
 
+def termination_reason(timeout: Tensor, success: Tensor, out_of_arena: Tensor,
+                       collision: Tensor) -> Tensor:
+    """(N,) ``TerminationReason`` codes from the step's flags, one precedence for every
+    simulator: collision over out-of-arena over success over timeout (what happened to the
+    robot outranks when)."""
+    reason = torch.full(timeout.shape, int(TerminationReason.RUNNING), dtype=torch.long,
+                        device=timeout.device)
+    for code, flag in ((TerminationReason.TIMEOUT, timeout), (TerminationReason.SUCCESS, success),
+                       (TerminationReason.OUT_OF_ARENA, out_of_arena),
+                       (TerminationReason.COLLISION, collision)):  # later entries win
+        reason = torch.where(flag, torch.full_like(reason, int(code)), reason)
+    return reason
+
+
 def new_counts() -> dict[str, int]:
     """Running episode counts, by termination reason."""
     return {"episodes": 0, **{m.name.lower(): 0 for m in TerminationReason

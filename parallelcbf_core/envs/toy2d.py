@@ -27,6 +27,7 @@ from parallelcbf_core.envs.batched import (
     count_finished,
     episode_rates,
     new_counts,
+    termination_reason,
 )
 from parallelcbf_core.envs.scenes import (
     SceneConfig,
@@ -34,7 +35,7 @@ from parallelcbf_core.envs.scenes import (
     sample_scene_ids,
     scene_weights,
 )
-from parallelcbf_core.types import ConstraintViolations, SafetyState, TerminationReason
+from parallelcbf_core.types import ConstraintViolations, SafetyState
 
 DT = 0.05
 ACCEL_LIMIT = 1.0
@@ -126,14 +127,7 @@ class Toy2DWorld:
         dist = torch.linalg.vector_norm(self.goal - self.position, dim=-1)
         success = dist <= GOAL_RADIUS
         timeout = self.t >= MAX_STEPS
-        reason = torch.full_like(self.t, TerminationReason.RUNNING, dtype=torch.long)
-        for code, flag in (
-            (TerminationReason.TIMEOUT, timeout),
-            (TerminationReason.SUCCESS, success),
-            (TerminationReason.OUT_OF_ARENA, out),
-            (TerminationReason.COLLISION, collision),
-        ):  # later entries take precedence
-            reason = torch.where(flag, torch.full_like(reason, code), reason)
+        reason = termination_reason(timeout, success, out, collision)
         self.last_violations = ConstraintViolations(collision=collision, out_of_arena=out)
         if h_hard.numel():
             self.h_hard_min = min(self.h_hard_min, float(h_hard.min()))

@@ -41,7 +41,12 @@ import torch
 from torch import Tensor
 
 from parallelcbf_core.dynamics import double_integrator_step
-from parallelcbf_core.envs.batched import count_finished, episode_rates, new_counts
+from parallelcbf_core.envs.batched import (
+    count_finished,
+    episode_rates,
+    new_counts,
+    termination_reason,
+)
 from parallelcbf_core.envs.mujoco_uav.controller import (
     QuadrotorParams,
     TrackingController,
@@ -53,7 +58,7 @@ from parallelcbf_core.envs.scenes import (
     sample_scene_ids,
     scene_weights,
 )
-from parallelcbf_core.types import ConstraintViolations, SafetyState, TerminationReason
+from parallelcbf_core.types import ConstraintViolations, SafetyState
 
 MODEL_PATH = Path(__file__).resolve().parent / "assets" / "uav.xml"
 
@@ -340,14 +345,7 @@ class UAVWorld:
         dist = torch.linalg.vector_norm(self.goal - position, dim=-1)
         success = dist <= GOAL_RADIUS
         timeout = self.t >= MAX_STEPS
-        reason = torch.zeros(self.num_envs, dtype=torch.long)
-        for code, flag in (
-            (TerminationReason.TIMEOUT, timeout),
-            (TerminationReason.SUCCESS, success),
-            (TerminationReason.OUT_OF_ARENA, out),
-            (TerminationReason.COLLISION, collision),
-        ):  # later entries take precedence
-            reason = torch.where(flag, torch.full_like(reason, code), reason)
+        reason = termination_reason(timeout, success, out, collision)
         self.last_violations = ConstraintViolations(collision=collision, out_of_arena=out)
         self._record_margins(position)
         reward = (dist_before - dist) + success.to(self.dtype) - (collision | out).to(self.dtype)
