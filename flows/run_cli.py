@@ -45,6 +45,8 @@ def _quiet_prefect_defaults() -> None:
     keeps them."""
     os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
     os.environ.setdefault("DO_NOT_TRACK", "1")
+    # without a server, runs start an ephemeral API: give a loaded small machine time for it
+    os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")
     if not debugging():  # --debug keeps Prefect's console logs too
         # the console handler only: a lower logger level would keep the logs from the API too
         os.environ.setdefault("PREFECT_LOGGING_HANDLERS_CONSOLE_LEVEL", "CRITICAL")

@@ -24,6 +24,9 @@ torch.set_num_threads(min(2, os.cpu_count() or 1))
 os.environ.setdefault("PREFECT_SERVER_ANALYTICS_ENABLED", "false")
 os.environ.setdefault("DO_NOT_TRACK", "1")
 os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
+# subprocesses that start their own ephemeral API (the kill-and-resume test) on a loaded 2-core
+# machine can take longer than Prefect's default 20 s
+os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")
 
 
 @pytest.fixture(scope="session")
