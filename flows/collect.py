@@ -24,7 +24,7 @@ from parallelcbf_core.ops.audit import DatasetAudit
 from tasks import progress
 from tasks.artifacts import RunProgressArtifact, publish_markdown, publish_table
 from tasks.collect import ShardPlan, collect_shard, dataset_dir, plan_shards
-from tasks.gate import GateContext, GateHalted, gate
+from tasks.gate import GateContext, gate
 from tasks.plots import (
     plot_barriers,
     plot_trajectories,
@@ -33,8 +33,7 @@ from tasks.plots import (
     record_plots,
 )
 from tasks.prereg import CommittedSpec, commit_spec
-from tasks.runs import check_runs_dir, code_version, parent_run_id, run_finished
-from tasks.summary import publish_run_summary
+from tasks.runs import check_runs_dir, recording_run
 from tasks.yields import yield_markdown, yield_metrics, yield_table
 
 
@@ -79,40 +78,11 @@ def collect_flow(
     check_runs_dir(runs_dir)
     committed = commit_spec(campaign, runs_dir)
     run_id = str(flow_run.get_id() or "local")
-    ledger = Ledger.in_runs_dir(runs_dir)
-    with ledger.writer() as writer:
-        writer.record_run_started(
-            run_id, "collect", committed.spec.name, committed.sha256,
-            {"campaign": campaign, "runs_dir": runs_dir, "teacher_path": teacher_path,
-             "parent_run_id": parent_run_id()},
-            code_version(),
-        )
-    status = "failed"
-    try:
+    parameters = {"campaign": campaign, "runs_dir": runs_dir, "teacher_path": teacher_path}
+    with recording_run(Ledger.in_runs_dir(runs_dir), run_id, "collect", committed.spec.name,
+                       committed.sha256, parameters):
         summary = _collect(committed, runs_dir, run_id, teacher_path, logger)
-        status = "completed"
-    except GateHalted:
-        status = "halted"
-        raise
-    finally:
-        run_finished(ledger, run_id, status)
-        publish_ledger_head(ledger)
-        publish_run_summary(ledger, run_id)
     return summary
-
-
-def publish_ledger_head(ledger: Ledger) -> None:
-    """The chain head as a Prefect artifact too: a copy outside the database and its head
-    file, so a rewritten ledger contradicts the dashboard's history."""
-    head = ledger.head()
-    if head is not None:
-        seq, entry_hash = head
-        publish_markdown(
-            "ledger-head",
-            f"# Ledger head\n\n`{ledger.path}`\n\n| seq | entry_hash |\n|---:|---|\n"
-            f"| {seq} | `{entry_hash}` |\n",
-            f"Ledger head after this run: seq {seq}",
-        )
 
 
 def _collect(

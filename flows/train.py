@@ -16,15 +16,13 @@ import torch
 from prefect import flow, get_run_logger
 from prefect.runtime import flow_run
 
-from flows.collect import publish_ledger_head
 from ledger import Ledger
 from tasks import progress
 from tasks.artifacts import RunProgressArtifact
-from tasks.gate import GateContext, GateHalted, gate
+from tasks.gate import GateContext, gate
 from tasks.plots import plot_bc, plot_ppo, publish_plots, record_plots
 from tasks.prereg import commit_spec
-from tasks.runs import check_runs_dir, code_version, parent_run_id, run_finished
-from tasks.summary import publish_run_summary
+from tasks.runs import check_runs_dir, recording_run
 from tasks.train import (
     StageContext,
     bc_stage,
@@ -84,11 +82,6 @@ def train_flow(campaign: str, runs_dir: str = "runs") -> dict[str, Any]:
                        prereg_sha256=sha,
                        dataset_sha256=hashlib.sha256("\n".join(shard_hashes).encode())
                        .hexdigest())
-    with ledger.writer() as writer:
-        writer.record_run_started(run_id, "train", spec.name, sha,
-                                  {"campaign": campaign, "runs_dir": runs_dir,
-                                   "parent_run_id": parent_run_id()}, code_version())
-    status = "failed"
     results: dict[str, Any] = {}
 
     plots_dir = Path(runs_dir) / "reports" / run_id / "plots"
@@ -107,25 +100,18 @@ def train_flow(campaign: str, runs_dir: str = "runs") -> dict[str, Any]:
     with_dagger = spec.dagger is not None and spec.dagger.rounds > 0
     stages = ["bc", *(["dagger"] if with_dagger else []), "critic", "ppo", "stage0"]
     tracker = RunProgressArtifact("train-progress", f"Training stages of {spec.name}", stages)
-    try:
-        with progress.listening(tracker):
-            policy = run("bc", bc_stage, shards)
-            plot("bc", plot_bc)
-            if with_dagger:
-                policy = run("dagger", dagger_stage, policy, shards)
-            policy = run("critic", critic_stage, policy)
-            policy = run("ppo", ppo_stage, policy)
-            plot("ppo", plot_ppo)
-            run("stage0", stage0_stage, policy)
+    with recording_run(ledger, run_id, "train", spec.name, sha,
+                       {"campaign": campaign, "runs_dir": runs_dir}), \
+            progress.listening(tracker):
+        policy = run("bc", bc_stage, shards)
+        plot("bc", plot_bc)
+        if with_dagger:
+            policy = run("dagger", dagger_stage, policy, shards)
+        policy = run("critic", critic_stage, policy)
+        policy = run("ppo", ppo_stage, policy)
+        plot("ppo", plot_ppo)
+        run("stage0", stage0_stage, policy)
         tracker.finish()
-        status = "completed"
-    except GateHalted:
-        status = "halted"
-        raise
-    finally:
-        run_finished(ledger, run_id, status)
-        publish_ledger_head(ledger)
-        publish_run_summary(ledger, run_id)
     logger.info("campaign %s trained: Stage-0 success %.1f %%", spec.name,
                 100 * results["stage0"]["metrics"]["stage0/success_rate"])
     return {"run_id": run_id, "campaign": spec.name, "prereg_sha256": sha,

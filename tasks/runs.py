@@ -4,7 +4,10 @@ from __future__ import annotations
 
 import os
 import subprocess
+from collections.abc import Iterator, Mapping
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 from ledger import Ledger
 
@@ -58,3 +61,29 @@ def parent_run_id() -> str | None:
 
     parent = flow_run.parent_flow_run_id
     return str(parent) if parent else None
+
+
+@contextmanager
+def recording_run(ledger: Ledger, run_id: str, flow: str, campaign: str, prereg_sha256: str,
+                  parameters: Mapping[str, Any]) -> Iterator[None]:
+    """Record the run's start (with its code version and parent run), and however the block
+    ends its status (completed; halted by a gate; failed), then publish the ledger head and
+    the run's summary to the dashboard."""
+    from tasks.gate import GateHalted
+    from tasks.summary import publish_ledger_head, publish_run_summary
+
+    with ledger.writer() as writer:
+        writer.record_run_started(run_id, flow, campaign, prereg_sha256,
+                                  {**parameters, "parent_run_id": parent_run_id()},
+                                  code_version())
+    status = "failed"
+    try:
+        yield
+        status = "completed"
+    except GateHalted:
+        status = "halted"
+        raise
+    finally:
+        run_finished(ledger, run_id, status)
+        publish_ledger_head(ledger)
+        publish_run_summary(ledger, run_id)

@@ -130,3 +130,17 @@ def publish_pipeline_summary(ledger: Ledger, pipeline_run_id: str) -> str:
     markdown = "\n---\n\n".join(parts)
     publish_markdown("pipeline-summary", markdown, f"Summary of pipeline run {pipeline_run_id}")
     return markdown
+
+
+def publish_ledger_head(ledger: Ledger) -> None:
+    """The chain head as a Prefect artifact too: a copy outside the database and its head
+    file, so a rewritten ledger contradicts the dashboard's history."""
+    head = ledger.head()
+    if head is not None:
+        seq, entry_hash = head
+        publish_markdown(
+            "ledger-head",
+            f"# Ledger head\n\n`{ledger.path}`\n\n| seq | entry_hash |\n|---:|---|\n"
+            f"| {seq} | `{entry_hash}` |\n",
+            f"Ledger head after this run: seq {seq}",
+        )
