@@ -128,6 +128,16 @@ def _open_summary(page: Any) -> str:
     return str(page.inner_text("body"))
 
 
+def _run_state_and_summary(page: Any, base: str, run_id: str, state: str, name: str) -> str:
+    """Open the run, wait for its state, open its summary; screenshots of both."""
+    _open_run(page, base, run_id)
+    page.get_by_text(state, exact=True).first.wait_for(timeout=60_000)
+    page.screenshot(path=str(SCREENSHOTS / f"{name}-run.png"), full_page=True)
+    text = _open_summary(page)
+    page.screenshot(path=str(SCREENSHOTS / f"{name}-summary.png"), full_page=True)
+    return text
+
+
 def test_dashboard_shows_runs_states_and_summaries(server_env: dict[str, str],
                                                    tmp_path: Path) -> None:
     from playwright.sync_api import sync_playwright
@@ -153,11 +163,7 @@ def test_dashboard_shows_runs_states_and_summaries(server_env: dict[str, str],
         )
         page = browser.new_page(viewport={"width": 1400, "height": 1000})
 
-        _open_run(page, base, completed)
-        page.get_by_text("Completed", exact=True).first.wait_for(timeout=60_000)
-        page.screenshot(path=str(SCREENSHOTS / "completed-run.png"), full_page=True)
-        text = _open_summary(page)
-        page.screenshot(path=str(SCREENSHOTS / "completed-summary.png"), full_page=True)
+        text = _run_state_and_summary(page, base, completed, "Completed", "completed")
         assert "collect run of smoke: completed" in text
         for bucket in ("open", "single", "multi", "dynamic"):
             assert f"{bucket}\t" in text  # a row of the yield table
@@ -175,11 +181,7 @@ def test_dashboard_shows_runs_states_and_summaries(server_env: dict[str, str],
         assert all(width > 100 for _, width in widths)  # decoded, not broken images
         page.screenshot(path=str(SCREENSHOTS / "completed-plots.png"), full_page=True)
 
-        _open_run(page, base, halted)
-        page.get_by_text("Failed", exact=True).first.wait_for(timeout=60_000)
-        page.screenshot(path=str(SCREENSHOTS / "halted-run.png"), full_page=True)
-        text = _open_summary(page)
-        page.screenshot(path=str(SCREENSHOTS / "halted-summary.png"), full_page=True)
+        text = _run_state_and_summary(page, base, halted, "Failed", "halted")
         assert "collect run of halting: halted" in text
         assert "Halted by gate audit (collection criterion): yield/open = 1, needs <= 0.6" in text
         browser.close()
