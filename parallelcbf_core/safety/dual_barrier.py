@@ -17,6 +17,10 @@ Per call, for a batch of N envs with M obstacle slots:
 4. Where the QP is infeasible, verification still fails or the nominal action is not finite,
    execute the backup braking action (``dynamics.braking_action``) and flag ``fallback``.
 
+On CPU float32 the whole algorithm runs per env in a compiled C kernel (``safety.native``,
+the same steps and the same float32 barrier arithmetic, several times faster than the batched
+torch ops); everywhere else (CUDA, float64, or ``native=False``) it runs as batched torch.
+
 Braking never decreases a static-obstacle or wall ``h_soft`` (see ``barriers``), so from the
 certified set the executed action always keeps every ``h_soft >= 0`` and hence ``h_hard > 0``.
 Dynamic obstacles use relative position and velocity under the obstacles' known constant
@@ -32,6 +36,7 @@ import torch
 from torch import Tensor
 
 from parallelcbf_core.dynamics import braking_action
+from parallelcbf_core.safety import native as native_kernel
 from parallelcbf_core.safety.barriers import (
     barrier_rows,
     evaluate_step,
@@ -39,7 +44,7 @@ from parallelcbf_core.safety.barriers import (
 )
 from parallelcbf_core.safety.base import SafetyFilter
 from parallelcbf_core.safety.osqp_backend import OSQPBatchSolver
-from parallelcbf_core.safety.qp import solve_box_qp
+from parallelcbf_core.safety.qp import FEAS_TOL, solve_box_qp
 from parallelcbf_core.safety.validation import (
     state_values_ok,
     validate_structure,
@@ -136,10 +141,13 @@ class DualBarrierCBF(SafetyFilter):
         gamma: class-K rate of the discrete-time condition, in (0, 1]; smaller is smoother.
         backend: ``"torch"`` (batched, CPU or CUDA) or ``"osqp"`` (per env, the oracle).
         refinements: re-linearise-and-solve passes for envs whose QP action fails verification.
-        compile: fuse the full-batch pass (current barriers and the nominal check) with
-            ``torch.compile``: 2-6x faster for that pass at every N; the first calls in a
-            process compile for 10-20 s (once more at the first new batch size). The per-env QP
-            path stays eager either way.
+        compile: on the torch path, fuse the full-batch pass (current barriers and the
+            nominal check) with ``torch.compile``: 2-6x faster for that pass at every N; the
+            first calls in a process compile for 10-20 s (once more at the first new batch
+            size). The per-env QP path stays eager either way.
+        native: the C kernel for CPU float32 batches (``safety.native``). ``None`` (default):
+            use it where it applies and is available, else the torch path; ``True``: require it
+            (``RuntimeError`` here if it cannot be built); ``False``: always the torch path.
     """
 
     def __init__(
@@ -148,6 +156,7 @@ class DualBarrierCBF(SafetyFilter):
         backend: Backend = "torch",
         refinements: int = 2,
         compile: bool = False,
+        native: bool | None = None,
     ):
         if not 0.0 < gamma <= 1.0:
             raise ValueError(f"gamma must be in (0, 1], got {gamma!r}")
@@ -159,6 +168,12 @@ class DualBarrierCBF(SafetyFilter):
         self.backend: Backend = backend
         self.refinements = refinements
         self.compile = compile
+        if native and backend != "torch":
+            raise ValueError("native=True needs backend='torch' (the kernel is its CPU path)")
+        if native and not native_kernel.available():
+            reason = native_kernel.unavailable_reason()
+            raise RuntimeError(f"native=True, but the C kernel is unavailable: {reason}")
+        self.native = native
         self._osqp = OSQPBatchSolver() if backend == "osqp" else None
         self._screen: Callable[..., Any] = _compiled(screen_nominal) if compile else screen_nominal
         self._linearise: Callable[..., Any] = (
@@ -170,6 +185,8 @@ class DualBarrierCBF(SafetyFilter):
         self, observation: Tensor | None, nominal_action: Tensor, safety_state: SafetyState
     ) -> SafetyFilterResult:
         validate_structure(nominal_action, safety_state)
+        if self._runs_native(safety_state):
+            return self._filter_native(nominal_action, safety_state)
         st = safety_state
         n, d = st.position.shape
         a = st.accel_limit
@@ -237,6 +254,34 @@ class DualBarrierCBF(SafetyFilter):
                 *sub, brake[backup], h_now[backup], a, st.dt, 1.0
             )
         return _result(action, nominal, nominal_action, accepted, finite, h_hard, h_soft)
+
+    def _runs_native(self, st: SafetyState) -> bool:
+        return (
+            self.backend == "torch"
+            and self.native is not False
+            and st.position.device.type == "cpu"
+            and st.position.dtype == torch.float32
+            and 2 * (st.obstacle_position.shape[1] + 2 * st.position.shape[1])
+            <= native_kernel.MAX_ROWS
+            and native_kernel.available()
+        )
+
+    def _filter_native(self, nominal_action: Tensor, st: SafetyState) -> SafetyFilterResult:
+        nominal = nominal_action.detach().to(device="cpu", dtype=torch.float32)
+        out = native_kernel.dual_barrier_filter(
+            st.position, st.velocity, st.obstacle_position, st.obstacle_velocity,
+            st.obstacle_radius, st.obstacle_mask, st.arena_low, st.arena_high, nominal,
+            st.accel_limit, st.dt, self.gamma, self.refinements, FEAS_TOL[torch.float32],
+        )
+        if out.invalid_envs:
+            validate_values(st)  # raises, naming the field
+        return SafetyFilterResult(
+            action=out.action,
+            nominal_action=nominal_action,
+            intervened=out.intervened,
+            fallback=out.fallback,
+            barriers={"h_hard": out.h_hard, "h_soft": out.h_soft},
+        )
 
     def _solve(self, target: Tensor, G: Tensor, b: Tensor, a: float) -> tuple[Tensor, Tensor]:
         if self._osqp is not None:

@@ -203,8 +203,8 @@ def test_compiled_filter_matches_eager() -> None:
     state = random_certified_states(512, 8, generator=gen)
     nominal = toward_nearest_obstacle(state)
     nominal[::7] = float("nan")
-    eager = DualBarrierCBF().filter_action(None, nominal, state)
-    fused = DualBarrierCBF(compile=True).filter_action(None, nominal, state)
+    eager = DualBarrierCBF(native=False).filter_action(None, nominal, state)
+    fused = DualBarrierCBF(compile=True, native=False).filter_action(None, nominal, state)
     same = (eager.fallback == fused.fallback) & (
         (eager.action - fused.action).abs().amax(-1) <= 1e-4
     )

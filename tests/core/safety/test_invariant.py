@@ -66,13 +66,18 @@ def _only_certified(state: SafetyState) -> SafetyState:
 
 
 def _check_invariant(
-    state: SafetyState, kinds: list[str], gen: torch.Generator, backend: str = "torch"
+    state: SafetyState,
+    kinds: list[str],
+    gen: torch.Generator,
+    backend: str = "torch",
+    native: bool | None = None,
 ) -> None:
     state = _only_certified(state)
     if state.num_envs == 0:
         return
     nominal = _mixed_nominal(kinds, state, gen)
-    result = DualBarrierCBF(backend=backend).filter_action(None, nominal, state)  # type: ignore[arg-type]
+    cbf = DualBarrierCBF(backend=backend, native=native)  # type: ignore[arg-type]
+    result = cbf.filter_action(None, nominal, state)
     assert bool(torch.isfinite(result.action).all())
     assert bool((result.action.abs() <= state.accel_limit).all())
     position, velocity = double_integrator_step(
@@ -102,6 +107,7 @@ def _check_invariant(
     boundary=st.sampled_from([0.0, 0.5, 1.0]),
     kinds=st.lists(st.sampled_from(NOMINALS), min_size=1, max_size=4),
     double=st.booleans(),
+    native=st.booleans(),
 )
 def test_certified_states_stay_certified(
     seed: int,
@@ -111,13 +117,16 @@ def test_certified_states_stay_certified(
     boundary: float,
     kinds: list[str],
     double: bool,
+    native: bool,
 ) -> None:
+    """Both CPU paths: the C kernel (float32 only; float64 always takes the torch path) and
+    the batched torch ops."""
     gen = torch.Generator().manual_seed(seed)
     dtype = torch.float64 if double else torch.float32
     state = random_certified_states(
         n, m, generator=gen, dtype=dtype, max_speed=max_speed, boundary_fraction=boundary
     )
-    _check_invariant(state, kinds, gen)
+    _check_invariant(state, kinds, gen, native=None if native else False)
 
 
 @settings(max_examples=15 * SCALE)
@@ -129,12 +138,12 @@ def test_osqp_backend_keeps_the_invariant_too(seed: int, n: int, m: int) -> None
 
 
 @settings(max_examples=8 * SCALE)
-@given(seed=st.integers(0, 2**31 - 1), steps=st.integers(5, 60))
-def test_invariant_holds_along_whole_trajectories(seed: int, steps: int) -> None:
+@given(seed=st.integers(0, 2**31 - 1), steps=st.integers(5, 60), native=st.booleans())
+def test_invariant_holds_along_whole_trajectories(seed: int, steps: int, native: bool) -> None:
     """Chained steps: the state the filter produces is again certified, step after step."""
     gen = torch.Generator().manual_seed(seed)
     state = _only_certified(random_certified_states(256, 6, generator=gen))
-    cbf = DualBarrierCBF()
+    cbf = DualBarrierCBF(native=None if native else False)
     for _ in range(steps):
         nominal = _mixed_nominal(["obstacle", "random", "wall"], state, gen)
         result = cbf.filter_action(None, nominal, state)

@@ -1,0 +1,224 @@
+"""The float32 CPU kernel of ``DualBarrierCBF``: ``dual_barrier.c``, compiled once per machine.
+
+The batched torch path is bound by the number of tensor operations it issues, not by
+arithmetic; the kernel runs the same algorithm per env in registers and is what the filter uses
+on CPU float32 by default. It is built with the system C compiler (``$CC``, else ``cc``) into
+``$PARALLELCBF_CACHE_DIR`` (default ``~/.cache/parallelcbf``), keyed by the SHA-256 of its
+source and flags, and written atomically so concurrent processes cannot see a half-written
+library. Without a compiler, or with ``PARALLELCBF_NATIVE=0``, ``available()`` is False and the
+filter stays on the torch path; ``unavailable_reason()`` says why.
+
+Calls release the GIL (ctypes), so a batch is split across ``torch.get_num_threads()`` Python
+threads, each running the kernel on its own slice.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import shutil
+import subprocess
+import tempfile
+import threading
+from concurrent.futures import ThreadPoolExecutor
+from itertools import pairwise
+from pathlib import Path
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+SOURCE = Path(__file__).with_name("dual_barrier.c")
+#: No -ffast-math and no FMA contraction: the kernel's float32 barrier values must round as
+#: eager torch's do. (-fno-math-errno and -fno-trapping-math change no result; they let the
+#: obstacle loops vectorise.)
+CFLAGS = ("-O3", "-std=c11", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math",
+          "-fno-math-errno", "-fno-trapping-math")
+#: Barrier rows the kernel holds per env, 2 (M + 2 D); more obstacle slots use the torch path.
+MAX_ROWS = 256
+#: Below this many envs a call runs on the calling thread (threads cost more than they save).
+PARALLEL_MIN_ENVS = 4096
+
+_lock = threading.Lock()
+_library: ctypes.CDLL | None = None
+_reason: str | None = None
+_pools: dict[int, ThreadPoolExecutor] = {}
+
+
+class NativeResult(NamedTuple):
+    """The kernel's answer; ``invalid_envs`` > 0 means some state value is NaN/inf or a radius
+    is negative (the caller raises, naming the field)."""
+
+    action: Tensor
+    intervened: Tensor
+    fallback: Tensor
+    h_hard: Tensor
+    h_soft: Tensor
+    invalid_envs: int
+
+
+def cache_dir() -> Path:
+    """Where compiled kernels are kept."""
+    configured = os.environ.get("PARALLELCBF_CACHE_DIR")
+    if configured:
+        return Path(configured)
+    return Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "parallelcbf"
+
+
+def _compiler() -> str | None:
+    return shutil.which(os.environ.get("CC", "cc"))
+
+
+def _build(compiler: str) -> Path:
+    source = SOURCE.read_bytes()
+    key = hashlib.sha256(source + " ".join((compiler, *CFLAGS)).encode()).hexdigest()[:16]
+    target = cache_dir() / f"dual_barrier-{key}.so"
+    if target.exists():
+        return target
+    target.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=target.parent, suffix=".so.tmp")
+    os.close(fd)
+    try:
+        proc = subprocess.run(
+            [compiler, *CFLAGS, str(SOURCE), "-o", tmp, "-lm"],
+            capture_output=True,
+            text=True,
+            check=False,
+        )
+        if proc.returncode != 0:
+            raise OSError(f"{compiler} failed: {proc.stderr.strip()[-500:]}")
+        os.replace(tmp, target)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return target
+
+
+def _declare(lib: ctypes.CDLL) -> None:
+    fn = lib.dual_barrier_filter_f32
+    i64, i32, f64, ptr = ctypes.c_int64, ctypes.c_int, ctypes.c_double, ctypes.c_void_p
+    fn.restype = i64
+    fn.argtypes = [i64, i64, i32, i32, *([ptr] * 8), i32, ptr, f64, f64, f64, i32, f64,
+                   *([ptr] * 5)]
+    qp = lib.dual_barrier_box_qp
+    qp.restype = i64
+    qp.argtypes = [i64, i32, i32, ptr, ptr, ptr, f64, f64, ptr, ptr]
+
+
+def library() -> ctypes.CDLL | None:
+    """The loaded kernel, building it on first use; None if it cannot be had."""
+    global _library, _reason
+    with _lock:
+        if _library is not None or _reason is not None:
+            return _library
+        if os.environ.get("PARALLELCBF_NATIVE", "1") == "0":
+            _reason = "disabled by PARALLELCBF_NATIVE=0"
+            return None
+        compiler = _compiler()
+        if compiler is None:
+            _reason = f"no C compiler ({os.environ.get('CC', 'cc')!r} not found)"
+            return None
+        try:
+            lib = ctypes.CDLL(str(_build(compiler)))
+            _declare(lib)
+        except OSError as exc:
+            _reason = f"could not build the kernel: {exc}"
+            return None
+        _library = lib
+        return lib
+
+
+def available() -> bool:
+    """Whether the kernel is built (or can be) and loaded."""
+    return library() is not None
+
+
+def unavailable_reason() -> str | None:
+    """Why ``available()`` is False; None when it is True."""
+    library()
+    return _reason
+
+
+def _pool(threads: int) -> ThreadPoolExecutor:
+    if threads not in _pools:
+        _pools[threads] = ThreadPoolExecutor(threads, thread_name_prefix="parallelcbf-filter")
+    return _pools[threads]
+
+
+def dual_barrier_filter(
+    position: Tensor,
+    velocity: Tensor,
+    obstacle_position: Tensor,
+    obstacle_velocity: Tensor,
+    obstacle_radius: Tensor,
+    obstacle_mask: Tensor,
+    arena_low: Tensor,
+    arena_high: Tensor,
+    nominal: Tensor,
+    accel_limit: float,
+    dt: float,
+    gamma: float,
+    refinements: int,
+    feas_tol: float,
+) -> NativeResult:
+    """Run the kernel on a float32 CPU batch (shapes as ``SafetyState``; arena bounds (D,) or
+    (N, D); ``nominal`` (N, D) float32)."""
+    lib = library()
+    if lib is None:
+        raise RuntimeError(f"the native filter kernel is unavailable: {_reason}")
+    n, d = position.shape
+    m = obstacle_position.shape[1]
+    if 2 * (m + 2 * d) > MAX_ROWS:
+        raise ValueError(f"the native kernel holds at most {MAX_ROWS} barrier rows, got M = {m}")
+    inputs = [t.contiguous() for t in (position, velocity, obstacle_position, obstacle_velocity,
+                                       obstacle_radius, obstacle_mask, arena_low, arena_high,
+                                       nominal)]
+    arena_stride = d if inputs[6].dim() == 2 else 0
+    if inputs[7].dim() != inputs[6].dim():
+        inputs[6], inputs[7] = (x.expand(n, d).contiguous() for x in inputs[6:8])
+        arena_stride = d
+    action = torch.empty(n, d, dtype=torch.float32)
+    intervened = torch.empty(n, dtype=torch.bool)
+    fallback = torch.empty(n, dtype=torch.bool)
+    h_hard = torch.empty(n, dtype=torch.float32)
+    h_soft = torch.empty(n, dtype=torch.float32)
+    pointers = [t.data_ptr() for t in inputs[:8]]
+    outputs = [t.data_ptr() for t in (action, intervened, fallback, h_hard, h_soft)]
+
+    def run(start: int, end: int) -> int:
+        return int(lib.dual_barrier_filter_f32(
+            start, end, m, d, *pointers, arena_stride, inputs[8].data_ptr(), accel_limit, dt,
+            gamma, refinements, feas_tol, *outputs,
+        ))
+
+    threads = max(1, min(torch.get_num_threads(), n // (PARALLEL_MIN_ENVS // 2)))
+    if n < PARALLEL_MIN_ENVS or threads == 1:
+        invalid = run(0, n)
+    else:
+        bounds = [n * k // threads for k in range(threads + 1)]
+        jobs = [_pool(threads).submit(run, lo, hi) for lo, hi in pairwise(bounds)]
+        invalid = sum(job.result() for job in jobs)
+    return NativeResult(action, intervened, fallback, h_hard, h_soft, invalid)
+
+
+def solve_box_qp(u0: Tensor, G: Tensor, b: Tensor, accel_limit: float,
+                 feas_tol: float = 1e-6) -> tuple[Tensor, Tensor]:
+    """The kernel's QP alone (what the filter solves per env), for testing it against OSQP and
+    ``qp.solve_box_qp``: ``min ½||u - u0||²`` s.t. ``G u >= b``, ``|u_i| <= a``. G (N, K, D)
+    and b (N, K) are float32 (the linearisation's dtype), u0 (N, D); returns ``(u, feasible)``,
+    u float64 and u0 where infeasible."""
+    lib = library()
+    if lib is None:
+        raise RuntimeError(f"the native filter kernel is unavailable: {_reason}")
+    n, k, d = G.shape
+    if k > MAX_ROWS or d not in (2, 3):
+        raise ValueError(f"G must be (N, K <= {MAX_ROWS}, D in (2, 3)), got {tuple(G.shape)}")
+    start = u0.detach().to(torch.float64).contiguous()
+    rows = G.detach().to(torch.float32).contiguous()
+    rhs = b.detach().to(torch.float32).contiguous()
+    u = torch.empty(n, d, dtype=torch.float64)
+    feasible = torch.empty(n, dtype=torch.bool)
+    lib.dual_barrier_box_qp(n, k, d, start.data_ptr(), rows.data_ptr(), rhs.data_ptr(),
+                            accel_limit, feas_tol, u.data_ptr(), feasible.data_ptr())
+    return u, feasible

@@ -1,0 +1,520 @@
+/* DualBarrierCBF.filter_action for float32 on the CPU: the whole filter, one env at a time.
+ *
+ * The batched torch path (dual_barrier.py) spends its time in hundreds of small sub-batch
+ * tensor operations; here each env runs the same algorithm start to finish in registers, and
+ * the caller splits the batch across threads. The algorithm and every float32 expression are
+ * the torch path's, operation for operation and in its order, so that the barrier values this
+ * kernel verifies are bit-identical to the ones ``barriers.barrier_rows`` computes in eager
+ * torch (compile with -ffp-contract=off and without -ffast-math). The QP is solved in double,
+ * as ``qp.solve_box_qp`` does.
+ *
+ * Per env:
+ *   1. state values checked (finite, radii >= 0); current barrier rows h(x);
+ *   2. the nominal action checked exactly: h(x'(u)) >= (1 - gamma) h(x) and |u_i| <= a;
+ *   3. otherwise linearise at the clipped nominal, solve the QP, verify the exact next state
+ *      (h(x') >= min(h(x), 0)), re-linearise at the QP answer (refinements) or once at the
+ *      braking action where the QP is infeasible;
+ *   4. no verified action: the braking action, flagged as fallback.
+ * Rows: hard barriers [M obstacles, D upper walls, D lower walls], then soft barriers likewise.
+ */
+#include <math.h>
+#include <stdint.h>
+
+#define MAX_DIM 3
+#define INLINE __attribute__((always_inline))
+#define MAX_ROWS 256 /* 2 (M + 2 D): the caller uses the torch path beyond */
+#define MAX_QP_ROWS (MAX_ROWS + 2 * MAX_DIM)
+
+typedef struct {
+    int m, d, rows, half;
+    float a, two_a, half_dt, dt, half_dt2, dt2, keep, tighten;
+    float inv_two_a; /* 1 / (2 a) when that is exact (2 a a power of two), else 0 */
+    float inv_a;     /* for the linearisation only, whose rounding need not match torch's */
+    double a64, tol;
+    int passes;
+} Consts;
+
+static inline INLINE float braking_distance(float speed, const Consts *c) {
+    float sq = speed * speed;
+    return (c->inv_two_a != 0.0f ? sq * c->inv_two_a : sq / c->two_a) + speed * c->half_dt;
+}
+
+static inline INLINE float sign_of(float w) { return w > 0.0f ? 1.0f : (w < 0.0f ? -1.0f : 0.0f); }
+/* torch.minimum / torch.maximum for the finite values they see here (libm's fminf is a call) */
+static inline INLINE float min_f(float x, float y) { return y < x ? y : x; }
+static inline INLINE float max_f(float x, float y) { return y > x ? y : x; }
+
+static inline INLINE float braking_offset(float r, float w, const Consts *c) {
+    float reach = sign_of(w) * braking_distance(fabsf(w), c);
+    float low = min_f(reach, 0.0f), high = max_f(reach, 0.0f);
+    return min_f(max_f(-r, low), high);
+}
+
+/* Barrier rows at (p, v) with obstacles at o moving at ov: h[0 .. half) hard, h[half ..) soft;
+ * masked-out slots +inf (pad: 0 for a real slot, +inf for a masked one; adding it instead of
+ * selecting on the mask keeps the loop branch-free, so it vectorises over obstacles). */
+static inline INLINE void barrier_rows(const Consts *c, const int d, const float *p, const float *v, const float *o,
+                         const float *ov, const float *radius, const float *pad,
+                         const float *low, const float *high, float *h) {
+    const int m = c->m, half = c->half;
+    for (int j = 0; j < m; j++) {
+        float dist_sq = 0.0f, gap_sq = 0.0f;
+        for (int i = 0; i < d; i++) {
+            float r = p[i] - o[j * d + i];
+            float q = r + braking_offset(r, v[i] - ov[j * d + i], c);
+            dist_sq = dist_sq + r * r;
+            gap_sq = gap_sq + q * q;
+        }
+        float rad = radius[j];
+        float hard = dist_sq - rad * rad, soft = sqrtf(gap_sq) - rad - 1e-3f;
+        h[j] = hard + pad[j];
+        h[half + j] = soft + pad[j];
+    }
+    for (int i = 0; i < d; i++) {
+        float to_high = high[i] - p[i], to_low = p[i] - low[i];
+        float up = max_f(v[i], 0.0f), down = max_f(-v[i], 0.0f);
+        h[m + i] = to_high;
+        h[m + d + i] = to_low;
+        h[half + m + i] = to_high - braking_distance(up, c) - 1e-3f;
+        h[half + m + d + i] = to_low - braking_distance(down, c) - 1e-3f;
+    }
+}
+
+/* The exact next state under u: p', v' and the obstacles' constant-velocity prediction. */
+static inline INLINE void step(const Consts *c, const int d, const float *p, const float *v, const float *o,
+                 const float *ov, const float *u, float *p1, float *v1, float *o1) {
+    for (int i = 0; i < d; i++) {
+        p1[i] = p[i] + v[i] * c->dt + u[i] * c->half_dt2;
+        v1[i] = v[i] + u[i] * c->dt;
+    }
+    for (int k = 0; k < c->m * d; k++) o1[k] = o[k] + ov[k] * c->dt;
+}
+
+static inline INLINE void next_minima(const Consts *c, const float *h1, const uint8_t *mask, float *hard,
+                        float *soft) {
+    float lo_h = INFINITY, lo_s = INFINITY;
+    for (int k = 0; k < c->half; k++) {
+        if (k < c->m && !mask[k]) continue;
+        lo_h = min_f(lo_h, h1[k]);
+        lo_s = min_f(lo_s, h1[c->half + k]);
+    }
+    *hard = lo_h;
+    *soft = lo_s;
+}
+
+/* G u >= b: the CBF conditions h(x'(u)) >= (1 - gamma) h(x) linearised at u_lin (G row-major,
+ * rows x d), given the next state (p1, v1, o1) under u_lin and its exact rows h1. Mirrors
+ * barriers.linearised_constraints. */
+static inline INLINE void linearise(const Consts *c, const int d, const float *p1, const float *v1, const float *o1,
+                      const float *ov, const uint8_t *real,
+                      const float *u_lin, const float *h0,
+                      const float *h1, float *G, float *b) {
+    const int m = c->m, half = c->half, rows = c->rows;
+    for (int j = 0; j < m; j++) { /* masked slots too (their rows are not real): no branch */
+        float rel[MAX_DIM], gap[MAX_DIM], off[MAX_DIM], w[MAX_DIM];
+        float norm_sq = 0.0f;
+        for (int i = 0; i < d; i++) {
+            rel[i] = p1[i] - o1[j * d + i];
+            w[i] = v1[i] - ov[j * d + i];
+            off[i] = braking_offset(rel[i], w[i], c);
+            gap[i] = rel[i] + off[i];
+            norm_sq = norm_sq + gap[i] * gap[i];
+        }
+        float inv_norm = 1.0f / max_f(sqrtf(norm_sq), 1e-12f);
+        for (int i = 0; i < d; i++) {
+            G[j * d + i] = c->dt2 * rel[i];
+            int at_reach = (off[i] != 0.0f) && (off[i] != -rel[i]);
+            float slope = c->half_dt2 + (at_reach ? c->dt * (fabsf(w[i]) * c->inv_a + c->half_dt)
+                                                  : 0.0f);
+            G[(half + j) * d + i] = gap[i] * inv_norm * slope;
+        }
+    }
+    for (int k = 0; k < 2 * d; k++)
+        for (int i = 0; i < d; i++) G[(m + k) * d + i] = G[(half + m + k) * d + i] = 0.0f;
+    for (int i = 0; i < d; i++) {
+        float up = v1[i] > 0.0f ? 1.0f : 0.0f, down = v1[i] < 0.0f ? 1.0f : 0.0f;
+        G[(m + i) * d + i] = -c->half_dt2;
+        G[(m + d + i) * d + i] = c->half_dt2;
+        G[(half + m + i) * d + i] = -(c->half_dt2 + up * (v1[i] * c->inv_a + c->half_dt) * c->dt);
+        G[(half + m + d + i) * d + i] =
+            c->half_dt2 + down * (-v1[i] * c->inv_a + c->half_dt) * c->dt;
+    }
+    for (int k = 0; k < rows; k++) {
+        if (!real[k]) continue;
+        float gu = 0.0f;
+        for (int i = 0; i < d; i++) gu = gu + G[k * d + i] * u_lin[i];
+        float tighten = c->tighten * (1.0f + fabsf(h1[k]));
+        b[k] = c->keep * h0[k] - h1[k] + tighten + gu;
+    }
+}
+
+/* ---- the QP: min 1/2 |u - u0|^2 s.t. g_k . u >= b_k, |u_i| <= a, in double (qp.py) ---- */
+
+static inline INLINE int in_polytope(int d, const double *u, int k, const double *g, const double *b,
+                       double a, double tol) {
+    for (int i = 0; i < d; i++)
+        if (!(fabs(u[i]) <= a + tol)) return 0;
+    for (int r = 0; r < k; r++) {
+        double lhs = 0.0;
+        for (int i = 0; i < d; i++) lhs += g[r * d + i] * u[i];
+        if (!(lhs >= b[r] - tol)) return 0;
+    }
+    return 1;
+}
+
+/* Seidel's incremental 2-D projection (qp._incremental_2d). */
+static int incremental_2d(const double *u0, int k, const double *g, const double *b, double a,
+                          double tol, double *u) {
+    double ux = fmin(fmax(u0[0], -a), a), uy = fmin(fmax(u0[1], -a), a);
+    for (int j = 0; j < k; j++) {
+        double nx = g[2 * j], ny = g[2 * j + 1];
+        if (!(nx * ux + ny * uy < b[j] - tol)) continue;
+        double fx = nx * b[j], fy = ny * b[j], ax = -ny, ay = nx;
+        double t0 = ax * (u0[0] - fx) + ay * (u0[1] - fy);
+        double lo = -INFINITY, hi = INFINITY;
+        double slope[MAX_QP_ROWS + 4], need[MAX_QP_ROWS + 4];
+        int count = 0;
+        for (int i = 0; i < j; i++) {
+            slope[count] = g[2 * i] * ax + g[2 * i + 1] * ay;
+            need[count++] = b[i] - (g[2 * i] * fx + g[2 * i + 1] * fy);
+        }
+        double box_slope[4] = {ax, ay, -ax, -ay};
+        double box_need[4] = {-a - fx, -a - fy, -a + fx, -a + fy};
+        for (int i = 0; i < 4; i++) {
+            slope[count] = box_slope[i];
+            need[count++] = box_need[i];
+        }
+        for (int i = 0; i < count; i++) {
+            if (fabs(slope[i]) <= 1e-12) continue;
+            double bound = need[i] / slope[i];
+            if (slope[i] > 0) lo = fmax(lo, bound);
+            else hi = fmin(hi, bound);
+        }
+        double t = lo <= hi ? fmin(fmax(t0, lo), hi) : 0.5 * (lo + hi);
+        for (int i = 0; i < count; i++)
+            if (!(slope[i] * t >= need[i] - tol)) return 0;
+        ux = fx + t * ax;
+        uy = fy + t * ay;
+    }
+    u[0] = ux;
+    u[1] = uy;
+    return 1;
+}
+
+/* Active-set enumeration for D = 3 (qp._enumerate): singles and pairs of planes count when
+ * their KKT multipliers are >= 0 and they are feasible; triples: the nearest feasible vertex. */
+static int enumerate_3d(const double *u0, int k, const double *g_in, const double *b_in,
+                        double a, double tol, double *u) {
+    double g[MAX_QP_ROWS * 3], b[MAX_QP_ROWS];
+    int c = k + 6;
+    for (int r = 0; r < k * 3; r++) g[r] = g_in[r];
+    for (int r = 0; r < k; r++) b[r] = b_in[r];
+    for (int s = 0; s < 6; s++) {
+        for (int i = 0; i < 3; i++) g[(k + s) * 3 + i] = (s % 3 == i) ? (s < 3 ? 1.0 : -1.0) : 0.0;
+        b[k + s] = -a;
+    }
+    double residual_u0[MAX_QP_ROWS];
+    for (int r = 0; r < c; r++) {
+        double lhs = 0.0;
+        for (int i = 0; i < 3; i++) lhs += g[r * 3 + i] * u0[i];
+        residual_u0[r] = b[r] - lhs;
+    }
+    for (int size = 1; size <= 3; size++) {
+        double best = INFINITY, cand[3], chosen[3] = {0.0, 0.0, 0.0};
+        int idx[3] = {0, 1, 2};
+        if (size > c) break;
+        for (;;) {
+            double lam[3] = {0, 0, 0};
+            int ok = 1;
+            const double *r0 = &g[idx[0] * 3];
+            if (size == 1) {
+                double det = r0[0] * r0[0] + r0[1] * r0[1] + r0[2] * r0[2];
+                ok = det > 1e-12;
+                lam[0] = residual_u0[idx[0]] / (ok ? det : 1.0);
+            } else if (size == 2) {
+                const double *r1 = &g[idx[1] * 3];
+                double g00 = r0[0] * r0[0] + r0[1] * r0[1] + r0[2] * r0[2];
+                double g01 = r0[0] * r1[0] + r0[1] * r1[1] + r0[2] * r1[2];
+                double g11 = r1[0] * r1[0] + r1[1] * r1[1] + r1[2] * r1[2];
+                double det = g00 * g11 - g01 * g01;
+                ok = det > 64 * 2.220446049250313e-16;
+                double inv = 1.0 / (ok ? det : 1.0);
+                double q0 = residual_u0[idx[0]], q1 = residual_u0[idx[1]];
+                lam[0] = (g11 * q0 - g01 * q1) * inv;
+                lam[1] = (g00 * q1 - g01 * q0) * inv;
+            } else {
+                const double *r1 = &g[idx[1] * 3], *r2 = &g[idx[2] * 3];
+                double M[3][3];
+                const double *rs[3] = {r0, r1, r2};
+                for (int x = 0; x < 3; x++)
+                    for (int y = 0; y < 3; y++)
+                        M[x][y] = rs[x][0] * rs[y][0] + rs[x][1] * rs[y][1] + rs[x][2] * rs[y][2];
+                double det = M[0][0] * (M[1][1] * M[2][2] - M[1][2] * M[2][1]) -
+                             M[0][1] * (M[1][0] * M[2][2] - M[1][2] * M[2][0]) +
+                             M[0][2] * (M[1][0] * M[2][1] - M[1][1] * M[2][0]);
+                ok = det > 1e-6;
+                if (ok) {
+                    double q[3] = {residual_u0[idx[0]], residual_u0[idx[1]], residual_u0[idx[2]]};
+                    for (int col = 0; col < 3; col++) {
+                        double Mc[3][3];
+                        for (int x = 0; x < 3; x++)
+                            for (int y = 0; y < 3; y++) Mc[x][y] = (y == col) ? q[x] : M[x][y];
+                        lam[col] = (Mc[0][0] * (Mc[1][1] * Mc[2][2] - Mc[1][2] * Mc[2][1]) -
+                                    Mc[0][1] * (Mc[1][0] * Mc[2][2] - Mc[1][2] * Mc[2][0]) +
+                                    Mc[0][2] * (Mc[1][0] * Mc[2][1] - Mc[1][1] * Mc[2][0])) /
+                                   det;
+                    }
+                }
+            }
+            for (int s = 0; s < size; s++)
+                if (!isfinite(residual_u0[idx[s]])) ok = 0;
+            if (ok && size < 3)
+                for (int s = 0; s < size; s++)
+                    if (!(lam[s] >= -tol)) ok = 0;
+            if (ok) {
+                for (int i = 0; i < 3; i++) {
+                    cand[i] = u0[i];
+                    for (int s = 0; s < size; s++) cand[i] += lam[s] * g[idx[s] * 3 + i];
+                }
+                if (in_polytope(3, cand, c, g, b, a, tol)) {
+                    double dist = 0.0;
+                    for (int i = 0; i < 3; i++) dist += (cand[i] - u0[i]) * (cand[i] - u0[i]);
+                    if (dist < best) {
+                        best = dist;
+                        for (int i = 0; i < 3; i++) chosen[i] = cand[i];
+                    }
+                }
+            }
+            /* next combination of `size` out of c, lexicographic */
+            int pos = size - 1;
+            while (pos >= 0 && idx[pos] == c - size + pos) pos--;
+            if (pos < 0) break;
+            idx[pos]++;
+            for (int s = pos + 1; s < size; s++) idx[s] = idx[s - 1] + 1;
+        }
+        if (best < INFINITY) {
+            for (int i = 0; i < 3; i++) u[i] = chosen[i];
+            return 1;
+        }
+    }
+    return 0;
+}
+
+/* Normalise the rows, take u0 where it is feasible, drop rows the whole box satisfies, solve.
+ * Returns 1 and u, or 0 (infeasible). */
+static inline INLINE int solve_box_qp(const Consts *c, const int d, const double *u0, const float *G, const float *b,
+                        const uint8_t *real, double *u) {
+    const double a = c->a64, tol = c->tol;
+    double g[MAX_QP_ROWS * MAX_DIM], bh[MAX_QP_ROWS];
+    int k = 0, u0_feasible = 1;
+    for (int i = 0; i < d; i++)
+        if (!(fabs(u0[i]) <= a + tol)) u0_feasible = 0;
+    for (int r = 0; r < c->rows; r++) {
+        if (!real[r]) continue;
+        double row[MAX_DIM], norm_sq = 0.0, box_min = 0.0, rhs = (double)b[r];
+        for (int i = 0; i < d; i++) {
+            row[i] = (double)G[r * d + i];
+            norm_sq += row[i] * row[i];
+            box_min -= a * fabs(row[i]);
+        }
+        if (!(norm_sq > 0)) {
+            if (rhs <= 0) continue;
+            return 0;
+        }
+        /* A row every point of the box satisfies is dropped: u0 satisfies it too if u0 is in
+         * the box, and if u0 is not it is infeasible whatever this row says. */
+        if (!(box_min < rhs)) continue;
+        double inv = 1.0 / sqrt(norm_sq), lhs = 0.0;
+        for (int i = 0; i < d; i++) {
+            row[i] *= inv;
+            lhs += row[i] * u0[i];
+        }
+        rhs *= inv;
+        if (!(lhs >= rhs - tol)) u0_feasible = 0;
+        for (int i = 0; i < d; i++) g[k * d + i] = row[i];
+        bh[k++] = rhs;
+    }
+    if (u0_feasible) {
+        for (int i = 0; i < d; i++) u[i] = u0[i];
+        return 1;
+    }
+    return d == 2 ? incremental_2d(u0, k, g, bh, a, tol, u) : enumerate_3d(u0, k, g, bh, a, tol, u);
+}
+
+static inline INLINE int all_finite(const float *x, int count) {
+    for (int k = 0; k < count; k++)
+        if (!isfinite(x[k])) return 0;
+    return 1;
+}
+
+/* The per-env loop, inlined into one copy per D so that every loop over axes unrolls. */
+static inline INLINE int64_t filter_range(
+    const Consts *cp, const int d, int64_t start, int64_t end, const float *position, const float *velocity,
+    const float *obstacle_position, const float *obstacle_velocity,
+    const float *obstacle_radius, const uint8_t *obstacle_mask, const float *arena_low,
+    const float *arena_high, int arena_stride, const float *nominal, float *action_out,
+    uint8_t *intervened_out, uint8_t *fallback_out, float *hard_out, float *soft_out) {
+    const Consts c = *cp;
+    const int m = c.m;
+    int64_t invalid = 0;
+    for (int64_t e = start; e < end; e++) {
+        const float *p = position + e * d, *v = velocity + e * d;
+        const float *o = obstacle_position + e * m * d, *ov = obstacle_velocity + e * m * d;
+        const float *radius = obstacle_radius + e * m, *low = arena_low + e * arena_stride;
+        const float *high = arena_high + e * arena_stride, *nom = nominal + e * d;
+        const uint8_t *mask = obstacle_mask + e * m;
+        float *act = action_out + e * d;
+        int valid = all_finite(p, d) && all_finite(v, d) && all_finite(o, m * d) &&
+                    all_finite(ov, m * d) && all_finite(radius, m) && all_finite(low, d) &&
+                    all_finite(high, d);
+        for (int j = 0; j < m; j++)
+            if (!(radius[j] >= 0.0f)) valid = 0;
+        if (!valid) invalid++;
+
+        float h0[MAX_ROWS], h1[MAX_ROWS], G[MAX_ROWS * MAX_DIM], b[MAX_ROWS];
+        float target[MAX_DIM], u_lin[MAX_DIM], brake[MAX_DIM];
+        float p1[MAX_DIM], v1[MAX_DIM], o1[MAX_ROWS * MAX_DIM / 2];
+        uint8_t real[MAX_ROWS];
+        float pad[MAX_ROWS / 2];
+        for (int k = 0; k < c.half; k++) real[k] = real[c.half + k] = k >= m || mask[k];
+        for (int j = 0; j < m; j++) pad[j] = mask[j] ? 0.0f : INFINITY;
+        barrier_rows(&c, d, p, v, o, ov, radius, pad, low, high, h0);
+        int finite = all_finite(nom, d), in_box = 1;
+        for (int i = 0; i < d; i++) {
+            target[i] = finite ? nom[i] : 0.0f;
+            if (!(fabsf(target[i]) <= c.a)) in_box = 0;
+            u_lin[i] = min_f(max_f(target[i], -c.a), c.a);
+            brake[i] = min_f(max_f(-v[i] / c.dt, -c.a), c.a);
+        }
+
+        /* 2. the nominal, exactly */
+        step(&c, d, p, v, o, ov, target, p1, v1, o1);
+        barrier_rows(&c, d, p1, v1, o1, ov, radius, pad, low, high, h1);
+        int accepted = finite && in_box;
+        for (int k = 0; k < c.rows && accepted; k++)
+            if (real[k] && !(h1[k] >= c.keep * h0[k])) accepted = 0;
+
+        /* 3. QP, verify, refine: each pass linearises at u_lin, whose exact next-state rows
+         * h1 verify it when it is a QP answer */
+        if (finite && !accepted) {
+            int candidate = 0, at_brake = 0;
+            double u0[MAX_DIM], u[MAX_DIM];
+            for (int i = 0; i < d; i++) u0[i] = (double)target[i];
+            if (!in_box) {
+                step(&c, d, p, v, o, ov, u_lin, p1, v1, o1);
+                barrier_rows(&c, d, p1, v1, o1, ov, radius, pad, low, high, h1);
+            }
+            for (int pass = 0; pass <= c.passes; pass++) {
+                if (candidate) {
+                    int ok = 1;
+                    for (int k = 0; k < c.rows && ok; k++)
+                        if (real[k] && !(h1[k] >= min_f(h0[k], 0.0f))) ok = 0;
+                    if (ok) {
+                        accepted = 1;
+                        break;
+                    }
+                }
+                if (pass == c.passes) break;
+                linearise(&c, d, p1, v1, o1, ov, real, u_lin, h0, h1, G, b);
+                if (solve_box_qp(&c, d, u0, G, b, real, u)) {
+                    for (int i = 0; i < d; i++)
+                        u_lin[i] = min_f(max_f((float)u[i], -c.a), c.a);
+                    candidate = 1;
+                } else if (!at_brake) {
+                    for (int i = 0; i < d; i++) u_lin[i] = brake[i];
+                    at_brake = 1;
+                    candidate = 0;
+                } else {
+                    break;
+                }
+                step(&c, d, p, v, o, ov, u_lin, p1, v1, o1);
+                barrier_rows(&c, d, p1, v1, o1, ov, radius, pad, low, high, h1);
+            }
+            if (accepted)
+                for (int i = 0; i < d; i++) target[i] = u_lin[i];
+        }
+        /* 4. the backup */
+        if (!accepted) {
+            for (int i = 0; i < d; i++) target[i] = brake[i];
+            step(&c, d, p, v, o, ov, brake, p1, v1, o1);
+            barrier_rows(&c, d, p1, v1, o1, ov, radius, pad, low, high, h1);
+        }
+        next_minima(&c, h1, mask, &hard_out[e], &soft_out[e]);
+        int changed = !finite;
+        for (int i = 0; i < d; i++) {
+            act[i] = target[i];
+            if (act[i] != nom[i]) changed = 1;
+        }
+        intervened_out[e] = (uint8_t)changed;
+        fallback_out[e] = (uint8_t)!accepted;
+    }
+    return invalid;
+}
+
+/* Filter envs [start, end). Returns how many of them have an invalid state (non-finite value
+ * or negative radius): the caller then raises, naming the field. */
+int64_t dual_barrier_filter_f32(
+    int64_t start, int64_t end, int m, int d,
+    const float *position, const float *velocity, const float *obstacle_position,
+    const float *obstacle_velocity, const float *obstacle_radius, const uint8_t *obstacle_mask,
+    const float *arena_low, const float *arena_high, int arena_stride, const float *nominal,
+    double accel_limit, double dt, double gamma, int refinements, double feas_tol,
+    float *action_out, uint8_t *intervened_out, uint8_t *fallback_out, float *hard_out,
+    float *soft_out) {
+    Consts c;
+    c.m = m;
+    c.d = d;
+    c.half = m + 2 * d;
+    c.rows = 2 * c.half;
+    c.a = (float)accel_limit;
+    c.two_a = (float)(2.0 * accel_limit);
+    c.half_dt = (float)(0.5 * dt);
+    c.dt = (float)dt;
+    c.half_dt2 = (float)(0.5 * dt * dt);
+    c.dt2 = (float)(dt * dt);
+    c.keep = (float)(1.0 - gamma);
+    c.tighten = (float)(1.1920928955078125e-07 * 64.0);
+    {
+        int exponent;
+        double mantissa = frexp(2.0 * accel_limit, &exponent);
+        c.inv_two_a = mantissa == 0.5 ? (float)(1.0 / (2.0 * accel_limit)) : 0.0f;
+    }
+    c.inv_a = (float)(1.0 / accel_limit);
+    c.a64 = accel_limit;
+    c.tol = feas_tol;
+    c.passes = refinements + 2;
+#define RANGE(D)                                                                              \
+    do {                                                                                      \
+        return filter_range(&c, D, start, end, position, velocity, obstacle_position,       \
+                            obstacle_velocity, obstacle_radius, obstacle_mask, arena_low,    \
+                            arena_high, arena_stride, nominal, action_out, intervened_out,   \
+                            fallback_out, hard_out, soft_out);                               \
+    } while (0)
+    if (d == 2) RANGE(2);
+    RANGE(3);
+#undef RANGE
+}
+
+/* The kernel's QP on its own, for tests against OSQP and qp.solve_box_qp: n instances of
+ * k rows (G: n x k x d, b: n x k, float32 like the filter's linearisation; u0: n x d double).
+ * Writes u (n x d) and feasible (n); returns 0, or -1 if k or d is out of range. */
+int64_t dual_barrier_box_qp(int64_t n, int k, int d, const double *u0, const float *G,
+                            const float *b, double accel_limit, double feas_tol, double *u_out,
+                            uint8_t *feasible_out) {
+    if (k < 0 || k > MAX_ROWS || (d != 2 && d != 3)) return -1;
+    Consts c = {0};
+    c.rows = k;
+    c.a64 = accel_limit;
+    c.tol = feas_tol;
+    uint8_t real[MAX_ROWS];
+    for (int r = 0; r < k; r++) real[r] = 1;
+    for (int64_t e = 0; e < n; e++) {
+        const double *start = u0 + e * d;
+        double *u = u_out + e * d;
+        int ok = solve_box_qp(&c, d, start, G + e * k * d, b + e * k, real, u);
+        if (!ok)
+            for (int i = 0; i < d; i++) u[i] = start[i];
+        feasible_out[e] = (uint8_t)ok;
+    }
+    return 0;
+}

@@ -1,0 +1,214 @@
+"""The C kernel (``safety.native``) against the batched torch path and OSQP.
+
+The kernel runs the torch path's algorithm per env; these tests hold it to the same decisions
+(certified nominal, QP answer, fallback), the same next-state barriers, the same QP optimum as
+OSQP, and to the fallback behaviour when it cannot be built. The safety invariant itself is
+property-tested on both paths in ``test_invariant.py``.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from parallelcbf_core.algorithms import random_actions, toward_nearest_obstacle
+from parallelcbf_core.dynamics import double_integrator_step
+from parallelcbf_core.safety import DualBarrierCBF, barrier_minima, native
+from parallelcbf_core.safety.osqp_backend import OSQPBatchSolver
+from parallelcbf_core.safety.qp import solve_box_qp
+from parallelcbf_core.safety.sampling import random_certified_states
+from parallelcbf_core.types import SafetyState
+
+SCALE = 4 if os.environ.get("CI") else 1
+DISABLED = os.environ.get("PARALLELCBF_NATIVE") == "0"
+needs_kernel = pytest.mark.skipif(DISABLED, reason="PARALLELCBF_NATIVE=0")
+
+
+def test_kernel_builds_and_loads() -> None:
+    """Fails where the kernel cannot be built (no C compiler): the speed figures rely on it."""
+    if DISABLED:
+        assert not native.available()
+        assert native.unavailable_reason() == "disabled by PARALLELCBF_NATIVE=0"
+        return
+    assert native.available(), native.unavailable_reason()
+    assert native.unavailable_reason() is None
+
+
+def _with_masked_slots(state: SafetyState, gen: torch.Generator) -> SafetyState:
+    """Mask out about a third of the obstacle slots (and put junk where they are)."""
+    mask = torch.rand(state.obstacle_mask.shape, generator=gen) > 0.33
+    far = torch.where(mask.unsqueeze(-1), state.obstacle_position, state.position.unsqueeze(1))
+    return replace(state, obstacle_mask=mask, obstacle_position=far)
+
+
+@needs_kernel
+@settings(max_examples=12 * SCALE, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    n=st.sampled_from([1, 7, 300, 5000]),
+    m=st.sampled_from([0, 1, 3, 8]),
+    dim=st.sampled_from([2, 3]),
+    masked=st.booleans(),
+    nominal=st.sampled_from(["random", "obstacle", "huge"]),
+)
+def test_kernel_makes_the_torch_paths_decisions(
+    seed: int, n: int, m: int, dim: int, masked: bool, nominal: str
+) -> None:
+    gen = torch.Generator().manual_seed(seed)
+    state = random_certified_states(n, m, dim=dim, generator=gen)
+    if masked and m:
+        state = _with_masked_slots(state, gen)
+    u = random_actions(state, gen) if nominal == "random" else toward_nearest_obstacle(state)
+    if nominal == "huge":
+        u = u * 1e3
+    u[::11] = float("nan")
+    fast = DualBarrierCBF(native=True).filter_action(None, u, state)
+    slow = DualBarrierCBF(native=False).filter_action(None, u, state)
+
+    same = (fast.fallback == slow.fallback) & (fast.intervened == slow.intervened)
+    # A QP answer within rounding of the verification threshold may go either way.
+    assert float(same.float().mean()) >= 0.999
+    assert bool(fast.fallback[::11].all())
+    certified = same & ~slow.intervened  # the nominal itself, bit for bit
+    assert torch.equal(fast.action[certified], u[certified])
+    braking = same & slow.fallback
+    assert torch.equal(fast.action[braking], slow.action[braking])
+    solved = same & slow.intervened & ~slow.fallback
+    if bool(solved.any()):
+        # Both answers are verified; they differ by the rounding of the linearisation.
+        assert float((fast.action - slow.action)[solved].abs().max()) <= 5e-4
+    for key in ("h_hard", "h_soft"):  # equal up to torch's sqrt (MKL's, within 1 ulp)
+        assert torch.allclose(fast.barriers[key][certified | braking],
+                              slow.barriers[key][certified | braking], atol=1e-6, rtol=0)
+
+
+@needs_kernel
+def test_kernel_report_is_the_next_state() -> None:
+    """What the kernel reports as the next state's barriers is what the env will see."""
+    gen = torch.Generator().manual_seed(3)
+    state = random_certified_states(4096, 8, generator=gen)
+    u = toward_nearest_obstacle(state)
+    out = DualBarrierCBF(native=True).filter_action(None, u, state)
+    p, v = double_integrator_step(state.position, state.velocity, out.action, state.dt)
+    after = barrier_minima(replace(state, position=p, velocity=v))
+    assert torch.allclose(out.barriers["h_soft"], after["h_soft"], atol=1e-6, rtol=0)
+    assert torch.allclose(out.barriers["h_hard"], after["h_hard"], atol=1e-6, rtol=0)
+    assert float(after["h_soft"].min()) >= -1e-5
+    assert bool(out.intervened.any()) and bool((~out.intervened).any())
+
+
+@needs_kernel
+def test_threads_split_the_batch_without_changing_it() -> None:
+    gen = torch.Generator().manual_seed(5)
+    state = random_certified_states(3 * native.PARALLEL_MIN_ENVS, 4, generator=gen)
+    u = random_actions(state, gen)
+    cbf = DualBarrierCBF(native=True)
+    threads = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)
+        one = cbf.filter_action(None, u, state)
+        torch.set_num_threads(3)
+        three = cbf.filter_action(None, u, state)
+    finally:
+        torch.set_num_threads(threads)
+    assert torch.equal(one.action, three.action)
+    assert torch.equal(one.fallback, three.fallback)
+    assert torch.equal(one.barriers["h_soft"], three.barriers["h_soft"])
+
+
+def _feasible_instances(
+    n: int, k: int, d: int, gen: torch.Generator
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Random half-spaces through or around a common point of the box (so feasible), float32
+    like the filter's linearisation, with mixed row scales."""
+    G = torch.randn(n, k, d, generator=gen, dtype=torch.float64)
+    G = G * torch.rand(n, k, 1, generator=gen, dtype=torch.float64).mul(5).exp()
+    inside = (torch.rand(n, d, generator=gen, dtype=torch.float64) * 2 - 1) * 0.9
+    slack = torch.rand(n, k, generator=gen, dtype=torch.float64) * 0.5
+    b = torch.einsum("nkd,nd->nk", G, inside) - slack * G.norm(dim=-1)
+    u0 = (torch.rand(n, d, generator=gen, dtype=torch.float64) * 2 - 1) * 2.5
+    return u0, G.float(), b.float()
+
+
+@needs_kernel
+@settings(max_examples=25 * SCALE, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    n=st.integers(1, 64),
+    k=st.integers(1, 24),
+    d=st.sampled_from([2, 3]),
+)
+def test_kernel_qp_matches_osqp_and_the_torch_qp(seed: int, n: int, k: int, d: int) -> None:
+    gen = torch.Generator().manual_seed(seed)
+    u0, G, b = _feasible_instances(n, k, d, gen)
+    u_n, ok_n = native.solve_box_qp(u0, G, b, 1.0)
+    u_o, ok_o = OSQPBatchSolver().solve(u0, G.double(), b.double(), 1.0)
+    u_t, ok_t = solve_box_qp(u0, G.double(), b.double(), 1.0)
+    assert bool(ok_n.all()) and bool(ok_t.all())
+    assert float(ok_o.double().mean()) >= 0.8  # OSQP's ADMM may run out of iterations
+    diff = (u_n - u_o)[ok_o].abs()
+    assert diff.numel() == 0 or float(diff.max()) <= 1e-5
+    assert float((u_n - u_t).abs().max()) <= 1e-6
+
+
+@needs_kernel
+def test_kernel_qp_agrees_on_infeasibility() -> None:
+    gen = torch.Generator().manual_seed(0)
+    n, d = 200, 2
+    direction = torch.randn(n, d, generator=gen, dtype=torch.float64)
+    # g.u >= 2 |g|_1 is beyond the box for every g: infeasible; half the batch gets a loose row.
+    b = 2.0 * direction.abs().sum(-1)
+    loose = torch.arange(n) % 2 == 0
+    b = torch.where(loose, -b, b)
+    G, rhs = direction.unsqueeze(1).float(), b.unsqueeze(1).float()
+    u0 = torch.zeros(n, d, dtype=torch.float64)
+    _, ok_n = native.solve_box_qp(u0, G, rhs, 1.0)
+    _, ok_o = OSQPBatchSolver().solve(u0, G.double(), rhs.double(), 1.0)
+    assert torch.equal(ok_n, loose)
+    assert torch.equal(ok_o, loose)
+
+
+def test_without_the_kernel_the_torch_path_runs(monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setattr(native, "_library", None)
+    monkeypatch.setattr(native, "_reason", "no C compiler ('cc' not found)")
+    assert not native.available()
+    with pytest.raises(RuntimeError, match="no C compiler"):
+        DualBarrierCBF(native=True)
+    state = random_certified_states(64, 2, generator=torch.Generator().manual_seed(0))
+    result = DualBarrierCBF().filter_action(None, toward_nearest_obstacle(state), state)
+    assert bool(result.intervened.any())
+
+
+def test_native_needs_the_torch_backend() -> None:
+    with pytest.raises(ValueError, match="backend='torch'"):
+        DualBarrierCBF(backend="osqp", native=True)
+
+
+@needs_kernel
+def test_kernel_builds_into_a_fresh_cache(tmp_path: Path) -> None:
+    """A new machine: the kernel compiles into the cache directory, once, atomically."""
+    script = (
+        "from parallelcbf_core.safety import native; "
+        "assert native.available(), native.unavailable_reason(); print('ok')"
+    )
+    env = {**os.environ, "PARALLELCBF_CACHE_DIR": str(tmp_path)}
+    for _ in range(2):  # the second process finds the built library
+        out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True,
+                             text=True, check=False)
+        assert out.returncode == 0, out.stderr
+    built = list(tmp_path.iterdir())
+    assert len(built) == 1 and built[0].suffix == ".so", built
+    off = subprocess.run(
+        [sys.executable, "-c", "from parallelcbf_core.safety import native; "
+         "print(native.unavailable_reason())"],
+        env={**env, "PARALLELCBF_NATIVE": "0"}, capture_output=True, text=True, check=False,
+    )
+    assert off.stdout.strip() == "disabled by PARALLELCBF_NATIVE=0"
