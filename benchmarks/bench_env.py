@@ -2,7 +2,9 @@
 
 For each scene, batch size N and torch thread count, one ``step`` of N envs is timed, with
 uniform random nominal actions (a pool of pre-drawn batches, cycled, so that drawing them is not
-timed). Variants: the bare env, and ``SafetyWrapper(env, DualBarrierCBF(compile=False|True))``.
+timed). Variants: the bare env, and ``SafetyWrapper(env, filter)`` with the filter's C kernel
+(``wrapper_native``, the CPU float32 default) or its batched torch path
+(``DualBarrierCBF(native=False, compile=False|True)``).
 Reported: env-steps/s (N / seconds per step) and, for the wrapper, the intervention and fallback
 fractions and the collision count over the measured steps.
 
@@ -46,8 +48,8 @@ RESULT_NAME = "env"
 NS_FULL: tuple[int, ...] = (1024, 4096, 65536)
 NS_QUICK: tuple[int, ...] = (1024, 4096)
 SCENES: tuple[str, ...] = ("multi", "single")
-VARIANTS: tuple[str, ...] = ("env_only", "wrapper_eager", "wrapper_compiled")
-WRAPPER_VARIANTS: tuple[str, ...] = ("wrapper_eager", "wrapper_compiled")
+VARIANTS: tuple[str, ...] = ("env_only", "wrapper_native", "wrapper_eager", "wrapper_compiled")
+WRAPPER_VARIANTS: tuple[str, ...] = ("wrapper_native", "wrapper_eager", "wrapper_compiled")
 ACTION_POOL = 16
 WARMUP_STEPS = 3
 #: Untimed steps (safe: through an eager SafetyWrapper) from the reset before any variant is
@@ -93,7 +95,9 @@ def make_env(variant: str, start: StartState) -> Any:
     env = copy.deepcopy(start.env)
     if variant == "env_only":
         return env
-    return SafetyWrapper(env, DualBarrierCBF(compile=variant == "wrapper_compiled"))
+    if variant == "wrapper_native":
+        return SafetyWrapper(env, DualBarrierCBF(native=True))
+    return SafetyWrapper(env, DualBarrierCBF(native=False, compile=variant == "wrapper_compiled"))
 
 
 def measure(variant: str, start: StartState, threads: int) -> dict[str, Any]:

@@ -48,8 +48,10 @@ OSQP_NS: tuple[int, ...] = (1, 256, 4096)
 OSQP_BASIS_N = 4096
 CONSTRAINT_SETS: dict[str, int] = {"one_obstacle": 1, "full": 8}
 NUM_WALLS = 4  # 2 per axis in 2-D, always present
-VARIANTS: tuple[str, ...] = ("torch_eager", "torch_compiled", "osqp")
-TORCH_VARIANTS: tuple[str, ...] = ("torch_eager", "torch_compiled")
+VARIANTS: tuple[str, ...] = ("native", "torch_eager", "torch_compiled", "osqp")
+#: The torch backend's implementations: the C kernel (its CPU float32 default) and the
+#: batched torch ops, eager and compiled.
+TORCH_VARIANTS: tuple[str, ...] = ("native", "torch_eager", "torch_compiled")
 #: ``random_certified_states`` is called in chunks of at most this many envs (one seeded
 #: generator throughout): the same distribution, and it keeps the sampler's temporaries small.
 GEN_CHUNK = 16384
@@ -148,10 +150,12 @@ def make_workload(constraint_set: str, n: int) -> Workload:
 
 
 def make_filter(variant: str) -> DualBarrierCBF:
+    if variant == "native":  # the default on CPU float32: the C kernel, per env
+        return DualBarrierCBF(backend="torch", native=True)
     if variant == "torch_eager":
-        return DualBarrierCBF(backend="torch")
+        return DualBarrierCBF(backend="torch", native=False)
     if variant == "torch_compiled":  # the full-batch pass fused by torch.compile
-        return DualBarrierCBF(backend="torch", compile=True)
+        return DualBarrierCBF(backend="torch", native=False, compile=True)
     if variant == "osqp":
         return DualBarrierCBF(backend="osqp")
     raise ValueError(f"unknown variant {variant!r}")

@@ -4,8 +4,8 @@
 an obstacle, speeds up to the arena's limit, random nominal actions). Here the states come from
 ``Toy2DAvoidanceVecEnv`` itself: each scene runs ``BURN_IN`` filtered steps of the goal-seeking
 PD law, then one filter call on the reached states with that law's next nominal action is timed,
-for the eager and compiled torch filter and the per-env OSQP loop (at N <= 4096, as the
-baseline). Written to ``benchmarks/results/rollout_filter.json``.
+for the filter's C kernel, its eager and compiled torch path and the per-env OSQP loop (at
+N <= 4096, as the baseline). Written to ``benchmarks/results/rollout_filter.json``.
 
 Run: ``python benchmarks/bench_rollout_filter.py [--quick]``.
 """
@@ -61,8 +61,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         for n in NS_QUICK if args.quick else NS_FULL:
             state, nominal = rollout_workload(n, scene)
             variants = {
-                "torch_eager": DualBarrierCBF(),
-                "torch_compiled": DualBarrierCBF(compile=True),
+                "native": DualBarrierCBF(native=True),
+                "torch_eager": DualBarrierCBF(native=False),
+                "torch_compiled": DualBarrierCBF(native=False, compile=True),
             }
             if n <= OSQP_MAX_N:
                 variants["osqp"] = DualBarrierCBF(backend="osqp")
