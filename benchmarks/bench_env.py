@@ -2,8 +2,10 @@
 
 For each scene, batch size N and torch thread count, one ``step`` of N envs is timed, with
 uniform random nominal actions (a pool of pre-drawn batches, cycled, so that drawing them is not
-timed). Variants: the bare env, and ``SafetyWrapper(env, filter)`` with the filter's C kernel
-(``wrapper_native``, the CPU float32 default) or its batched torch path
+timed). Variants: the bare env, eager and with its per-step functions compiled
+(``env_compiled``: ``Toy2DAvoidanceVecEnv(compile=True)``), and ``SafetyWrapper(env, filter)``
+with the filter's C kernel (``wrapper_native``, the CPU float32 default; over the compiled env:
+``wrapper_native_env_compiled``) or its batched torch path
 (``DualBarrierCBF(native=False, compile=False|True)``).
 Reported: env-steps/s (N / seconds per step) and, for the wrapper, the intervention and fallback
 fractions and the collision count over the measured steps.
@@ -48,8 +50,20 @@ RESULT_NAME = "env"
 NS_FULL: tuple[int, ...] = (1024, 4096, 65536)
 NS_QUICK: tuple[int, ...] = (1024, 4096)
 SCENES: tuple[str, ...] = ("multi", "single")
-VARIANTS: tuple[str, ...] = ("env_only", "wrapper_native", "wrapper_eager", "wrapper_compiled")
-WRAPPER_VARIANTS: tuple[str, ...] = ("wrapper_native", "wrapper_eager", "wrapper_compiled")
+VARIANTS: tuple[str, ...] = (
+    "env_only",
+    "env_compiled",
+    "wrapper_native",
+    "wrapper_native_env_compiled",
+    "wrapper_eager",
+    "wrapper_compiled",
+)
+WRAPPER_VARIANTS: tuple[str, ...] = (
+    "wrapper_native",
+    "wrapper_native_env_compiled",
+    "wrapper_eager",
+    "wrapper_compiled",
+)
 ACTION_POOL = 16
 WARMUP_STEPS = 3
 #: Untimed steps (safe: through an eager SafetyWrapper) from the reset before any variant is
@@ -93,9 +107,10 @@ def start_state(n: int, scene: str) -> StartState:
 
 def make_env(variant: str, start: StartState) -> Any:
     env = copy.deepcopy(start.env)
-    if variant == "env_only":
+    env.world.set_compiled(variant in ("env_compiled", "wrapper_native_env_compiled"))
+    if variant in ("env_only", "env_compiled"):
         return env
-    if variant == "wrapper_native":
+    if variant in ("wrapper_native", "wrapper_native_env_compiled"):
         return SafetyWrapper(env, DualBarrierCBF(native=True))
     return SafetyWrapper(env, DualBarrierCBF(native=False, compile=variant == "wrapper_compiled"))
 
@@ -196,7 +211,7 @@ def baseline_comparison(cases: list[dict[str, Any]]) -> list[dict[str, Any]]:
             continue
         key = (
             "env_only_env_steps_per_s"
-            if c["variant"] == "env_only"
+            if c["variant"] in ("env_only", "env_compiled")
             else "wrapper_filter_env_steps_per_s"
         )
         out.append(

@@ -1,8 +1,10 @@
 """Toy2D avoidance: a 2-D double integrator reaching a goal among obstacles, batched in torch.
 
 ``Toy2DWorld`` holds the batched state and does the physics, termination and respawning as
-tensor operations. ``Toy2DAvoidanceVecEnv`` composes it with same-step autoreset into a
-``gymnasium.vector.VectorEnv``; ``Toy2DAvoidanceEnv`` is the one-env view without autoreset.
+tensor operations; its per-step work is two pure functions of the state, ``physics_step`` and
+``observe``, which ``compile=True`` fuses with ``torch.compile``. ``Toy2DAvoidanceVecEnv``
+composes the world with same-step autoreset into a ``gymnasium.vector.VectorEnv``;
+``Toy2DAvoidanceEnv`` is the one-env view without autoreset.
 
 Observation (float32, length ``3 D + 6 M`` with D = 2, M = 6 obstacle slots)::
 
@@ -15,7 +17,8 @@ Reward: progress toward the goal per step, +1 on success, -1 on collision or lea
 from __future__ import annotations
 
 import secrets
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
+from typing import Any
 
 import torch
 from torch import Tensor
@@ -43,10 +46,99 @@ MAX_STEPS = 200
 GOAL_RADIUS = 0.15
 
 Scene = str | Mapping[str, float]
+Tensors = tuple[Tensor, ...]
+
+
+def physics_step(
+    position: Tensor,
+    velocity: Tensor,
+    goal: Tensor,
+    obstacle_position: Tensor,
+    obstacle_velocity: Tensor,
+    obstacle_radius: Tensor,
+    obstacle_mask: Tensor,
+    t: Tensor,
+    action: Tensor,
+    arena_low: Tensor,
+    arena_high: Tensor,
+    robot_radius: float,
+) -> Tensors:
+    """One step of every env, as a pure function of the batched state.
+
+    Returns ``(position, velocity, obstacle_position, obstacle_velocity, t, reward, reason,
+    collision, out_of_arena, h_hard_min)``: the next state, the (N,) reward and
+    ``TerminationReason`` codes, the step's hard violations and the batch's smallest
+    ``h_hard`` (a 0-d tensor, +inf without obstacle slots).
+    """
+    action = torch.clamp(action, -ACCEL_LIMIT, ACCEL_LIMIT)
+    dist_before = torch.linalg.vector_norm(goal - position, dim=-1)
+    position, velocity = double_integrator_step(position, velocity, action, DT)
+    # Obstacles: constant velocity, reflecting off the arena walls (moving ones only).
+    moved = step_obstacles(obstacle_position, obstacle_velocity, DT)
+    r = obstacle_radius.unsqueeze(-1)
+    bounce = ((moved > arena_high - r) & (obstacle_velocity > 0)) | (
+        (moved < arena_low + r) & (obstacle_velocity < 0)
+    )
+    obstacle_velocity = torch.where(bounce, -obstacle_velocity, obstacle_velocity)
+    t = t + 1
+
+    clearance = obstacle_radius + robot_radius
+    gap = torch.linalg.vector_norm(position.unsqueeze(1) - moved, dim=-1)
+    h_hard = torch.where(obstacle_mask, gap * gap - clearance * clearance, torch.inf)
+    collision = (h_hard < 0).any(-1)
+    out = ((position < arena_low) | (position > arena_high)).any(-1)
+    dist = torch.linalg.vector_norm(goal - position, dim=-1)
+    success = dist <= GOAL_RADIUS
+    reason = termination_reason(t >= MAX_STEPS, success, out, collision)
+    h_min = h_hard.amin() if h_hard.numel() else torch.full((), torch.inf, device=t.device)
+    reward = (dist_before - dist) + success.to(position.dtype) - (collision | out).to(
+        position.dtype
+    )
+    return position, velocity, moved, obstacle_velocity, t, reward, reason, collision, out, h_min
+
+
+def observe(
+    position: Tensor,
+    velocity: Tensor,
+    goal: Tensor,
+    obstacle_position: Tensor,
+    obstacle_velocity: Tensor,
+    obstacle_radius: Tensor,
+    obstacle_mask: Tensor,
+    robot_radius: float,
+) -> Tensor:
+    """The (N, 3 D + (2 D + 2) M) observation of the batched state (layout: module doc)."""
+    rel = obstacle_position - position.unsqueeze(1)
+    clearance = torch.where(obstacle_mask, obstacle_radius + robot_radius, 0.0)
+    slots = torch.cat(
+        [
+            rel * obstacle_mask.unsqueeze(-1),
+            obstacle_velocity,
+            clearance.unsqueeze(-1),
+            obstacle_mask.unsqueeze(-1).to(position.dtype),
+        ],
+        dim=-1,
+    )
+    return torch.cat([position, velocity, goal - position, slots.flatten(1)], dim=-1)
+
+
+_COMPILED: dict[str, Callable[..., Any]] = {}
+
+
+def _compiled(fn: Callable[..., Any]) -> Callable[..., Any]:
+    """One ``torch.compile`` of ``fn`` per process, shared by every world (dynamic in N)."""
+    if fn.__name__ not in _COMPILED:
+        _COMPILED[fn.__name__] = torch.compile(fn, dynamic=True)
+    return _COMPILED[fn.__name__]
 
 
 class Toy2DWorld:
-    """Batched state and physics of N Toy2D episodes; no gymnasium API, no autoreset policy."""
+    """Batched state and physics of N Toy2D episodes; no gymnasium API, no autoreset policy.
+
+    ``compile=True`` runs ``physics_step`` and ``observe`` through ``torch.compile``: the same
+    arithmetic fused into a few loops (several times faster per step at large N; the first
+    step of a process compiles for 10-30 s).
+    """
 
     def __init__(
         self,
@@ -55,6 +147,7 @@ class Toy2DWorld:
         seed: int | None = None,
         device: str | torch.device = "cpu",
         config: SceneConfig | None = None,
+        compile: bool = False,
     ):
         if not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
@@ -86,6 +179,13 @@ class Toy2DWorld:
         )
         self.counts = new_counts()
         self.h_hard_min = float("inf")
+        self.set_compiled(compile)
+
+    def set_compiled(self, enabled: bool) -> None:
+        """Run the per-step functions compiled (``torch.compile``) or eager from now on."""
+        self.compiled = enabled
+        self._physics = _compiled(physics_step) if enabled else physics_step
+        self._observe = _compiled(observe) if enabled else observe
 
     def seed(self, seed: int) -> None:
         self.generator.manual_seed(int(seed))
@@ -111,59 +211,25 @@ class Toy2DWorld:
 
     def advance(self, action: Tensor) -> tuple[Tensor, Tensor]:
         """One physics step of every env; returns ``(reward, termination_reason)``, each (N,)."""
-        action = torch.clamp(action, -ACCEL_LIMIT, ACCEL_LIMIT)
-        dist_before = torch.linalg.vector_norm(self.goal - self.position, dim=-1)
-        self.position, self.velocity = double_integrator_step(
-            self.position, self.velocity, action, DT
+        (self.position, self.velocity, self.obstacle_position, self.obstacle_velocity, self.t,
+         reward, reason, collision, out, h_min) = self._physics(
+            self.position, self.velocity, self.goal, self.obstacle_position,
+            self.obstacle_velocity, self.obstacle_radius, self.obstacle_mask, self.t, action,
+            self.arena_low, self.arena_high, self.config.robot_radius,
         )
-        self._move_obstacles()
-        self.t += 1
-
-        clearance = self.obstacle_radius + self.config.robot_radius
-        gap = torch.linalg.vector_norm(self.position.unsqueeze(1) - self.obstacle_position, dim=-1)
-        h_hard = torch.where(self.obstacle_mask, gap * gap - clearance * clearance, torch.inf)
-        collision = (h_hard < 0).any(-1)
-        out = ((self.position < self.arena_low) | (self.position > self.arena_high)).any(-1)
-        dist = torch.linalg.vector_norm(self.goal - self.position, dim=-1)
-        success = dist <= GOAL_RADIUS
-        timeout = self.t >= MAX_STEPS
-        reason = termination_reason(timeout, success, out, collision)
         self.last_violations = ConstraintViolations(collision=collision, out_of_arena=out)
-        if h_hard.numel():
-            self.h_hard_min = min(self.h_hard_min, float(h_hard.min()))
-        reward = (dist_before - dist) + success.to(self.dtype) - (collision | out).to(self.dtype)
+        self.h_hard_min = min(self.h_hard_min, float(h_min))
         return reward, reason
 
     def record(self, reason: Tensor) -> None:
         """Add finished episodes to the running counts."""
         count_finished(self.counts, reason)
 
-    def _move_obstacles(self) -> None:
-        """Constant velocity, reflecting off the arena walls (moving obstacles only)."""
-        pos = step_obstacles(self.obstacle_position, self.obstacle_velocity, DT)
-        r = self.obstacle_radius.unsqueeze(-1)
-        high = self.arena_high - r
-        low = self.arena_low + r
-        vel = self.obstacle_velocity
-        vel = torch.where(((pos > high) & (vel > 0)) | ((pos < low) & (vel < 0)), -vel, vel)
-        self.obstacle_position, self.obstacle_velocity = pos, vel
-
     def observation(self) -> Tensor:
-        rel = self.obstacle_position - self.position.unsqueeze(1)
-        clearance = torch.where(
-            self.obstacle_mask, self.obstacle_radius + self.config.robot_radius, 0.0
-        )
-        slots = torch.cat(
-            [
-                rel * self.obstacle_mask.unsqueeze(-1),
-                self.obstacle_velocity,
-                clearance.unsqueeze(-1),
-                self.obstacle_mask.unsqueeze(-1).to(self.dtype),
-            ],
-            dim=-1,
-        )
-        return torch.cat(
-            [self.position, self.velocity, self.goal - self.position, slots.flatten(1)], dim=-1
+        return self._observe(
+            self.position, self.velocity, self.goal, self.obstacle_position,
+            self.obstacle_velocity, self.obstacle_radius, self.obstacle_mask,
+            self.config.robot_radius,
         )
 
     @property
@@ -198,6 +264,8 @@ class Toy2DAvoidanceVecEnv(WorldVecEnv):
         scene: ``open``, ``single``, ``multi``, ``dynamic``, or a dict of weights over them.
         seed: seed of the env's torch generator (``reset(seed=...)`` reseeds it).
         device: torch device of every tensor the env returns.
+        compile: fuse the per-step physics and observation with ``torch.compile``
+            (``Toy2DWorld``): same results, several times faster at large N.
     """
 
     world: Toy2DWorld
@@ -208,9 +276,10 @@ class Toy2DAvoidanceVecEnv(WorldVecEnv):
         scene: Scene = "single",
         seed: int | None = None,
         device: str | torch.device = "cpu",
+        compile: bool = False,
     ):
-        super().__init__(Toy2DWorld(num_envs, scene=scene, seed=seed, device=device), scene,
-                         accel_limit=ACCEL_LIMIT, max_episode_steps=MAX_STEPS)
+        world = Toy2DWorld(num_envs, scene=scene, seed=seed, device=device, compile=compile)
+        super().__init__(world, scene, accel_limit=ACCEL_LIMIT, max_episode_steps=MAX_STEPS)
 
 
 class Toy2DAvoidanceEnv(WorldEnv):

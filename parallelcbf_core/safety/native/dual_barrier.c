@@ -50,23 +50,35 @@ static inline INLINE float braking_offset(float r, float w, const Consts *c) {
     return min_f(max_f(-r, low), high);
 }
 
+/* What barrier_rows computes per obstacle on the way, kept for linearise at the same state. */
+typedef struct {
+    float rel[MAX_ROWS / 2 * MAX_DIM], w[MAX_ROWS / 2 * MAX_DIM], off[MAX_ROWS / 2 * MAX_DIM];
+    float gap_len[MAX_ROWS / 2];
+} Parts;
+
 /* Barrier rows at (p, v) with obstacles at o moving at ov: h[0 .. half) hard, h[half ..) soft;
  * masked-out slots +inf (pad: 0 for a real slot, +inf for a masked one; adding it instead of
  * selecting on the mask keeps the loop branch-free, so it vectorises over obstacles). */
-static inline INLINE void barrier_rows(const Consts *c, const int d, const float *p, const float *v, const float *o,
-                         const float *ov, const float *radius, const float *pad,
-                         const float *low, const float *high, float *h) {
+static inline INLINE void barrier_rows(const Consts *c, const int d, const float *p,
+                                       const float *v, const float *o, const float *ov,
+                                       const float *radius, const float *pad, const float *low,
+                                       const float *high, float *h, Parts *parts) {
     const int m = c->m, half = c->half;
     for (int j = 0; j < m; j++) {
         float dist_sq = 0.0f, gap_sq = 0.0f;
         for (int i = 0; i < d; i++) {
-            float r = p[i] - o[j * d + i];
-            float q = r + braking_offset(r, v[i] - ov[j * d + i], c);
+            float r = p[i] - o[j * d + i], w = v[i] - ov[j * d + i];
+            float off = braking_offset(r, w, c);
+            float q = r + off;
             dist_sq = dist_sq + r * r;
             gap_sq = gap_sq + q * q;
+            parts->rel[j * d + i] = r;
+            parts->w[j * d + i] = w;
+            parts->off[j * d + i] = off;
         }
-        float rad = radius[j];
-        float hard = dist_sq - rad * rad, soft = sqrtf(gap_sq) - rad - 1e-3f;
+        float rad = radius[j], gap_len = sqrtf(gap_sq);
+        parts->gap_len[j] = gap_len;
+        float hard = dist_sq - rad * rad, soft = gap_len - rad - 1e-3f;
         h[j] = hard + pad[j];
         h[half + j] = soft + pad[j];
     }
@@ -103,30 +115,22 @@ static inline INLINE void next_minima(const Consts *c, const float *h1, const ui
 }
 
 /* G u >= b: the CBF conditions h(x'(u)) >= (1 - gamma) h(x) linearised at u_lin (G row-major,
- * rows x d), given the next state (p1, v1, o1) under u_lin and its exact rows h1. Mirrors
- * barriers.linearised_constraints. */
-static inline INLINE void linearise(const Consts *c, const int d, const float *p1, const float *v1, const float *o1,
-                      const float *ov, const uint8_t *real,
-                      const float *u_lin, const float *h0,
-                      const float *h1, float *G, float *b) {
+ * rows x d), given the next state's velocity v1 under u_lin, its exact rows h1 and the parts
+ * barrier_rows computed for them. Mirrors barriers.linearised_constraints. */
+static inline INLINE void linearise(const Consts *c, const int d, const float *v1,
+                                    const Parts *parts, const uint8_t *real, const float *u_lin,
+                                    const float *h0, const float *h1, float *G, float *b) {
     const int m = c->m, half = c->half, rows = c->rows;
     for (int j = 0; j < m; j++) { /* masked slots too (their rows are not real): no branch */
-        float rel[MAX_DIM], gap[MAX_DIM], off[MAX_DIM], w[MAX_DIM];
-        float norm_sq = 0.0f;
+        float inv_norm = 1.0f / max_f(parts->gap_len[j], 1e-12f);
         for (int i = 0; i < d; i++) {
-            rel[i] = p1[i] - o1[j * d + i];
-            w[i] = v1[i] - ov[j * d + i];
-            off[i] = braking_offset(rel[i], w[i], c);
-            gap[i] = rel[i] + off[i];
-            norm_sq = norm_sq + gap[i] * gap[i];
-        }
-        float inv_norm = 1.0f / max_f(sqrtf(norm_sq), 1e-12f);
-        for (int i = 0; i < d; i++) {
-            G[j * d + i] = c->dt2 * rel[i];
-            int at_reach = (off[i] != 0.0f) && (off[i] != -rel[i]);
-            float slope = c->half_dt2 + (at_reach ? c->dt * (fabsf(w[i]) * c->inv_a + c->half_dt)
-                                                  : 0.0f);
-            G[(half + j) * d + i] = gap[i] * inv_norm * slope;
+            float rel = parts->rel[j * d + i], off = parts->off[j * d + i];
+            G[j * d + i] = c->dt2 * rel;
+            int at_reach = (off != 0.0f) && (off != -rel);
+            float slope = c->half_dt2 +
+                          (at_reach ? c->dt * (fabsf(parts->w[j * d + i]) * c->inv_a + c->half_dt)
+                                    : 0.0f);
+            G[(half + j) * d + i] = (rel + off) * inv_norm * slope;
         }
     }
     for (int k = 0; k < 2 * d; k++)
@@ -376,9 +380,10 @@ static inline INLINE int64_t filter_range(
         float p1[MAX_DIM], v1[MAX_DIM], o1[MAX_ROWS * MAX_DIM / 2];
         uint8_t real[MAX_ROWS];
         float pad[MAX_ROWS / 2];
+        Parts parts;
         for (int k = 0; k < c.half; k++) real[k] = real[c.half + k] = k >= m || mask[k];
         for (int j = 0; j < m; j++) pad[j] = mask[j] ? 0.0f : INFINITY;
-        barrier_rows(&c, d, p, v, o, ov, radius, pad, low, high, h0);
+        barrier_rows(&c, d, p, v, o, ov, radius, pad, low, high, h0, &parts);
         int finite = all_finite(nom, d), in_box = 1;
         for (int i = 0; i < d; i++) {
             target[i] = finite ? nom[i] : 0.0f;
@@ -389,7 +394,7 @@ static inline INLINE int64_t filter_range(
 
         /* 2. the nominal, exactly */
         step(&c, d, p, v, o, ov, target, p1, v1, o1);
-        barrier_rows(&c, d, p1, v1, o1, ov, radius, pad, low, high, h1);
+        barrier_rows(&c, d, p1, v1, o1, ov, radius, pad, low, high, h1, &parts);
         int accepted = finite && in_box;
         for (int k = 0; k < c.rows && accepted; k++)
             if (real[k] && !(h1[k] >= c.keep * h0[k])) accepted = 0;
@@ -402,7 +407,7 @@ static inline INLINE int64_t filter_range(
             for (int i = 0; i < d; i++) u0[i] = (double)target[i];
             if (!in_box) {
                 step(&c, d, p, v, o, ov, u_lin, p1, v1, o1);
-                barrier_rows(&c, d, p1, v1, o1, ov, radius, pad, low, high, h1);
+                barrier_rows(&c, d, p1, v1, o1, ov, radius, pad, low, high, h1, &parts);
             }
             for (int pass = 0; pass <= c.passes; pass++) {
                 if (candidate) {
@@ -415,7 +420,7 @@ static inline INLINE int64_t filter_range(
                     }
                 }
                 if (pass == c.passes) break;
-                linearise(&c, d, p1, v1, o1, ov, real, u_lin, h0, h1, G, b);
+                linearise(&c, d, v1, &parts, real, u_lin, h0, h1, G, b);
                 if (solve_box_qp(&c, d, u0, G, b, real, u)) {
                     for (int i = 0; i < d; i++)
                         u_lin[i] = min_f(max_f((float)u[i], -c.a), c.a);
@@ -428,7 +433,7 @@ static inline INLINE int64_t filter_range(
                     break;
                 }
                 step(&c, d, p, v, o, ov, u_lin, p1, v1, o1);
-                barrier_rows(&c, d, p1, v1, o1, ov, radius, pad, low, high, h1);
+                barrier_rows(&c, d, p1, v1, o1, ov, radius, pad, low, high, h1, &parts);
             }
             if (accepted)
                 for (int i = 0; i < d; i++) target[i] = u_lin[i];
@@ -437,7 +442,7 @@ static inline INLINE int64_t filter_range(
         if (!accepted) {
             for (int i = 0; i < d; i++) target[i] = brake[i];
             step(&c, d, p, v, o, ov, brake, p1, v1, o1);
-            barrier_rows(&c, d, p1, v1, o1, ov, radius, pad, low, high, h1);
+            barrier_rows(&c, d, p1, v1, o1, ov, radius, pad, low, high, h1, &parts);
         }
         next_minima(&c, h1, mask, &hard_out[e], &soft_out[e]);
         int changed = !finite;

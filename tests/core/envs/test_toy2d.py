@@ -226,3 +226,26 @@ def test_runs_on_cuda() -> None:
     obs, _ = env.reset(seed=0)
     obs, *_ = env.step(torch.zeros(256, 2, device="cuda"))
     assert obs.device.type == "cuda"
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("scene", ["multi", "dynamic"])
+def test_compiled_world_steps_like_the_eager_one(scene: str) -> None:
+    """``compile=True`` fuses the same arithmetic: same trajectories through autoresets."""
+    eager = Toy2DAvoidanceVecEnv(256, scene=scene, seed=3)
+    fused = Toy2DAvoidanceVecEnv(256, scene=scene, seed=3, compile=True)
+    assert fused.world.compiled and not eager.world.compiled
+    obs_e, _ = eager.reset(seed=3)
+    obs_f, _ = fused.reset(seed=3)
+    gen = torch.Generator().manual_seed(0)
+    ended = 0
+    for _ in range(220):  # past the 200-step timeout: every env respawns at least once
+        u = torch.rand(256, 2, generator=gen) * 2 - 1
+        obs_e, rew_e, term_e, trunc_e, info_e = eager.step(u)
+        obs_f, rew_f, *_, info_f = fused.step(u)
+        assert torch.equal(info_e["termination_reason"], info_f["termination_reason"])
+        assert torch.allclose(obs_e, obs_f, atol=1e-6, rtol=0)
+        assert torch.allclose(rew_e, rew_f, atol=1e-6, rtol=0)
+        ended += int((term_e | trunc_e).sum())
+    assert ended >= 256
+    assert eager.safety_metrics() == fused.safety_metrics()
