@@ -71,9 +71,18 @@ def _compiler() -> str | None:
 
 
 def _build(compiler: str) -> Path:
+    """The compiled library, from the cache or built into it (the user's temp dir when the
+    cache directory cannot be written)."""
+    try:
+        return _build_in(cache_dir(), compiler)
+    except PermissionError:
+        return _build_in(Path(tempfile.gettempdir()) / f"parallelcbf-{os.getuid()}", compiler)
+
+
+def _build_in(directory: Path, compiler: str) -> Path:
     source = SOURCE.read_bytes()
     key = hashlib.sha256(source + " ".join((compiler, *CFLAGS)).encode()).hexdigest()[:16]
-    target = cache_dir() / f"dual_barrier-{key}.so"
+    target = directory / f"dual_barrier-{key}.so"
     if target.exists():
         return target
     target.parent.mkdir(parents=True, exist_ok=True)
