@@ -2,11 +2,13 @@
  *
  * The batched torch path (dual_barrier.py) spends its time in hundreds of small sub-batch
  * tensor operations; here each env runs the same algorithm start to finish in registers, and
- * the caller splits the batch across threads. The algorithm and every float32 expression are
- * the torch path's, operation for operation and in its order, so that the barrier values this
- * kernel verifies are bit-identical to the ones ``barriers.barrier_rows`` computes in eager
- * torch (compile with -ffp-contract=off and without -ffast-math). The QP is solved in double,
- * as ``qp.solve_box_qp`` does.
+ * the caller splits the batch across threads. The algorithm and every float32 barrier
+ * expression are the torch path's, operation for operation and in its order (compiled with
+ * -ffp-contract=off and without -ffast-math), so the barrier values this kernel verifies are
+ * the ones ``barriers.barrier_rows`` computes in eager torch, up to sqrt: this one is correctly
+ * rounded, torch's (MKL's, on large tensors) is within 1 ulp of it. The linearisation may
+ * round differently (it only shapes the QP; its answer is verified exactly), and the QP is
+ * solved in double, as ``qp.solve_box_qp`` does.
  *
  * Per env:
  *   1. state values checked (finite, radii >= 0); current barrier rows h(x);
