@@ -42,7 +42,8 @@ MARGIN_EPS = 1e-3
 
 def braking_distance(speed: Tensor, accel_limit: float, dt: float) -> Tensor:
     """Upper bound on the discrete-time braking distance of one axis moving at ``speed >= 0``."""
-    return speed * speed / (2.0 * accel_limit) + speed * (0.5 * dt)
+    # times 1/(2a) rather than over 2a: the C kernel rounds the same way without a division
+    return speed * speed * (0.5 / accel_limit) + speed * (0.5 * dt)
 
 
 def braking_offset(r: Tensor, w: Tensor, accel_limit: float, dt: float) -> Tensor:

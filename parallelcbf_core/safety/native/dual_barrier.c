@@ -21,6 +21,7 @@
  */
 #include <math.h>
 #include <stdint.h>
+#include <string.h>
 
 #define MAX_DIM 3
 #define INLINE __attribute__((always_inline))
@@ -29,16 +30,14 @@
 
 typedef struct {
     int m, d, rows, half;
-    float a, two_a, half_dt, dt, half_dt2, dt2, keep, tighten;
-    float inv_two_a; /* 1 / (2 a) when that is exact (2 a a power of two), else 0 */
-    float inv_a;     /* for the linearisation only, whose rounding need not match torch's */
+    float a, half_over_a, half_dt, dt, half_dt2, dt2, keep, tighten;
+    float inv_a; /* for the linearisation only, whose rounding need not match torch's */
     double a64, tol;
     int passes;
 } Consts;
 
 static inline INLINE float braking_distance(float speed, const Consts *c) {
-    float sq = speed * speed;
-    return (c->inv_two_a != 0.0f ? sq * c->inv_two_a : sq / c->two_a) + speed * c->half_dt;
+    return speed * speed * c->half_over_a + speed * c->half_dt;
 }
 
 static inline INLINE float sign_of(float w) { return w > 0.0f ? 1.0f : (w < 0.0f ? -1.0f : 0.0f); }
@@ -59,8 +58,8 @@ typedef struct {
 } Parts;
 
 /* Barrier rows at (p, v) with obstacles at o moving at ov: h[0 .. half) hard, h[half ..) soft;
- * masked-out slots +inf (pad: 0 for a real slot, +inf for a masked one; adding it instead of
- * selecting on the mask keeps the loop branch-free, so it vectorises over obstacles). */
+ * masked-out slots +inf (pad: 0 for a real slot, +inf for a masked one; selecting on it rather
+ * than on the byte mask keeps the loop branch-free, so it vectorises over obstacles). */
 static inline INLINE void barrier_rows(const Consts *c, const int d, const float *p,
                                        const float *v, const float *o, const float *ov,
                                        const float *radius, const float *pad, const float *low,
@@ -81,8 +80,8 @@ static inline INLINE void barrier_rows(const Consts *c, const int d, const float
         float rad = radius[j], gap_len = sqrtf(gap_sq);
         parts->gap_len[j] = gap_len;
         float hard = dist_sq - rad * rad, soft = gap_len - rad - 1e-3f;
-        h[j] = hard + pad[j];
-        h[half + j] = soft + pad[j];
+        h[j] = pad[j] == 0.0f ? hard : INFINITY;
+        h[half + j] = pad[j] == 0.0f ? soft : INFINITY;
     }
     for (int i = 0; i < d; i++) {
         float to_high = high[i] - p[i], to_low = p[i] - low[i];
@@ -121,7 +120,8 @@ static inline INLINE void next_minima(const Consts *c, const float *h1, const ui
  * barrier_rows computed for them. Mirrors barriers.linearised_constraints. */
 static inline INLINE void linearise(const Consts *c, const int d, const float *v1,
                                     const Parts *parts, const uint8_t *real, const float *u_lin,
-                                    const float *h0, const float *h1, float *G, float *b) {
+                                    const float *h0, const float *h1, float *G, float *b,
+                                    uint8_t *qp_rows) {
     const int m = c->m, half = c->half, rows = c->rows;
     for (int j = 0; j < m; j++) { /* masked slots too (their rows are not real): no branch */
         float inv_norm = 1.0f / max_f(parts->gap_len[j], 1e-12f);
@@ -145,12 +145,17 @@ static inline INLINE void linearise(const Consts *c, const int d, const float *v
         G[(half + m + d + i) * d + i] =
             c->half_dt2 + down * (-v1[i] * c->inv_a + c->half_dt) * c->dt;
     }
-    for (int k = 0; k < rows; k++) {
-        if (!real[k]) continue;
-        float gu = 0.0f;
-        for (int i = 0; i < d; i++) gu = gu + G[k * d + i] * u_lin[i];
+    for (int k = 0; k < rows; k++) { /* all rows, no branch: a masked row is not a candidate */
+        float gu = 0.0f, box_min = 0.0f;
+        for (int i = 0; i < d; i++) {
+            gu = gu + G[k * d + i] * u_lin[i];
+            box_min = box_min - c->a * fabsf(G[k * d + i]);
+        }
         float tighten = c->tighten * (1.0f + fabsf(h1[k]));
         b[k] = c->keep * h0[k] - h1[k] + tighten + gu;
+        /* Rows the whole box satisfies, with room for this float test's rounding, are not
+         * candidates for the QP; it tests the rest exactly. */
+        qp_rows[k] = real[k] & !(b[k] <= box_min * (1.0f + 1e-5f));
     }
 }
 
@@ -347,10 +352,16 @@ static inline INLINE int solve_box_qp(const Consts *c, const int d, const double
     return d == 2 ? incremental_2d(u0, k, g, bh, a, tol, u) : enumerate_3d(u0, k, g, bh, a, tol, u);
 }
 
+/* Whether every value is finite: an exponent field of all ones is inf or NaN. Branch-free on
+ * the bit patterns, so it vectorises. */
 static inline INLINE int all_finite(const float *x, int count) {
-    for (int k = 0; k < count; k++)
-        if (!isfinite(x[k])) return 0;
-    return 1;
+    uint32_t special = 0;
+    for (int k = 0; k < count; k++) {
+        uint32_t bits;
+        memcpy(&bits, &x[k], sizeof bits);
+        special |= (uint32_t)((bits & 0x7f800000u) == 0x7f800000u);
+    }
+    return !special;
 }
 
 /* The per-env loop, inlined into one copy per D so that every loop over axes unrolls. */
@@ -380,7 +391,7 @@ static inline INLINE int64_t filter_range(
         float h0[MAX_ROWS], h1[MAX_ROWS], G[MAX_ROWS * MAX_DIM], b[MAX_ROWS];
         float target[MAX_DIM], u_lin[MAX_DIM], brake[MAX_DIM];
         float p1[MAX_DIM], v1[MAX_DIM], o1[MAX_ROWS * MAX_DIM / 2];
-        uint8_t real[MAX_ROWS];
+        uint8_t real[MAX_ROWS], qp_rows[MAX_ROWS];
         float pad[MAX_ROWS / 2];
         Parts parts;
         for (int k = 0; k < c.half; k++) real[k] = real[c.half + k] = k >= m || mask[k];
@@ -397,9 +408,9 @@ static inline INLINE int64_t filter_range(
         /* 2. the nominal, exactly */
         step(&c, d, p, v, o, ov, target, p1, v1, o1);
         barrier_rows(&c, d, p1, v1, o1, ov, radius, pad, low, high, h1, &parts);
+        /* Masked rows are +inf before and after: they pass. No branch: it vectorises. */
         int accepted = finite && in_box;
-        for (int k = 0; k < c.rows && accepted; k++)
-            if (real[k] && !(h1[k] >= c.keep * h0[k])) accepted = 0;
+        for (int k = 0; k < c.rows; k++) accepted &= h1[k] >= c.keep * h0[k];
 
         /* 3. QP, verify, refine: each pass linearises at u_lin, whose exact next-state rows
          * h1 verify it when it is a QP answer */
@@ -414,16 +425,15 @@ static inline INLINE int64_t filter_range(
             for (int pass = 0; pass <= c.passes; pass++) {
                 if (candidate) {
                     int ok = 1;
-                    for (int k = 0; k < c.rows && ok; k++)
-                        if (real[k] && !(h1[k] >= min_f(h0[k], 0.0f))) ok = 0;
+                    for (int k = 0; k < c.rows; k++) ok &= h1[k] >= min_f(h0[k], 0.0f);
                     if (ok) {
                         accepted = 1;
                         break;
                     }
                 }
                 if (pass == c.passes) break;
-                linearise(&c, d, v1, &parts, real, u_lin, h0, h1, G, b);
-                if (solve_box_qp(&c, d, u0, G, b, real, u)) {
+                linearise(&c, d, v1, &parts, real, u_lin, h0, h1, G, b, qp_rows);
+                if (solve_box_qp(&c, d, u0, G, b, qp_rows, u)) {
                     for (int i = 0; i < d; i++)
                         u_lin[i] = min_f(max_f((float)u[i], -c.a), c.a);
                     candidate = 1;
@@ -474,18 +484,13 @@ int64_t dual_barrier_filter_f32(
     c.half = m + 2 * d;
     c.rows = 2 * c.half;
     c.a = (float)accel_limit;
-    c.two_a = (float)(2.0 * accel_limit);
+    c.half_over_a = (float)(0.5 / accel_limit);
     c.half_dt = (float)(0.5 * dt);
     c.dt = (float)dt;
     c.half_dt2 = (float)(0.5 * dt * dt);
     c.dt2 = (float)(dt * dt);
     c.keep = (float)(1.0 - gamma);
     c.tighten = (float)(1.1920928955078125e-07 * 64.0);
-    {
-        int exponent;
-        double mantissa = frexp(2.0 * accel_limit, &exponent);
-        c.inv_two_a = mantissa == 0.5 ? (float)(1.0 / (2.0 * accel_limit)) : 0.0f;
-    }
     c.inv_a = (float)(1.0 / accel_limit);
     c.a64 = accel_limit;
     c.tol = feas_tol;
