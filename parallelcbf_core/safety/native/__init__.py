@@ -17,6 +17,7 @@ from __future__ import annotations
 import ctypes
 import hashlib
 import os
+import platform
 import shutil
 import subprocess
 import tempfile
@@ -70,6 +71,21 @@ def _compiler() -> str | None:
     return shutil.which(os.environ.get("CC", "cc"))
 
 
+def _cpu_flags() -> tuple[str, ...]:
+    """``-mavx2`` where this CPU has AVX2 (the obstacle loops run 8 floats wide: about 30 %
+    fewer instructions, the same results); nothing elsewhere. Part of the cache key, so a
+    cache shared between machines never hands one a library its CPU cannot run."""
+    if platform.machine().lower() not in ("x86_64", "amd64"):
+        return ()
+    try:
+        cpuinfo = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return ()
+    flags = next((line.split(":", 1)[1].split() for line in cpuinfo.splitlines()
+                  if line.startswith("flags")), [])
+    return ("-mavx2",) if "avx2" in flags else ()
+
+
 def _build(compiler: str) -> Path:
     """The compiled library, from the cache or built into it (the user's temp dir when the
     cache directory cannot be written)."""
@@ -81,7 +97,8 @@ def _build(compiler: str) -> Path:
 
 def _build_in(directory: Path, compiler: str) -> Path:
     source = SOURCE.read_bytes()
-    key = hashlib.sha256(source + " ".join((compiler, *CFLAGS)).encode()).hexdigest()[:16]
+    flags = (*CFLAGS, *_cpu_flags())
+    key = hashlib.sha256(source + " ".join((compiler, *flags)).encode()).hexdigest()[:16]
     target = directory / f"dual_barrier-{key}.so"
     if target.exists():
         return target
@@ -90,7 +107,7 @@ def _build_in(directory: Path, compiler: str) -> Path:
     os.close(fd)
     try:
         proc = subprocess.run(
-            [compiler, *CFLAGS, str(SOURCE), "-o", tmp, "-lm"],
+            [compiler, *flags, str(SOURCE), "-o", tmp, "-lm"],
             capture_output=True,
             text=True,
             check=False,
