@@ -44,7 +44,9 @@ PARALLEL_MIN_ENVS = 4096
 _lock = threading.Lock()
 _library: ctypes.CDLL | None = None
 _reason: str | None = None
-_pools: dict[int, ThreadPoolExecutor] = {}
+#: Thread pools by (process id, size): a forked child must not inherit its parent's pool, whose
+#: threads it does not have.
+_pools: dict[tuple[int, int], ThreadPoolExecutor] = {}
 
 
 class NativeResult(NamedTuple):
@@ -167,9 +169,10 @@ def unavailable_reason() -> str | None:
 
 
 def _pool(threads: int) -> ThreadPoolExecutor:
-    if threads not in _pools:
-        _pools[threads] = ThreadPoolExecutor(threads, thread_name_prefix="parallelcbf-filter")
-    return _pools[threads]
+    key = (os.getpid(), threads)
+    if key not in _pools:
+        _pools[key] = ThreadPoolExecutor(threads, thread_name_prefix="parallelcbf-filter")
+    return _pools[key]
 
 
 def dual_barrier_filter(

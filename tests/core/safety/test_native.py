@@ -9,8 +9,10 @@ property-tested on both paths in ``test_invariant.py``.
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
+import time
 from dataclasses import replace
 from pathlib import Path
 
@@ -212,3 +214,33 @@ def test_kernel_builds_into_a_fresh_cache(tmp_path: Path) -> None:
         env={**env, "PARALLELCBF_NATIVE": "0"}, capture_output=True, text=True, check=False,
     )
     assert off.stdout.strip() == "disabled by PARALLELCBF_NATIVE=0"
+
+
+@needs_kernel
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork")
+def test_a_forked_child_filters_in_parallel_too() -> None:
+    """The parent's thread pool does not survive a fork; the child gets its own."""
+    gen = torch.Generator().manual_seed(2)
+    state = random_certified_states(2 * native.PARALLEL_MIN_ENVS, 2, generator=gen)
+    u = random_actions(state, gen)
+    cbf = DualBarrierCBF(native=True)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(2)
+    try:
+        expected = cbf.filter_action(None, u, state).action  # the parent's pool exists now
+        pid = os.fork()
+        if pid == 0:  # the child: exit 0 only if the filter answers, and answers the same
+            try:
+                same = torch.equal(cbf.filter_action(None, u, state).action, expected)
+            finally:
+                os._exit(0 if same else 1)
+        deadline = time.monotonic() + 60
+        while (done := os.waitpid(pid, os.WNOHANG))[0] == 0 and time.monotonic() < deadline:
+            time.sleep(0.05)
+        if done[0] == 0:  # a pool without threads never answers
+            os.kill(pid, signal.SIGKILL)
+            os.waitpid(pid, 0)
+            pytest.fail("the forked child's filter call hung")
+    finally:
+        torch.set_num_threads(threads)
+    assert os.waitstatus_to_exitcode(done[1]) == 0
