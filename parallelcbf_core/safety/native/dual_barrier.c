@@ -174,36 +174,40 @@ static inline INLINE int in_polytope(int d, const double *u, int k, const double
 }
 
 /* Seidel's incremental 2-D projection (qp._incremental_2d). */
+/* One constraint ``slope * t >= need`` on the line parameter t, narrowing [lo, hi]; nearly
+ * parallel ones (|slope| <= 1e-12) are left to the final check. */
+static inline INLINE void narrow(double slope, double need, double *lo, double *hi) {
+    if (fabs(slope) <= 1e-12) return;
+    double bound = need / slope;
+    if (slope > 0) *lo = fmax(*lo, bound);
+    else *hi = fmin(*hi, bound);
+}
+
 static int incremental_2d(const double *u0, int k, const double *g, const double *b, double a,
                           double tol, double *u) {
     double ux = fmin(fmax(u0[0], -a), a), uy = fmin(fmax(u0[1], -a), a);
     for (int j = 0; j < k; j++) {
         double nx = g[2 * j], ny = g[2 * j + 1];
         if (!(nx * ux + ny * uy < b[j] - tol)) continue;
+        /* On row j's line f + t (ax, ay): the earlier rows and the box sides bound t. */
         double fx = nx * b[j], fy = ny * b[j], ax = -ny, ay = nx;
         double t0 = ax * (u0[0] - fx) + ay * (u0[1] - fy);
         double lo = -INFINITY, hi = INFINITY;
-        double slope[MAX_QP_ROWS + 4], need[MAX_QP_ROWS + 4];
-        int count = 0;
-        for (int i = 0; i < j; i++) {
-            slope[count] = g[2 * i] * ax + g[2 * i + 1] * ay;
-            need[count++] = b[i] - (g[2 * i] * fx + g[2 * i + 1] * fy);
-        }
-        double box_slope[4] = {ax, ay, -ax, -ay};
-        double box_need[4] = {-a - fx, -a - fy, -a + fx, -a + fy};
-        for (int i = 0; i < 4; i++) {
-            slope[count] = box_slope[i];
-            need[count++] = box_need[i];
-        }
-        for (int i = 0; i < count; i++) {
-            if (fabs(slope[i]) <= 1e-12) continue;
-            double bound = need[i] / slope[i];
-            if (slope[i] > 0) lo = fmax(lo, bound);
-            else hi = fmin(hi, bound);
-        }
+        for (int i = 0; i < j; i++)
+            narrow(g[2 * i] * ax + g[2 * i + 1] * ay, b[i] - (g[2 * i] * fx + g[2 * i + 1] * fy),
+                   &lo, &hi);
+        const double box_slope[4] = {ax, ay, -ax, -ay};
+        const double box_need[4] = {-a - fx, -a - fy, -a + fx, -a + fy};
+        for (int i = 0; i < 4; i++) narrow(box_slope[i], box_need[i], &lo, &hi);
+        /* An empty interval within rounding (thin wedges) is judged at its midpoint. */
         double t = lo <= hi ? fmin(fmax(t0, lo), hi) : 0.5 * (lo + hi);
-        for (int i = 0; i < count; i++)
-            if (!(slope[i] * t >= need[i] - tol)) return 0;
+        for (int i = 0; i < j; i++) {
+            double slope = g[2 * i] * ax + g[2 * i + 1] * ay;
+            double need = b[i] - (g[2 * i] * fx + g[2 * i + 1] * fy);
+            if (!(slope * t >= need - tol)) return 0;
+        }
+        for (int i = 0; i < 4; i++)
+            if (!(box_slope[i] * t >= box_need[i] - tol)) return 0;
         ux = fx + t * ax;
         uy = fy + t * ay;
     }
