@@ -261,8 +261,7 @@ class DualBarrierCBF(SafetyFilter):
             and self.native is not False
             and st.position.device.type == "cpu"
             and st.position.dtype == torch.float32
-            and 2 * (st.obstacle_position.shape[1] + 2 * st.position.shape[1])
-            <= native_kernel.MAX_ROWS
+            and native_kernel.supports(st.obstacle_position.shape[1], st.position.shape[1])
             and native_kernel.available()
         )
 

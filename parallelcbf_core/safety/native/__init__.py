@@ -61,6 +61,11 @@ class NativeResult(NamedTuple):
     invalid_envs: int
 
 
+def supports(num_obstacles: int, dim: int) -> bool:
+    """Whether the kernel holds this many barrier rows per env."""
+    return 2 * (num_obstacles + 2 * dim) <= MAX_ROWS
+
+
 def cache_dir() -> Path:
     """Where compiled kernels are kept."""
     configured = os.environ.get("PARALLELCBF_CACHE_DIR")
@@ -198,7 +203,7 @@ def dual_barrier_filter(
         raise RuntimeError(f"the native filter kernel is unavailable: {_reason}")
     n, d = position.shape
     m = obstacle_position.shape[1]
-    if 2 * (m + 2 * d) > MAX_ROWS:
+    if not supports(m, d):
         raise ValueError(f"the native kernel holds at most {MAX_ROWS} barrier rows, got M = {m}")
     inputs = [t.contiguous() for t in (position, velocity, obstacle_position, obstacle_velocity,
                                        obstacle_radius, obstacle_mask, arena_low, arena_high,

@@ -29,7 +29,7 @@
 #define MAX_QP_ROWS (MAX_ROWS + 2 * MAX_DIM)
 
 typedef struct {
-    int m, d, rows, half;
+    int m, rows, half;
     float a, half_over_a, half_dt, dt, half_dt2, dt2, keep, tighten;
     float inv_a; /* for the linearisation only, whose rounding need not match torch's */
     double a64, tol;
@@ -103,11 +103,11 @@ static inline INLINE void step(const Consts *c, const int d, const float *p, con
     for (int k = 0; k < c->m * d; k++) o1[k] = o[k] + ov[k] * c->dt;
 }
 
-static inline INLINE void next_minima(const Consts *c, const float *h1, const uint8_t *mask, float *hard,
-                        float *soft) {
+/* The next state's minima over obstacles and walls (masked rows are +inf: they do not count). */
+static inline INLINE void next_minima(const Consts *c, const float *h1, float *hard,
+                                      float *soft) {
     float lo_h = INFINITY, lo_s = INFINITY;
     for (int k = 0; k < c->half; k++) {
-        if (k < c->m && !mask[k]) continue;
         lo_h = min_f(lo_h, h1[k]);
         lo_s = min_f(lo_s, h1[c->half + k]);
     }
@@ -460,7 +460,7 @@ static inline INLINE int64_t filter_range(
             step(&c, d, p, v, o, ov, brake, p1, v1, o1);
             barrier_rows(&c, d, p1, v1, o1, ov, radius, pad, low, high, h1, &parts);
         }
-        next_minima(&c, h1, mask, &hard_out[e], &soft_out[e]);
+        next_minima(&c, h1, &hard_out[e], &soft_out[e]);
         int changed = !finite;
         for (int i = 0; i < d; i++) {
             act[i] = target[i];
@@ -484,7 +484,6 @@ int64_t dual_barrier_filter_f32(
     float *soft_out) {
     Consts c;
     c.m = m;
-    c.d = d;
     c.half = m + 2 * d;
     c.rows = 2 * c.half;
     c.a = (float)accel_limit;

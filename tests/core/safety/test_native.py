@@ -13,6 +13,8 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from dataclasses import replace
 from pathlib import Path
 
@@ -20,6 +22,7 @@ import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from qp_instances import feasible_instances
 
 from parallelcbf_core.algorithms import random_actions, toward_nearest_obstacle
 from parallelcbf_core.dynamics import double_integrator_step
@@ -32,6 +35,16 @@ from parallelcbf_core.types import SafetyState
 SCALE = 4 if os.environ.get("CI") else 1
 DISABLED = os.environ.get("PARALLELCBF_NATIVE") == "0"
 needs_kernel = pytest.mark.skipif(DISABLED, reason="PARALLELCBF_NATIVE=0")
+
+
+@contextmanager
+def torch_threads(count: int) -> Iterator[None]:
+    saved = torch.get_num_threads()
+    torch.set_num_threads(count)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(saved)
 
 
 def test_kernel_builds_and_loads() -> None:
@@ -113,31 +126,13 @@ def test_threads_split_the_batch_without_changing_it() -> None:
     state = random_certified_states(3 * native.PARALLEL_MIN_ENVS, 4, generator=gen)
     u = random_actions(state, gen)
     cbf = DualBarrierCBF(native=True)
-    threads = torch.get_num_threads()
-    try:
-        torch.set_num_threads(1)
+    with torch_threads(1):
         one = cbf.filter_action(None, u, state)
-        torch.set_num_threads(3)
+    with torch_threads(3):
         three = cbf.filter_action(None, u, state)
-    finally:
-        torch.set_num_threads(threads)
     assert torch.equal(one.action, three.action)
     assert torch.equal(one.fallback, three.fallback)
     assert torch.equal(one.barriers["h_soft"], three.barriers["h_soft"])
-
-
-def _feasible_instances(
-    n: int, k: int, d: int, gen: torch.Generator
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Random half-spaces through or around a common point of the box (so feasible), float32
-    like the filter's linearisation, with mixed row scales."""
-    G = torch.randn(n, k, d, generator=gen, dtype=torch.float64)
-    G = G * torch.rand(n, k, 1, generator=gen, dtype=torch.float64).mul(5).exp()
-    inside = (torch.rand(n, d, generator=gen, dtype=torch.float64) * 2 - 1) * 0.9
-    slack = torch.rand(n, k, generator=gen, dtype=torch.float64) * 0.5
-    b = torch.einsum("nkd,nd->nk", G, inside) - slack * G.norm(dim=-1)
-    u0 = (torch.rand(n, d, generator=gen, dtype=torch.float64) * 2 - 1) * 2.5
-    return u0, G.float(), b.float()
 
 
 @needs_kernel
@@ -150,7 +145,10 @@ def _feasible_instances(
 )
 def test_kernel_qp_matches_osqp_and_the_torch_qp(seed: int, n: int, k: int, d: int) -> None:
     gen = torch.Generator().manual_seed(seed)
-    u0, G, b = _feasible_instances(n, k, d, gen)
+    # Float32 data, as the filter's linearisation gives: a 1e-3 slack keeps it feasible after
+    # rounding (min_slack = 0 puts vertices exactly on the rows, which float32 cannot hold).
+    u0, G64, b64 = feasible_instances(n, k, d, gen, torch.float64, min_slack=1e-3)
+    G, b = G64.float(), b64.float()
     u_n, ok_n = native.solve_box_qp(u0, G, b, 1.0)
     u_o, ok_o = OSQPBatchSolver().solve(u0, G.double(), b.double(), 1.0)
     u_t, ok_t = solve_box_qp(u0, G.double(), b.double(), 1.0)
@@ -224,12 +222,11 @@ def test_a_forked_child_filters_in_parallel_too() -> None:
     state = random_certified_states(2 * native.PARALLEL_MIN_ENVS, 2, generator=gen)
     u = random_actions(state, gen)
     cbf = DualBarrierCBF(native=True)
-    threads = torch.get_num_threads()
-    torch.set_num_threads(2)
-    try:
+    with torch_threads(2):
         expected = cbf.filter_action(None, u, state).action  # the parent's pool exists now
         pid = os.fork()
         if pid == 0:  # the child: exit 0 only if the filter answers, and answers the same
+            same = False
             try:
                 same = torch.equal(cbf.filter_action(None, u, state).action, expected)
             finally:
@@ -241,6 +238,4 @@ def test_a_forked_child_filters_in_parallel_too() -> None:
             os.kill(pid, signal.SIGKILL)
             os.waitpid(pid, 0)
             pytest.fail("the forked child's filter call hung")
-    finally:
-        torch.set_num_threads(threads)
     assert os.waitstatus_to_exitcode(done[1]) == 0

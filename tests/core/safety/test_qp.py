@@ -8,27 +8,12 @@ import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from qp_instances import feasible_instances
 
 from parallelcbf_core.safety.osqp_backend import OSQPBatchSolver
 from parallelcbf_core.safety.qp import solve_box_qp
 
 SCALE = 4 if os.environ.get("CI") else 1
-
-
-def _feasible_instances(
-    n: int, k: int, d: int, gen: torch.Generator, dtype: torch.dtype, min_slack: float = 0.0
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Random half-spaces that all contain a random point of the box (so feasible). With
-    ``min_slack = 0`` half of them pass exactly through that point: degenerate vertices."""
-    G = torch.randn(n, k, d, generator=gen, dtype=dtype)
-    G = G * torch.rand(n, k, 1, generator=gen, dtype=dtype).mul(5).exp()  # mixed row scales
-    inside = (torch.rand(n, d, generator=gen, dtype=dtype) * 2 - 1) * 0.9
-    slack = torch.rand(n, k, generator=gen, dtype=dtype) * torch.where(
-        torch.rand(n, k, generator=gen) < 0.5, 0.0, 1.0
-    ).to(dtype)
-    b = torch.einsum("nkd,nd->nk", G, inside) - slack - min_slack * G.norm(dim=-1)
-    u0 = (torch.rand(n, d, generator=gen, dtype=dtype) * 2 - 1) * 2.5  # often outside the box
-    return u0, G, b
 
 
 @settings(max_examples=25 * SCALE, deadline=None)
@@ -38,9 +23,9 @@ def _feasible_instances(
     k=st.integers(1, 24),
     d=st.sampled_from([2, 3]),
 )
-def test_torch_matches_osqp_on_feasible_instances(seed: int, n: int, k: int, d: int) -> None:
+def test_torch_matches_osqp_onfeasible_instances(seed: int, n: int, k: int, d: int) -> None:
     gen = torch.Generator().manual_seed(seed)
-    u0, G, b = _feasible_instances(n, k, d, gen, torch.float64)
+    u0, G, b = feasible_instances(n, k, d, gen, torch.float64)
     u_t, ok_t = solve_box_qp(u0, G, b, 1.0)
     u_o, ok_o = OSQPBatchSolver().solve(u0, G, b, 1.0)
     assert bool(ok_t.all())
@@ -59,7 +44,7 @@ def test_float32_agrees_with_float64() -> None:
     """Float32 data (solved in float64 inside) gives the float64 optimum, up to the rounding
     of the data, wherever the instance is not degenerate to within float32 rounding."""
     gen = torch.Generator().manual_seed(3)
-    u0, G, b = _feasible_instances(4096, 12, 2, gen, torch.float64, min_slack=1e-3)
+    u0, G, b = feasible_instances(4096, 12, 2, gen, torch.float64, min_slack=1e-3)
     u64, ok64 = solve_box_qp(u0, G, b, 1.0)
     u32, ok32 = solve_box_qp(u0.float(), G.float(), b.float(), 1.0)
     assert bool(ok64.all()) and bool(ok32.all())
@@ -75,7 +60,7 @@ def test_float32_agrees_with_float64() -> None:
 @given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 32), d=st.sampled_from([2, 3]))
 def test_both_agree_on_infeasibility(seed: int, n: int, d: int) -> None:
     gen = torch.Generator().manual_seed(seed)
-    u0, G, b = _feasible_instances(n, 6, d, gen, torch.float64)
+    u0, G, b = feasible_instances(n, 6, d, gen, torch.float64)
     # Make every other env infeasible: a pair of opposite half-spaces 0.5 apart, or one that
     # demands a point outside the box.
     broken = torch.arange(n) % 2 == 1
