@@ -233,6 +233,8 @@ def dual_barrier_filter(
         bounds = [n * k // threads for k in range(threads + 1)]
         jobs = [_pool(threads).submit(run, lo, hi) for lo, hi in pairwise(bounds)]
         invalid = sum(job.result() for job in jobs)
+    if invalid < 0:
+        raise ValueError(f"the native kernel cannot filter M = {m} obstacles in D = {d}")
     return NativeResult(action, intervened, fallback, h_hard, h_soft, invalid)
 
 

@@ -28,8 +28,8 @@
 #define MAX_ROWS 256 /* 2 (M + 2 D): the caller uses the torch path beyond */
 #define MAX_QP_ROWS (MAX_ROWS + 2 * MAX_DIM)
 
+/* The filter's constants (the batch's dimensions are compile-time parameters instead). */
 typedef struct {
-    int m, rows, half;
     float a, half_over_a, half_dt, dt, half_dt2, dt2, keep, tighten;
     float inv_a; /* for the linearisation only, whose rounding need not match torch's */
     double a64, tol;
@@ -44,6 +44,8 @@ static inline INLINE float sign_of(float w) { return w > 0.0f ? 1.0f : (w < 0.0f
 /* torch.minimum / torch.maximum for the finite values they see here (libm's fminf is a call) */
 static inline INLINE float min_f(float x, float y) { return y < x ? y : x; }
 static inline INLINE float max_f(float x, float y) { return y > x ? y : x; }
+static inline INLINE double min_d(double x, double y) { return y < x ? y : x; }
+static inline INLINE double max_d(double x, double y) { return y > x ? y : x; }
 
 static inline INLINE float braking_offset(float r, float w, const Consts *c) {
     float reach = sign_of(w) * braking_distance(fabsf(w), c);
@@ -60,11 +62,11 @@ typedef struct {
 /* Barrier rows at (p, v) with obstacles at o moving at ov: h[0 .. half) hard, h[half ..) soft;
  * masked-out slots +inf (pad: 0 for a real slot, +inf for a masked one; selecting on it rather
  * than on the byte mask keeps the loop branch-free, so it vectorises over obstacles). */
-static inline INLINE void barrier_rows(const Consts *c, const int d, const float *p,
+static inline INLINE void barrier_rows(const Consts *c, const int d, const int m, const float *p,
                                        const float *v, const float *o, const float *ov,
                                        const float *radius, const float *pad, const float *low,
                                        const float *high, float *h, Parts *parts) {
-    const int m = c->m, half = c->half;
+    const int half = m + 2 * d;
     for (int j = 0; j < m; j++) {
         float dist_sq = 0.0f, gap_sq = 0.0f;
         for (int i = 0; i < d; i++) {
@@ -94,22 +96,22 @@ static inline INLINE void barrier_rows(const Consts *c, const int d, const float
 }
 
 /* The exact next state under u: p', v' and the obstacles' constant-velocity prediction. */
-static inline INLINE void step(const Consts *c, const int d, const float *p, const float *v, const float *o,
+static inline INLINE void step(const Consts *c, const int d, const int m, const float *p, const float *v, const float *o,
                  const float *ov, const float *u, float *p1, float *v1, float *o1) {
     for (int i = 0; i < d; i++) {
         p1[i] = p[i] + v[i] * c->dt + u[i] * c->half_dt2;
         v1[i] = v[i] + u[i] * c->dt;
     }
-    for (int k = 0; k < c->m * d; k++) o1[k] = o[k] + ov[k] * c->dt;
+    for (int k = 0; k < m * d; k++) o1[k] = o[k] + ov[k] * c->dt;
 }
 
 /* The next state's minima over obstacles and walls (masked rows are +inf: they do not count). */
-static inline INLINE void next_minima(const Consts *c, const float *h1, float *hard,
+static inline INLINE void next_minima(const int half, const float *h1, float *hard,
                                       float *soft) {
     float lo_h = INFINITY, lo_s = INFINITY;
-    for (int k = 0; k < c->half; k++) {
+    for (int k = 0; k < half; k++) {
         lo_h = min_f(lo_h, h1[k]);
-        lo_s = min_f(lo_s, h1[c->half + k]);
+        lo_s = min_f(lo_s, h1[half + k]);
     }
     *hard = lo_h;
     *soft = lo_s;
@@ -118,11 +120,11 @@ static inline INLINE void next_minima(const Consts *c, const float *h1, float *h
 /* G u >= b: the CBF conditions h(x'(u)) >= (1 - gamma) h(x) linearised at u_lin (G row-major,
  * rows x d), given the next state's velocity v1 under u_lin, its exact rows h1 and the parts
  * barrier_rows computed for them. Mirrors barriers.linearised_constraints. */
-static inline INLINE void linearise(const Consts *c, const int d, const float *v1,
+static inline INLINE void linearise(const Consts *c, const int d, const int m, const float *v1,
                                     const Parts *parts, const uint8_t *real, const float *u_lin,
                                     const float *h0, const float *h1, float *G, float *b,
                                     uint8_t *qp_rows) {
-    const int m = c->m, half = c->half, rows = c->rows;
+    const int half = m + 2 * d, rows = 2 * half;
     for (int j = 0; j < m; j++) { /* masked slots too (their rows are not real): no branch */
         float inv_norm = 1.0f / max_f(parts->gap_len[j], 1e-12f);
         for (int i = 0; i < d; i++) {
@@ -162,9 +164,9 @@ static inline INLINE void linearise(const Consts *c, const int d, const float *v
 /* ---- the QP: min 1/2 |u - u0|^2 s.t. g_k . u >= b_k, |u_i| <= a, in double (qp.py) ---- */
 
 static inline INLINE int in_polytope(int d, const double *u, int k, const double *g, const double *b,
-                       double a, double tol) {
+                       const double *lo, const double *hi, double tol) {
     for (int i = 0; i < d; i++)
-        if (!(fabs(u[i]) <= a + tol)) return 0;
+        if (!(u[i] >= lo[i] - tol && u[i] <= hi[i] + tol)) return 0;
     for (int r = 0; r < k; r++) {
         double lhs = 0.0;
         for (int i = 0; i < d; i++) lhs += g[r * d + i] * u[i];
@@ -179,13 +181,14 @@ static inline INLINE int in_polytope(int d, const double *u, int k, const double
 static inline INLINE void narrow(double slope, double need, double *lo, double *hi) {
     if (fabs(slope) <= 1e-12) return;
     double bound = need / slope;
-    if (slope > 0) *lo = fmax(*lo, bound);
-    else *hi = fmin(*hi, bound);
+    if (slope > 0) *lo = max_d(*lo, bound);
+    else *hi = min_d(*hi, bound);
 }
 
-static int incremental_2d(const double *u0, int k, const double *g, const double *b, double a,
-                          double tol, double *u) {
-    double ux = fmin(fmax(u0[0], -a), a), uy = fmin(fmax(u0[1], -a), a);
+static int incremental_2d(const double *u0, int k, const double *g, const double *b,
+                          const double *box_lo, const double *box_hi, double tol, double *u) {
+    double ux = min_d(max_d(u0[0], box_lo[0]), box_hi[0]);
+    double uy = min_d(max_d(u0[1], box_lo[1]), box_hi[1]);
     for (int j = 0; j < k; j++) {
         double nx = g[2 * j], ny = g[2 * j + 1];
         if (!(nx * ux + ny * uy < b[j] - tol)) continue;
@@ -197,10 +200,11 @@ static int incremental_2d(const double *u0, int k, const double *g, const double
             narrow(g[2 * i] * ax + g[2 * i + 1] * ay, b[i] - (g[2 * i] * fx + g[2 * i + 1] * fy),
                    &lo, &hi);
         const double box_slope[4] = {ax, ay, -ax, -ay};
-        const double box_need[4] = {-a - fx, -a - fy, -a + fx, -a + fy};
+        const double box_need[4] = {box_lo[0] - fx, box_lo[1] - fy, fx - box_hi[0],
+                                    fy - box_hi[1]};
         for (int i = 0; i < 4; i++) narrow(box_slope[i], box_need[i], &lo, &hi);
         /* An empty interval within rounding (thin wedges) is judged at its midpoint. */
-        double t = lo <= hi ? fmin(fmax(t0, lo), hi) : 0.5 * (lo + hi);
+        double t = lo <= hi ? min_d(max_d(t0, lo), hi) : 0.5 * (lo + hi);
         for (int i = 0; i < j; i++) {
             double slope = g[2 * i] * ax + g[2 * i + 1] * ay;
             double need = b[i] - (g[2 * i] * fx + g[2 * i + 1] * fy);
@@ -219,14 +223,14 @@ static int incremental_2d(const double *u0, int k, const double *g, const double
 /* Active-set enumeration for D = 3 (qp._enumerate): singles and pairs of planes count when
  * their KKT multipliers are >= 0 and they are feasible; triples: the nearest feasible vertex. */
 static int enumerate_3d(const double *u0, int k, const double *g_in, const double *b_in,
-                        double a, double tol, double *u) {
+                        const double *lo, const double *hi, double tol, double *u) {
     double g[MAX_QP_ROWS * 3], b[MAX_QP_ROWS];
     int c = k + 6;
     for (int r = 0; r < k * 3; r++) g[r] = g_in[r];
     for (int r = 0; r < k; r++) b[r] = b_in[r];
     for (int s = 0; s < 6; s++) {
         for (int i = 0; i < 3; i++) g[(k + s) * 3 + i] = (s % 3 == i) ? (s < 3 ? 1.0 : -1.0) : 0.0;
-        b[k + s] = -a;
+        b[k + s] = s < 3 ? lo[s] : -hi[s - 3];
     }
     double residual_u0[MAX_QP_ROWS];
     for (int r = 0; r < c; r++) {
@@ -291,7 +295,7 @@ static int enumerate_3d(const double *u0, int k, const double *g_in, const doubl
                     cand[i] = u0[i];
                     for (int s = 0; s < size; s++) cand[i] += lam[s] * g[idx[s] * 3 + i];
                 }
-                if (in_polytope(3, cand, c, g, b, a, tol)) {
+                if (in_polytope(3, cand, c, g, b, lo, hi, tol)) {
                     double dist = 0.0;
                     for (int i = 0; i < 3; i++) dist += (cand[i] - u0[i]) * (cand[i] - u0[i]);
                     if (dist < best) {
@@ -315,26 +319,41 @@ static int enumerate_3d(const double *u0, int k, const double *g_in, const doubl
     return 0;
 }
 
-/* Normalise the rows, take u0 where it is feasible, drop rows the whole box satisfies, solve.
- * Returns 1 and u, or 0 (infeasible). */
-static inline INLINE int solve_box_qp(const Consts *c, const int d, const double *u0, const float *G, const float *b,
-                        const uint8_t *real, double *u) {
+/* Rows on one axis become bounds of the box (the walls' rows: half of them); the others are
+ * normalised, and dropped where the whole box [-a, a]^D satisfies them. Then u0 if it is
+ * feasible, else the 2-D or 3-D solve. Returns 1 and u, or 0 (infeasible). */
+static inline INLINE int solve_box_qp(const Consts *c, const int d, const int rows,
+                                      const double *u0, const float *G, const float *b,
+                                      const uint8_t *real, double *u) {
     const double a = c->a64, tol = c->tol;
-    double g[MAX_QP_ROWS * MAX_DIM], bh[MAX_QP_ROWS];
+    double g[MAX_QP_ROWS * MAX_DIM], bh[MAX_QP_ROWS], lo[MAX_DIM], hi[MAX_DIM];
     int k = 0, u0_feasible = 1;
-    for (int i = 0; i < d; i++)
-        if (!(fabs(u0[i]) <= a + tol)) u0_feasible = 0;
-    for (int r = 0; r < c->rows; r++) {
+    for (int i = 0; i < d; i++) {
+        lo[i] = -a;
+        hi[i] = a;
+    }
+    for (int r = 0; r < rows; r++) {
         if (!real[r]) continue;
         double row[MAX_DIM], norm_sq = 0.0, box_min = 0.0, rhs = (double)b[r];
+        int nonzero = 0, axis = 0;
         for (int i = 0; i < d; i++) {
             row[i] = (double)G[r * d + i];
             norm_sq += row[i] * row[i];
             box_min -= a * fabs(row[i]);
+            if (row[i] != 0.0) {
+                nonzero++;
+                axis = i;
+            }
         }
-        if (!(norm_sq > 0)) {
+        if (nonzero == 0) {
             if (rhs <= 0) continue;
             return 0;
+        }
+        if (nonzero == 1) { /* g u_axis >= rhs */
+            double bound = rhs / row[axis];
+            if (row[axis] > 0) lo[axis] = max_d(lo[axis], bound);
+            else hi[axis] = min_d(hi[axis], bound);
+            continue;
         }
         /* A row every point of the box satisfies is dropped: u0 satisfies it too if u0 is in
          * the box, and if u0 is not it is infeasible whatever this row says. */
@@ -349,11 +368,16 @@ static inline INLINE int solve_box_qp(const Consts *c, const int d, const double
         for (int i = 0; i < d; i++) g[k * d + i] = row[i];
         bh[k++] = rhs;
     }
+    for (int i = 0; i < d; i++) {
+        if (!(lo[i] <= hi[i] + tol)) return 0; /* the bounds on this axis contradict */
+        if (!(u0[i] >= lo[i] - tol && u0[i] <= hi[i] + tol)) u0_feasible = 0;
+    }
     if (u0_feasible) {
         for (int i = 0; i < d; i++) u[i] = u0[i];
         return 1;
     }
-    return d == 2 ? incremental_2d(u0, k, g, bh, a, tol, u) : enumerate_3d(u0, k, g, bh, a, tol, u);
+    return d == 2 ? incremental_2d(u0, k, g, bh, lo, hi, tol, u)
+                  : enumerate_3d(u0, k, g, bh, lo, hi, tol, u);
 }
 
 /* Whether every value is finite: an exponent field of all ones is inf or NaN. Branch-free on
@@ -368,112 +392,247 @@ static inline INLINE int all_finite(const float *x, int count) {
     return !special;
 }
 
-/* The per-env loop, inlined into one copy per D so that every loop over axes unrolls. */
-static inline INLINE int64_t filter_range(
-    const Consts *cp, const int d, int64_t start, int64_t end, const float *position, const float *velocity,
-    const float *obstacle_position, const float *obstacle_velocity,
-    const float *obstacle_radius, const uint8_t *obstacle_mask, const float *arena_low,
-    const float *arena_high, int arena_stride, const float *nominal, float *action_out,
-    uint8_t *intervened_out, uint8_t *fallback_out, float *hard_out, float *soft_out) {
+/* The batch: the caller's arrays (shapes as SafetyState) and the outputs. */
+typedef struct {
+    const float *position, *velocity, *obstacle_position, *obstacle_velocity, *obstacle_radius;
+    const uint8_t *obstacle_mask;
+    const float *arena_low, *arena_high, *nominal;
+    int arena_stride;
+    float *action_out, *hard_out, *soft_out;
+    uint8_t *intervened_out, *fallback_out;
+} Batch;
+
+/* The whole filter for env e. Returns 1 if its state is invalid (non-finite value or negative
+ * radius), else 0. */
+static inline INLINE int filter_env(const Consts *cp, const int d, const int m, const Batch *x,
+                                    int64_t e) {
     const Consts c = *cp;
-    const int m = c.m;
-    int64_t invalid = 0;
-    for (int64_t e = start; e < end; e++) {
-        const float *p = position + e * d, *v = velocity + e * d;
-        const float *o = obstacle_position + e * m * d, *ov = obstacle_velocity + e * m * d;
-        const float *radius = obstacle_radius + e * m, *low = arena_low + e * arena_stride;
-        const float *high = arena_high + e * arena_stride, *nom = nominal + e * d;
-        const uint8_t *mask = obstacle_mask + e * m;
-        float *act = action_out + e * d;
-        int valid = all_finite(p, d) && all_finite(v, d) && all_finite(o, m * d) &&
-                    all_finite(ov, m * d) && all_finite(radius, m) && all_finite(low, d) &&
-                    all_finite(high, d);
-        for (int j = 0; j < m; j++)
-            if (!(radius[j] >= 0.0f)) valid = 0;
-        if (!valid) invalid++;
+    const int half = m + 2 * d, rows = 2 * half;
+    const float *p = x->position + e * d, *v = x->velocity + e * d;
+    const float *o = x->obstacle_position + e * m * d, *ov = x->obstacle_velocity + e * m * d;
+    const float *radius = x->obstacle_radius + e * m, *low = x->arena_low + e * x->arena_stride;
+    const float *high = x->arena_high + e * x->arena_stride, *nom = x->nominal + e * d;
+    const uint8_t *mask = x->obstacle_mask + e * m;
+    float *act = x->action_out + e * d;
+    int valid = all_finite(p, d) && all_finite(v, d) && all_finite(o, m * d) &&
+                all_finite(ov, m * d) && all_finite(radius, m) && all_finite(low, d) &&
+                all_finite(high, d);
+    for (int j = 0; j < m; j++)
+        if (!(radius[j] >= 0.0f)) valid = 0;
 
-        float h0[MAX_ROWS], h1[MAX_ROWS], G[MAX_ROWS * MAX_DIM], b[MAX_ROWS];
-        float target[MAX_DIM], u_lin[MAX_DIM], brake[MAX_DIM];
-        float p1[MAX_DIM], v1[MAX_DIM], o1[MAX_ROWS * MAX_DIM / 2];
-        uint8_t real[MAX_ROWS], qp_rows[MAX_ROWS];
-        float pad[MAX_ROWS / 2];
-        Parts parts;
-        for (int k = 0; k < c.half; k++) real[k] = real[c.half + k] = k >= m || mask[k];
-        for (int j = 0; j < m; j++) pad[j] = mask[j] ? 0.0f : INFINITY;
-        barrier_rows(&c, d, p, v, o, ov, radius, pad, low, high, h0, &parts);
-        int finite = all_finite(nom, d), in_box = 1;
-        for (int i = 0; i < d; i++) {
-            target[i] = finite ? nom[i] : 0.0f;
-            if (!(fabsf(target[i]) <= c.a)) in_box = 0;
-            u_lin[i] = min_f(max_f(target[i], -c.a), c.a);
-            brake[i] = min_f(max_f(-v[i] / c.dt, -c.a), c.a);
+    float h0[MAX_ROWS], h1[MAX_ROWS], G[MAX_ROWS * MAX_DIM], b[MAX_ROWS];
+    float target[MAX_DIM], u_lin[MAX_DIM], brake[MAX_DIM];
+    float p1[MAX_DIM], v1[MAX_DIM], o1[MAX_ROWS * MAX_DIM / 2];
+    uint8_t real[MAX_ROWS], qp_rows[MAX_ROWS];
+    float pad[MAX_ROWS / 2];
+    Parts parts;
+    for (int k = 0; k < half; k++) real[k] = real[half + k] = k >= m || mask[k];
+    for (int j = 0; j < m; j++) pad[j] = mask[j] ? 0.0f : INFINITY;
+    barrier_rows(&c, d, m, p, v, o, ov, radius, pad, low, high, h0, &parts);
+    int finite = all_finite(nom, d), in_box = 1;
+    for (int i = 0; i < d; i++) {
+        target[i] = finite ? nom[i] : 0.0f;
+        if (!(fabsf(target[i]) <= c.a)) in_box = 0;
+        u_lin[i] = min_f(max_f(target[i], -c.a), c.a);
+        brake[i] = min_f(max_f(-v[i] / c.dt, -c.a), c.a);
+    }
+
+    /* 2. the nominal, exactly */
+    step(&c, d, m, p, v, o, ov, target, p1, v1, o1);
+    barrier_rows(&c, d, m, p1, v1, o1, ov, radius, pad, low, high, h1, &parts);
+    /* Masked rows are +inf before and after: they pass. No branch: it vectorises. */
+    int accepted = finite && in_box;
+    for (int k = 0; k < rows; k++) accepted &= h1[k] >= c.keep * h0[k];
+
+    /* 3. QP, verify, refine: each pass linearises at u_lin, whose exact next-state rows
+     * h1 verify it when it is a QP answer */
+    if (finite && !accepted) {
+        int candidate = 0, at_brake = 0;
+        double u0[MAX_DIM], u[MAX_DIM];
+        for (int i = 0; i < d; i++) u0[i] = (double)target[i];
+        if (!in_box) {
+            step(&c, d, m, p, v, o, ov, u_lin, p1, v1, o1);
+            barrier_rows(&c, d, m, p1, v1, o1, ov, radius, pad, low, high, h1, &parts);
         }
-
-        /* 2. the nominal, exactly */
-        step(&c, d, p, v, o, ov, target, p1, v1, o1);
-        barrier_rows(&c, d, p1, v1, o1, ov, radius, pad, low, high, h1, &parts);
-        /* Masked rows are +inf before and after: they pass. No branch: it vectorises. */
-        int accepted = finite && in_box;
-        for (int k = 0; k < c.rows; k++) accepted &= h1[k] >= c.keep * h0[k];
-
-        /* 3. QP, verify, refine: each pass linearises at u_lin, whose exact next-state rows
-         * h1 verify it when it is a QP answer */
-        if (finite && !accepted) {
-            int candidate = 0, at_brake = 0;
-            double u0[MAX_DIM], u[MAX_DIM];
-            for (int i = 0; i < d; i++) u0[i] = (double)target[i];
-            if (!in_box) {
-                step(&c, d, p, v, o, ov, u_lin, p1, v1, o1);
-                barrier_rows(&c, d, p1, v1, o1, ov, radius, pad, low, high, h1, &parts);
-            }
-            for (int pass = 0; pass <= c.passes; pass++) {
-                if (candidate) {
-                    int ok = 1;
-                    for (int k = 0; k < c.rows; k++) ok &= h1[k] >= min_f(h0[k], 0.0f);
-                    if (ok) {
-                        accepted = 1;
-                        break;
-                    }
-                }
-                if (pass == c.passes) break;
-                linearise(&c, d, v1, &parts, real, u_lin, h0, h1, G, b, qp_rows);
-                if (solve_box_qp(&c, d, u0, G, b, qp_rows, u)) {
-                    for (int i = 0; i < d; i++)
-                        u_lin[i] = min_f(max_f((float)u[i], -c.a), c.a);
-                    candidate = 1;
-                } else if (!at_brake) {
-                    for (int i = 0; i < d; i++) u_lin[i] = brake[i];
-                    at_brake = 1;
-                    candidate = 0;
-                } else {
+        for (int pass = 0; pass <= c.passes; pass++) {
+            if (candidate) {
+                int ok = 1;
+                for (int k = 0; k < rows; k++) ok &= h1[k] >= min_f(h0[k], 0.0f);
+                if (ok) {
+                    accepted = 1;
                     break;
                 }
-                step(&c, d, p, v, o, ov, u_lin, p1, v1, o1);
-                barrier_rows(&c, d, p1, v1, o1, ov, radius, pad, low, high, h1, &parts);
             }
-            if (accepted)
-                for (int i = 0; i < d; i++) target[i] = u_lin[i];
+            if (pass == c.passes) break;
+            linearise(&c, d, m, v1, &parts, real, u_lin, h0, h1, G, b, qp_rows);
+            if (solve_box_qp(&c, d, rows, u0, G, b, qp_rows, u)) {
+                for (int i = 0; i < d; i++)
+                    u_lin[i] = min_f(max_f((float)u[i], -c.a), c.a);
+                candidate = 1;
+            } else if (!at_brake) {
+                for (int i = 0; i < d; i++) u_lin[i] = brake[i];
+                at_brake = 1;
+                candidate = 0;
+            } else {
+                break;
+            }
+            step(&c, d, m, p, v, o, ov, u_lin, p1, v1, o1);
+            barrier_rows(&c, d, m, p1, v1, o1, ov, radius, pad, low, high, h1, &parts);
         }
-        /* 4. the backup */
-        if (!accepted) {
-            for (int i = 0; i < d; i++) target[i] = brake[i];
-            step(&c, d, p, v, o, ov, brake, p1, v1, o1);
-            barrier_rows(&c, d, p1, v1, o1, ov, radius, pad, low, high, h1, &parts);
+        if (accepted)
+            for (int i = 0; i < d; i++) target[i] = u_lin[i];
+    }
+    /* 4. the backup */
+    if (!accepted) {
+        for (int i = 0; i < d; i++) target[i] = brake[i];
+        step(&c, d, m, p, v, o, ov, brake, p1, v1, o1);
+        barrier_rows(&c, d, m, p1, v1, o1, ov, radius, pad, low, high, h1, &parts);
+    }
+    next_minima(half, h1, &x->hard_out[e], &x->soft_out[e]);
+    int changed = !finite;
+    for (int i = 0; i < d; i++) {
+        act[i] = target[i];
+        if (act[i] != nom[i]) changed = 1;
+    }
+    x->intervened_out[e] = (uint8_t)changed;
+    x->fallback_out[e] = (uint8_t)!accepted;
+    return !valid;
+}
+
+/* ---- steps 1-2 for LANES envs at once ----
+ * Most envs stop at the nominal check, and up to it every env runs the same straight-line
+ * arithmetic: here it runs across envs, one lane per env (the loops over lanes vectorise),
+ * with the per-env path's operations in its order, so a lane accepts its nominal exactly when
+ * filter_env would, with the same next-state minima. The lanes it does not accept (a nominal
+ * that is not finite, outside the box or failing its check) go through filter_env, and so do
+ * all lanes of a block with an invalid state value (filter_env counts them). */
+#define LANES 16
+
+typedef struct {
+    float p[MAX_DIM][LANES], v[MAX_DIM][LANES], u[MAX_DIM][LANES];
+    float p1[MAX_DIM][LANES], v1[MAX_DIM][LANES], low[MAX_DIM][LANES], high[MAX_DIM][LANES];
+    int accepted[LANES];
+    float hard[LANES], soft[LANES]; /* the next state's minima */
+} Block;
+
+static inline INLINE uint32_t is_special(float x) { /* inf or NaN: exponent bits all ones */
+    uint32_t bits;
+    memcpy(&bits, &x, sizeof bits);
+    return (uint32_t)((bits & 0x7f800000u) == 0x7f800000u);
+}
+
+/* Any inf or NaN among count values (branch-free, so it vectorises). */
+static inline INLINE uint32_t any_special(const float *x, int64_t count) {
+    uint32_t special = 0;
+    for (int64_t k = 0; k < count; k++) special |= is_special(x[k]);
+    return special;
+}
+
+/* Screens envs e0 .. e0 + LANES - 1; returns 0 without screening if any of their state values
+ * is invalid (non-finite, or a negative radius). */
+static inline INLINE int screen_block(const Consts *c, const int d, const int m, const Batch *x,
+                                      int64_t e0, Block *B) {
+    const int stride = x->arena_stride;
+    const float keep = c->keep;
+    const float *radius = x->obstacle_radius + e0 * m;
+    uint32_t invalid = any_special(x->position + e0 * d, LANES * d) |
+                       any_special(x->velocity + e0 * d, LANES * d) |
+                       any_special(x->obstacle_position + e0 * m * d, (int64_t)LANES * m * d) |
+                       any_special(x->obstacle_velocity + e0 * m * d, (int64_t)LANES * m * d) |
+                       any_special(x->arena_low + e0 * stride, stride ? LANES * d : d) |
+                       any_special(x->arena_high + e0 * stride, stride ? LANES * d : d);
+    for (int k = 0; k < LANES * m; k++) invalid |= (uint32_t)!(radius[k] >= 0.0f) | is_special(radius[k]);
+    if (invalid) return 0;
+    for (int i = 0; i < d; i++)
+        for (int l = 0; l < LANES; l++) {
+            const int64_t e = e0 + l;
+            float u = x->nominal[e * d + i];
+            B->p[i][l] = x->position[e * d + i];
+            B->v[i][l] = x->velocity[e * d + i];
+            B->u[i][l] = u;
+            B->low[i][l] = x->arena_low[e * stride + i];
+            B->high[i][l] = x->arena_high[e * stride + i];
+            /* the first axis sets it; a non-finite u fails the box test (NaN compares false) */
+            B->accepted[l] = (i == 0 || B->accepted[l]) & !is_special(u) & (fabsf(u) <= c->a);
         }
-        next_minima(&c, h1, &hard_out[e], &soft_out[e]);
-        int changed = !finite;
-        for (int i = 0; i < d; i++) {
-            act[i] = target[i];
-            if (act[i] != nom[i]) changed = 1;
+    for (int i = 0; i < d; i++)
+        for (int l = 0; l < LANES; l++) { /* step(): the robot's next state under u */
+            B->p1[i][l] = B->p[i][l] + B->v[i][l] * c->dt + B->u[i][l] * c->half_dt2;
+            B->v1[i][l] = B->v[i][l] + B->u[i][l] * c->dt;
         }
-        intervened_out[e] = (uint8_t)changed;
-        fallback_out[e] = (uint8_t)!accepted;
+    for (int l = 0; l < LANES; l++) B->hard[l] = B->soft[l] = INFINITY;
+    for (int j = 0; j < m; j++) {
+        for (int l = 0; l < LANES; l++) { /* barrier_rows() now and at the next state */
+            const int64_t e = e0 + l;
+            const float *o = x->obstacle_position + (e * m + j) * d;
+            const float *ov = x->obstacle_velocity + (e * m + j) * d;
+            float dist_sq = 0.0f, gap_sq = 0.0f, dist1_sq = 0.0f, gap1_sq = 0.0f;
+            for (int i = 0; i < d; i++) {
+                float r = B->p[i][l] - o[i], w = B->v[i][l] - ov[i];
+                float q = r + braking_offset(r, w, c);
+                float o1 = o[i] + ov[i] * c->dt;
+                float r1 = B->p1[i][l] - o1, w1 = B->v1[i][l] - ov[i];
+                float q1 = r1 + braking_offset(r1, w1, c);
+                dist_sq = dist_sq + r * r;
+                gap_sq = gap_sq + q * q;
+                dist1_sq = dist1_sq + r1 * r1;
+                gap1_sq = gap1_sq + q1 * q1;
+            }
+            float rad = radius[l * m + j];
+            int real = x->obstacle_mask[e * m + j] != 0;
+            float hard = dist_sq - rad * rad, hard1 = dist1_sq - rad * rad;
+            float soft = sqrtf(gap_sq) - rad - 1e-3f, soft1 = sqrtf(gap1_sq) - rad - 1e-3f;
+            int pass = (hard1 >= keep * hard) & (soft1 >= keep * soft);
+            B->accepted[l] &= pass | !real;
+            B->hard[l] = real ? min_f(B->hard[l], hard1) : B->hard[l];
+            B->soft[l] = real ? min_f(B->soft[l], soft1) : B->soft[l];
+        }
+    }
+    for (int i = 0; i < d; i++)
+        for (int l = 0; l < LANES; l++) { /* the walls */
+            float p = B->p[i][l], v = B->v[i][l], p1 = B->p1[i][l], v1 = B->v1[i][l];
+            float to_high = B->high[i][l] - p, to_low = p - B->low[i][l];
+            float to_high1 = B->high[i][l] - p1, to_low1 = p1 - B->low[i][l];
+            float soft_high = to_high - braking_distance(max_f(v, 0.0f), c) - 1e-3f;
+            float soft_low = to_low - braking_distance(max_f(-v, 0.0f), c) - 1e-3f;
+            float soft_high1 = to_high1 - braking_distance(max_f(v1, 0.0f), c) - 1e-3f;
+            float soft_low1 = to_low1 - braking_distance(max_f(-v1, 0.0f), c) - 1e-3f;
+            B->accepted[l] &= (to_high1 >= keep * to_high) & (to_low1 >= keep * to_low) &
+                              (soft_high1 >= keep * soft_high) & (soft_low1 >= keep * soft_low);
+            B->hard[l] = min_f(min_f(B->hard[l], to_high1), to_low1);
+            B->soft[l] = min_f(min_f(B->soft[l], soft_high1), soft_low1);
+        }
+    return 1;
+}
+
+/* Envs [start, end): screened LANES at a time, the rest one by one. Inlined into one copy per
+ * D, so that every loop over axes unrolls. Returns how many envs have an invalid state. */
+static inline INLINE int64_t filter_range(const Consts *c, const int d, const int m,
+                                          const Batch *x, int64_t start, int64_t end) {
+    int64_t invalid = 0;
+    for (int64_t e0 = start; e0 < end; e0 += LANES) {
+        Block B;
+        const int lanes = end - e0 < LANES ? (int)(end - e0) : LANES;
+        const int screened = lanes == LANES && screen_block(c, d, m, x, e0, &B);
+        for (int l = 0; l < lanes; l++) {
+            const int64_t e = e0 + l;
+            if (!screened || !B.accepted[l]) {
+                invalid += filter_env(c, d, m, x, e);
+                continue;
+            }
+            for (int i = 0; i < d; i++) x->action_out[e * d + i] = B.u[i][l];
+            x->intervened_out[e] = 0;
+            x->fallback_out[e] = 0;
+            x->hard_out[e] = B.hard[l];
+            x->soft_out[e] = B.soft[l];
+        }
     }
     return invalid;
 }
 
 /* Filter envs [start, end). Returns how many of them have an invalid state (non-finite value
- * or negative radius): the caller then raises, naming the field. */
+ * or negative radius): the caller then raises, naming the field; or -1 if M or D is out of
+ * range (the caller checks them first). */
 int64_t dual_barrier_filter_f32(
     int64_t start, int64_t end, int m, int d,
     const float *position, const float *velocity, const float *obstacle_position,
@@ -483,9 +642,6 @@ int64_t dual_barrier_filter_f32(
     float *action_out, uint8_t *intervened_out, uint8_t *fallback_out, float *hard_out,
     float *soft_out) {
     Consts c;
-    c.m = m;
-    c.half = m + 2 * d;
-    c.rows = 2 * c.half;
     c.a = (float)accel_limit;
     c.half_over_a = (float)(0.5 / accel_limit);
     c.half_dt = (float)(0.5 * dt);
@@ -498,16 +654,11 @@ int64_t dual_barrier_filter_f32(
     c.a64 = accel_limit;
     c.tol = feas_tol;
     c.passes = refinements + 2;
-#define RANGE(D)                                                                              \
-    do {                                                                                      \
-        return filter_range(&c, D, start, end, position, velocity, obstacle_position,       \
-                            obstacle_velocity, obstacle_radius, obstacle_mask, arena_low,    \
-                            arena_high, arena_stride, nominal, action_out, intervened_out,   \
-                            fallback_out, hard_out, soft_out);                               \
-    } while (0)
-    if (d == 2) RANGE(2);
-    RANGE(3);
-#undef RANGE
+    const Batch x = {position, velocity, obstacle_position, obstacle_velocity, obstacle_radius,
+                     obstacle_mask, arena_low, arena_high, nominal, arena_stride, action_out,
+                     hard_out, soft_out, intervened_out, fallback_out};
+    if ((d != 2 && d != 3) || m < 0 || 2 * (m + 2 * d) > MAX_ROWS) return -1;
+    return d == 2 ? filter_range(&c, 2, m, &x, start, end) : filter_range(&c, 3, m, &x, start, end);
 }
 
 /* The kernel's QP on its own, for tests against OSQP and qp.solve_box_qp: n instances of
@@ -518,7 +669,6 @@ int64_t dual_barrier_box_qp(int64_t n, int k, int d, const double *u0, const flo
                             uint8_t *feasible_out) {
     if (k < 0 || k > MAX_ROWS || (d != 2 && d != 3)) return -1;
     Consts c = {0};
-    c.rows = k;
     c.a64 = accel_limit;
     c.tol = feas_tol;
     uint8_t real[MAX_ROWS];
@@ -526,7 +676,7 @@ int64_t dual_barrier_box_qp(int64_t n, int k, int d, const double *u0, const flo
     for (int64_t e = 0; e < n; e++) {
         const double *start = u0 + e * d;
         double *u = u_out + e * d;
-        int ok = solve_box_qp(&c, d, start, G + e * k * d, b + e * k, real, u);
+        int ok = solve_box_qp(&c, d, k, start, G + e * k * d, b + e * k, real, u);
         if (!ok)
             for (int i = 0; i < d; i++) u[i] = start[i];
         feasible_out[e] = (uint8_t)ok;
