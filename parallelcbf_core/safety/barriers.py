@@ -96,6 +96,22 @@ def barrier_rows(
     return h_hard, h_soft
 
 
+def wall_soft_limit(room: Tensor, speed: Tensor, accel_limit: float, dt: float) -> Tensor:
+    """The largest action toward a wall that keeps its ``h_soft`` at the next step ``>= T``,
+    exactly: ``room = distance to the wall - eps - T``, ``speed`` toward the wall, per axis.
+
+    With ``s = v + u dt`` the next speed toward the wall, the next ``h_soft`` is
+    ``room + T - (v + s) dt / 2 - b(max(s, 0))``, decreasing in s; its level set is a linear
+    root for ``s <= 0`` and the root of ``s^2 / (2a) + s dt = room - v dt / 2`` above (written
+    without cancellation). The condition is one bound on one axis: no need to linearise the
+    wall's braking term, which is concave in u.
+    """
+    excess = room - speed * (0.5 * dt)
+    reach = torch.sqrt(dt * dt + 2.0 * torch.clamp(excess, min=0.0) / accel_limit)
+    next_speed = torch.where(excess > 0, 2.0 * excess / (dt + reach), 2.0 * room / dt - speed)
+    return (next_speed - speed) / dt
+
+
 def evaluate_step(
     position: Tensor,
     velocity: Tensor,
@@ -145,7 +161,8 @@ def linearised_constraints(
     gamma: float,
 ) -> tuple[Tensor, Tensor, Tensor]:
     """``(G, b, h_next)`` with ``G u >= b`` the CBF conditions ``h(x'(u)) >= (1 - gamma) h(x)``
-    (``h(x)`` given as ``h_now``, as for ``evaluate_step``) linearised in u at ``u_lin``.
+    (``h(x)`` given as ``h_now``, as for ``evaluate_step``) linearised in u at ``u_lin``; the
+    walls' soft rows are exact instead (``wall_soft_limit``: one bound on one axis each).
 
     G is (N, K, D), b is (N, K), ``K = 2 (M + 2 D)`` in the row order of ``barrier_rows``
     (hard rows, then soft rows). Padding rows: ``G = 0, b = -inf``. ``h_next`` (N, K) are the
@@ -165,12 +182,8 @@ def linearised_constraints(
     gap_norm = torch.sqrt(sum(q * q for q in gap)).clamp_min(1e-12)  # type: ignore[arg-type]
     eye = torch.eye(dim, dtype=position.dtype, device=position.device)
     n = position.shape[0]
-    up = (v1 > 0).to(position.dtype)
-    down = (v1 < 0).to(position.dtype)
-    # d/du of the wall barriers: hard is -/+ dt^2/2 along the axis; soft adds the margin slope.
+    # d/du of the wall barriers' hard rows: -/+ dt^2/2 along the axis (their soft rows: below).
     high_hard = -half_dt2 * eye
-    high_soft = -(half_dt2 + up * (v1 / a + 0.5 * dt) * dt)
-    low_soft = half_dt2 + down * (-v1 / a + 0.5 * dt) * dt
     columns = []
     for i in range(dim):
         obs_hard_g = (dt * dt) * rel[i]
@@ -181,15 +194,22 @@ def linearised_constraints(
         slope = half_dt2 + torch.where(at_reach, dt * (w.abs() / a + 0.5 * dt), 0.0)
         obs_soft_g = gap[i] / gap_norm * slope
         wall_hard_g = torch.cat([high_hard[i].expand(n, dim), -high_hard[i].expand(n, dim)], 1)
-        wall_soft_g = torch.cat([high_soft * eye[i], low_soft * eye[i]], 1)
-        columns.append(torch.cat([obs_hard_g, wall_hard_g, obs_soft_g, wall_soft_g], dim=1))
-    G = torch.stack(columns, dim=-1)
+        columns.append(torch.cat([obs_hard_g, wall_hard_g, obs_soft_g], dim=1))
+    G_linear = torch.stack(columns, dim=-1)  # every row but the walls' soft ones
     h0 = h_now
     h1 = torch.cat([hard1, soft1], dim=1)
     # Tighten by a few float ulps of h so that rounding in the exact next-state check cannot
     # reject the QP's boundary solution (which would force a needless fallback).
     tighten = torch.finfo(h1.dtype).eps * 64.0 * (1.0 + h1.abs())
-    b = (1.0 - gamma) * h0 - h1 + tighten + (G * u_lin.unsqueeze(1)).sum(-1)
+    target = (1.0 - gamma) * h0 + tighten
+    linear = G_linear.shape[1]
+    b_linear = target[:, :linear] - h1[:, :linear] + (G_linear * u_lin.unsqueeze(1)).sum(-1)
+    # The walls' soft rows, exactly: -u_i >= -U_i (upper wall) and u_i >= L_i (lower wall).
+    target_high, target_low = target[:, linear : linear + dim], target[:, linear + dim :]
+    upper = wall_soft_limit(arena_high - position - MARGIN_EPS - target_high, velocity, a, dt)
+    lower = -wall_soft_limit(position - arena_low - MARGIN_EPS - target_low, -velocity, a, dt)
+    G = torch.cat([G_linear, -eye.expand(n, dim, dim), eye.expand(n, dim, dim)], dim=1)
+    b = torch.cat([b_linear, -upper, lower], dim=1)
     mask = obstacle_mask
     walls = torch.ones_like(hard1[:, mask.shape[1] :], dtype=torch.bool)
     real = torch.cat([mask, walls, mask, walls], dim=1)

@@ -117,14 +117,26 @@ static inline INLINE void next_minima(const int half, const float *h1, float *ha
     *soft = lo_s;
 }
 
+/* barriers.wall_soft_limit: the largest action toward a wall that keeps its next h_soft at
+ * the target (room: the distance to the wall - eps - the target; speed toward the wall). */
+static inline INLINE float wall_soft_limit(const Consts *c, float room, float speed) {
+    float excess = room - speed * c->half_dt;
+    float reach = sqrtf(c->dt2 + 2.0f * max_f(excess, 0.0f) * c->inv_a);
+    float next_speed =
+        excess > 0.0f ? 2.0f * excess / (c->dt + reach) : 2.0f * room / c->dt - speed;
+    return (next_speed - speed) / c->dt;
+}
+
 /* G u >= b: the CBF conditions h(x'(u)) >= (1 - gamma) h(x) linearised at u_lin (G row-major,
- * rows x d), given the next state's velocity v1 under u_lin, its exact rows h1 and the parts
- * barrier_rows computed for them. Mirrors barriers.linearised_constraints. */
-static inline INLINE void linearise(const Consts *c, const int d, const int m, const float *v1,
+ * rows x d), given the state (p, v, the arena), the next state's rows h1 under u_lin and the
+ * parts barrier_rows computed for them; the walls' soft rows are exact bounds instead.
+ * Mirrors barriers.linearised_constraints. */
+static inline INLINE void linearise(const Consts *c, const int d, const int m, const float *p,
+                                    const float *v, const float *low, const float *high,
                                     const Parts *parts, const uint8_t *real, const float *u_lin,
                                     const float *h0, const float *h1, float *G, float *b,
                                     uint8_t *qp_rows) {
-    const int half = m + 2 * d, rows = 2 * half;
+    const int half = m + 2 * d;
     for (int j = 0; j < m; j++) { /* masked slots too (their rows are not real): no branch */
         float inv_norm = 1.0f / max_f(parts->gap_len[j], 1e-12f);
         for (int i = 0; i < d; i++) {
@@ -140,14 +152,13 @@ static inline INLINE void linearise(const Consts *c, const int d, const int m, c
     for (int k = 0; k < 2 * d; k++)
         for (int i = 0; i < d; i++) G[(m + k) * d + i] = G[(half + m + k) * d + i] = 0.0f;
     for (int i = 0; i < d; i++) {
-        float up = v1[i] > 0.0f ? 1.0f : 0.0f, down = v1[i] < 0.0f ? 1.0f : 0.0f;
         G[(m + i) * d + i] = -c->half_dt2;
         G[(m + d + i) * d + i] = c->half_dt2;
-        G[(half + m + i) * d + i] = -(c->half_dt2 + up * (v1[i] * c->inv_a + c->half_dt) * c->dt);
-        G[(half + m + d + i) * d + i] =
-            c->half_dt2 + down * (-v1[i] * c->inv_a + c->half_dt) * c->dt;
+        G[(half + m + i) * d + i] = -1.0f;
+        G[(half + m + d + i) * d + i] = 1.0f;
     }
-    for (int k = 0; k < rows; k++) { /* all rows, no branch: a masked row is not a candidate */
+    /* rows but the walls' soft ones, no branch: a masked row is not a candidate */
+    for (int k = 0; k < half + m; k++) {
         float gu = 0.0f, box_min = 0.0f;
         for (int i = 0; i < d; i++) {
             gu = gu + G[k * d + i] * u_lin[i];
@@ -158,6 +169,15 @@ static inline INLINE void linearise(const Consts *c, const int d, const int m, c
         /* Rows the whole box satisfies, with room for this float test's rounding, are not
          * candidates for the QP; it tests the rest exactly. */
         qp_rows[k] = real[k] & !(b[k] <= box_min * (1.0f + 1e-5f));
+    }
+    for (int i = 0; i < d; i++) { /* the walls' soft rows: -u_i >= -upper, u_i >= lower */
+        const int k_high = half + m + i, k_low = half + m + d + i;
+        float target_high = c->keep * h0[k_high] + c->tighten * (1.0f + fabsf(h1[k_high]));
+        float target_low = c->keep * h0[k_low] + c->tighten * (1.0f + fabsf(h1[k_low]));
+        b[k_high] = -wall_soft_limit(c, high[i] - p[i] - 1e-3f - target_high, v[i]);
+        b[k_low] = -wall_soft_limit(c, p[i] - low[i] - 1e-3f - target_low, -v[i]);
+        qp_rows[k_high] = !(b[k_high] <= -c->a * (1.0f + 1e-5f));
+        qp_rows[k_low] = !(b[k_low] <= -c->a * (1.0f + 1e-5f));
     }
 }
 
@@ -464,7 +484,7 @@ static inline INLINE int filter_env(const Consts *cp, const int d, const int m, 
                 }
             }
             if (pass == c.passes) break;
-            linearise(&c, d, m, v1, &parts, real, u_lin, h0, h1, G, b, qp_rows);
+            linearise(&c, d, m, p, v, low, high, &parts, real, u_lin, h0, h1, G, b, qp_rows);
             if (solve_box_qp(&c, d, rows, u0, G, b, qp_rows, u)) {
                 for (int i = 0; i < d; i++)
                     u_lin[i] = min_f(max_f((float)u[i], -c.a), c.a);
