@@ -2,9 +2,10 @@
 not in each simulator.
 
 A *world* (``Toy2DWorld``, ``UAVWorld``) holds N episodes as tensors and knows only physics,
-scenes and termination: ``advance`` one step, ``respawn`` some envs, ``observation``,
-``record`` finished episodes. ``WorldVecEnv`` turns one into a ``gymnasium.vector.VectorEnv``
-with same-step autoreset, and ``WorldEnv`` into the single-env view (the batch of one).
+scenes and termination: ``advance`` one step, ``respawn`` some envs, ``observation`` (of all
+envs, or of some rows), ``record`` finished episodes. ``WorldVecEnv`` turns one into a
+``gymnasium.vector.VectorEnv`` with same-step autoreset, and ``WorldEnv`` into the single-env
+view (the batch of one).
 """
 
 from __future__ import annotations
@@ -40,7 +41,7 @@ class World(Protocol):
     def obs_dim(self) -> int: ...
     def seed(self, seed: int) -> None: ...
     def respawn(self, idx: Tensor | None = None) -> None: ...
-    def observation(self) -> Tensor: ...
+    def observation(self, idx: Tensor | None = None) -> Tensor: ...
     def advance(self, action: Tensor) -> tuple[Tensor, Tensor]: ...
     def record(self, reason: Tensor) -> None: ...
     def safety_state(self) -> SafetyState: ...
@@ -178,12 +179,18 @@ class WorldVecEnv(WorldSafety, SafeVectorEnv):
         truncated = reason == TerminationReason.TIMEOUT
         done = terminated | truncated
         info: dict[str, Any] = {"termination_reason": reason, "scene": scene, **self.step_info()}
+        obs = world.observation()
         if bool(done.any()):
-            info["final_obs"] = world.observation()
+            # One full observation per step: the ended episodes' rows are observed again
+            # after their respawn, into a copy (the original is their final observation).
+            ended = done.nonzero().squeeze(-1)
+            info["final_obs"] = obs
             info["_final_obs"] = done
             world.record(reason)
-            world.respawn(done.nonzero().squeeze(-1))
-        return world.observation(), reward, terminated, truncated, info
+            world.respawn(ended)
+            obs = obs.clone()
+            obs[ended] = world.observation(ended)
+        return obs, reward, terminated, truncated, info
 
     def step_info(self) -> dict[str, Any]:
         """Extra ``info`` entries about the step just taken (before any autoreset)."""

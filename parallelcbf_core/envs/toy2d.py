@@ -122,14 +122,18 @@ def observe(
     return torch.cat([position, velocity, goal - position, slots.flatten(1)], dim=-1)
 
 
-_COMPILED: dict[str, Callable[..., Any]] = {}
+_COMPILED: dict[tuple[str, int], Callable[..., Any]] = {}
 
 
-def _compiled(fn: Callable[..., Any]) -> Callable[..., Any]:
-    """One ``torch.compile`` of ``fn`` per process, shared by every world (dynamic in N)."""
-    if fn.__name__ not in _COMPILED:
-        _COMPILED[fn.__name__] = torch.compile(fn, dynamic=True)
-    return _COMPILED[fn.__name__]
+def _compiled(fn: Callable[..., Any], num_envs: int) -> Callable[..., Any]:
+    """One ``torch.compile`` of ``fn`` per process and batch size, shared by the worlds of
+    that size: specialised to N (a world's N never changes), which runs 2-3x faster than code
+    dynamic in N. Past torch's recompile limit (8 sizes in one process), further sizes run
+    eager."""
+    key = (fn.__name__, num_envs)
+    if key not in _COMPILED:
+        _COMPILED[key] = torch.compile(fn, dynamic=False)
+    return _COMPILED[key]
 
 
 class Toy2DWorld:
@@ -184,8 +188,8 @@ class Toy2DWorld:
     def set_compiled(self, enabled: bool) -> None:
         """Run the per-step functions compiled (``torch.compile``) or eager from now on."""
         self.compiled = enabled
-        self._physics = _compiled(physics_step) if enabled else physics_step
-        self._observe = _compiled(observe) if enabled else observe
+        self._physics = _compiled(physics_step, self.num_envs) if enabled else physics_step
+        self._observe = _compiled(observe, self.num_envs) if enabled else observe
 
     def seed(self, seed: int) -> None:
         self.generator.manual_seed(int(seed))
@@ -225,12 +229,14 @@ class Toy2DWorld:
         """Add finished episodes to the running counts."""
         count_finished(self.counts, reason)
 
-    def observation(self) -> Tensor:
-        return self._observe(
-            self.position, self.velocity, self.goal, self.obstacle_position,
-            self.obstacle_velocity, self.obstacle_radius, self.obstacle_mask,
-            self.config.robot_radius,
-        )
+    def observation(self, idx: Tensor | None = None) -> Tensor:
+        """The (N, obs_dim) observation (layout: module doc), or its rows ``idx`` (eager:
+        their number changes from call to call)."""
+        state = (self.position, self.velocity, self.goal, self.obstacle_position,
+                 self.obstacle_velocity, self.obstacle_radius, self.obstacle_mask)
+        if idx is None:
+            return self._observe(*state, self.config.robot_radius)
+        return observe(*(x[idx] for x in state), self.config.robot_radius)
 
     @property
     def obs_dim(self) -> int:

@@ -398,7 +398,11 @@ class UAVWorld:
         rel = self.obstacle_position - position.unsqueeze(1)
         return torch.where(self.is_pillar.unsqueeze(-1), rel * torch.tensor([1.0, 1.0, 0.0]), rel)
 
-    def observation(self) -> Tensor:
+    def observation(self, idx: Tensor | None = None) -> Tensor:
+        """The (N, obs_dim) observation, or its rows ``idx`` (the physics dominates a UAV
+        step, so rows are taken from the full one)."""
+        if idx is not None:
+            return self.observation()[idx]
         position = self.position()
         mask = self.obstacle_mask.unsqueeze(-1)
         clearance = torch.where(self.obstacle_mask, self.obstacle_radius + self.robot_radius, 0.0)
