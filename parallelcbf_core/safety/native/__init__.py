@@ -8,8 +8,12 @@ source and flags, and written atomically so concurrent processes cannot see a ha
 library. Without a compiler, or with ``PARALLELCBF_NATIVE=0``, ``available()`` is False and the
 filter stays on the torch path; ``unavailable_reason()`` says why.
 
-Calls release the GIL (ctypes), so a batch is split across ``torch.get_num_threads()`` Python
-threads, each running the kernel on its own slice.
+A batch is split across ``torch.get_num_threads()`` threads. The kernel is built with OpenMP
+where the compiler has it, and then runs on the process's OpenMP runtime: torch's own (its
+``libgomp.so.1`` is loaded first, and the kernel's dependency resolves to it), so torch's warm
+thread team does the work instead of spinning beside it (threads of another pool lose about as
+much time to those spinning threads as they gain). Without OpenMP, or in a forked child (whose
+inherited OpenMP team has no threads), Python threads run the slices (ctypes releases the GIL).
 """
 
 from __future__ import annotations
@@ -36,6 +40,8 @@ SOURCE = Path(__file__).with_name("dual_barrier.c")
 #: obstacle loops vectorise.)
 CFLAGS = ("-O3", "-std=c11", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast-math",
           "-fno-math-errno", "-fno-trapping-math")
+#: Tried first; a compiler without OpenMP builds the kernel without it.
+OPENMP_FLAGS = ("-fopenmp",)
 #: Barrier rows the kernel holds per env, 2 (M + 2 D); more obstacle slots use the torch path.
 MAX_ROWS = 256
 #: Below this many envs a call runs on the calling thread (threads cost more than they save).
@@ -44,6 +50,9 @@ PARALLEL_MIN_ENVS = 4096
 _lock = threading.Lock()
 _library: ctypes.CDLL | None = None
 _reason: str | None = None
+#: The process that loaded the kernel: only it may use the OpenMP entry (a forked child's
+#: OpenMP runtime is a copy whose team threads do not exist).
+_loaded_pid: int | None = None
 #: Thread pools by (process id, size): a forked child must not inherit its parent's pool, whose
 #: threads it does not have.
 _pools: dict[tuple[int, int], ThreadPoolExecutor] = {}
@@ -95,16 +104,25 @@ def _cpu_flags() -> tuple[str, ...]:
 
 def _build(compiler: str) -> Path:
     """The compiled library, from the cache or built into it (the user's temp dir when the
-    cache directory cannot be written)."""
+    cache directory cannot be written); with OpenMP if the compiler has it."""
     try:
-        return _build_in(cache_dir(), compiler)
+        return _build_with(cache_dir(), compiler)
     except PermissionError:
-        return _build_in(Path(tempfile.gettempdir()) / f"parallelcbf-{os.getuid()}", compiler)
+        return _build_with(Path(tempfile.gettempdir()) / f"parallelcbf-{os.getuid()}", compiler)
 
 
-def _build_in(directory: Path, compiler: str) -> Path:
-    source = SOURCE.read_bytes()
+def _build_with(directory: Path, compiler: str) -> Path:
     flags = (*CFLAGS, *_cpu_flags())
+    try:
+        return _build_in(directory, compiler, (*flags, *OPENMP_FLAGS))
+    except OSError as exc:
+        if isinstance(exc, PermissionError):
+            raise
+        return _build_in(directory, compiler, flags)
+
+
+def _build_in(directory: Path, compiler: str, flags: tuple[str, ...]) -> Path:
+    source = SOURCE.read_bytes()
     key = hashlib.sha256(source + " ".join((compiler, *flags)).encode()).hexdigest()[:16]
     target = directory / f"dual_barrier-{key}.so"
     if target.exists():
@@ -134,6 +152,12 @@ def _declare(lib: ctypes.CDLL) -> None:
     fn.restype = i64
     fn.argtypes = [i64, i64, i32, i32, *([ptr] * 8), i32, ptr, f64, f64, f64, i32, f64,
                    *([ptr] * 5)]
+    parallel = lib.dual_barrier_filter_f32_parallel
+    parallel.restype = i64
+    parallel.argtypes = [i64, i32, i32, i32, *([ptr] * 8), i32, ptr, f64, f64, f64, i32, f64,
+                         *([ptr] * 5)]
+    lib.dual_barrier_openmp.restype = i32
+    lib.dual_barrier_openmp.argtypes = []
     qp = lib.dual_barrier_box_qp
     qp.restype = i64
     qp.argtypes = [i64, i32, i32, ptr, ptr, ptr, f64, f64, ptr, ptr]
@@ -141,7 +165,7 @@ def _declare(lib: ctypes.CDLL) -> None:
 
 def library() -> ctypes.CDLL | None:
     """The loaded kernel, building it on first use; None if it cannot be had."""
-    global _library, _reason
+    global _library, _reason, _loaded_pid
     with _lock:
         if _library is not None or _reason is not None:
             return _library
@@ -159,6 +183,7 @@ def library() -> ctypes.CDLL | None:
             _reason = f"could not build the kernel: {exc}"
             return None
         _library = lib
+        _loaded_pid = os.getpid()
         return lib
 
 
@@ -220,17 +245,20 @@ def dual_barrier_filter(
     pointers = [t.data_ptr() for t in inputs[:8]]
     outputs = [t.data_ptr() for t in (action, intervened, fallback, h_hard, h_soft)]
 
+    args = (m, d, *pointers, arena_stride, inputs[8].data_ptr(), accel_limit, dt, gamma,
+            refinements, feas_tol, *outputs)
+
     def run(start: int, end: int) -> int:
-        return int(lib.dual_barrier_filter_f32(
-            start, end, m, d, *pointers, arena_stride, inputs[8].data_ptr(), accel_limit, dt,
-            gamma, refinements, feas_tol, *outputs,
-        ))
+        return int(lib.dual_barrier_filter_f32(start, end, *args))
 
     threads = max(1, min(torch.get_num_threads(), n // (PARALLEL_MIN_ENVS // 2)))
     if n < PARALLEL_MIN_ENVS or threads == 1:
         invalid = run(0, n)
-    else:
-        bounds = [n * k // threads for k in range(threads + 1)]
+    elif lib.dual_barrier_openmp() and os.getpid() == _loaded_pid:
+        invalid = int(lib.dual_barrier_filter_f32_parallel(n, threads, *args))
+    else:  # slices of whole blocks of 16 envs (the kernel's SIMD width)
+        bounds = [(n + 15) // 16 * k // threads * 16 for k in range(threads + 1)]
+        bounds[-1] = n
         jobs = [_pool(threads).submit(run, lo, hi) for lo, hi in pairwise(bounds)]
         invalid = sum(job.result() for job in jobs)
     if invalid < 0:

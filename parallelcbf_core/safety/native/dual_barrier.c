@@ -22,6 +22,9 @@
 #include <math.h>
 #include <stdint.h>
 #include <string.h>
+#ifdef _OPENMP
+#include <omp.h>
+#endif
 
 #define MAX_DIM 3
 #define INLINE __attribute__((always_inline))
@@ -423,9 +426,9 @@ typedef struct {
 } Batch;
 
 /* The whole filter for env e. Returns 1 if its state is invalid (non-finite value or negative
- * radius), else 0. */
+ * radius), else 0; `checked`: the caller has found it valid already. */
 static inline INLINE int filter_env(const Consts *cp, const int d, const int m, const Batch *x,
-                                    int64_t e) {
+                                    int64_t e, const int checked) {
     const Consts c = *cp;
     const int half = m + 2 * d, rows = 2 * half;
     const float *p = x->position + e * d, *v = x->velocity + e * d;
@@ -434,11 +437,12 @@ static inline INLINE int filter_env(const Consts *cp, const int d, const int m, 
     const float *high = x->arena_high + e * x->arena_stride, *nom = x->nominal + e * d;
     const uint8_t *mask = x->obstacle_mask + e * m;
     float *act = x->action_out + e * d;
-    int valid = all_finite(p, d) && all_finite(v, d) && all_finite(o, m * d) &&
-                all_finite(ov, m * d) && all_finite(radius, m) && all_finite(low, d) &&
-                all_finite(high, d);
-    for (int j = 0; j < m; j++)
-        if (!(radius[j] >= 0.0f)) valid = 0;
+    int valid = checked || (all_finite(p, d) && all_finite(v, d) && all_finite(o, m * d) &&
+                            all_finite(ov, m * d) && all_finite(radius, m) &&
+                            all_finite(low, d) && all_finite(high, d));
+    if (!checked)
+        for (int j = 0; j < m; j++)
+            if (!(radius[j] >= 0.0f)) valid = 0;
 
     float h0[MAX_ROWS], h1[MAX_ROWS], G[MAX_ROWS * MAX_DIM], b[MAX_ROWS];
     float target[MAX_DIM], u_lin[MAX_DIM], brake[MAX_DIM];
@@ -446,8 +450,11 @@ static inline INLINE int filter_env(const Consts *cp, const int d, const int m, 
     uint8_t real[MAX_ROWS], qp_rows[MAX_ROWS];
     float pad[MAX_ROWS / 2];
     Parts parts;
-    for (int k = 0; k < half; k++) real[k] = real[half + k] = k >= m || mask[k];
-    for (int j = 0; j < m; j++) pad[j] = mask[j] ? 0.0f : INFINITY;
+    for (int j = 0; j < m; j++) {
+        real[j] = real[half + j] = mask[j] != 0;
+        pad[j] = mask[j] ? 0.0f : INFINITY;
+    }
+    for (int k = m; k < half; k++) real[k] = real[half + k] = 1; /* the walls */
     barrier_rows(&c, d, m, p, v, o, ov, radius, pad, low, high, h0, &parts);
     int finite = all_finite(nom, d), in_box = 1;
     for (int i = 0; i < d; i++) {
@@ -527,6 +534,7 @@ static inline INLINE int filter_env(const Consts *cp, const int d, const int m, 
  * that is not finite, outside the box or failing its check) go through filter_env, and so do
  * all lanes of a block with an invalid state value (filter_env counts them). */
 #define LANES 16
+#define SLOT_CHUNK 8
 
 typedef struct {
     float p[MAX_DIM][LANES], v[MAX_DIM][LANES], u[MAX_DIM][LANES];
@@ -581,32 +589,46 @@ static inline INLINE int screen_block(const Consts *c, const int d, const int m,
             B->v1[i][l] = B->v[i][l] + B->u[i][l] * c->dt;
         }
     for (int l = 0; l < LANES; l++) B->hard[l] = B->soft[l] = INFINITY;
-    for (int j = 0; j < m; j++) {
-        for (int l = 0; l < LANES; l++) { /* barrier_rows() now and at the next state */
-            const int64_t e = e0 + l;
-            const float *o = x->obstacle_position + (e * m + j) * d;
-            const float *ov = x->obstacle_velocity + (e * m + j) * d;
-            float dist_sq = 0.0f, gap_sq = 0.0f, dist1_sq = 0.0f, gap1_sq = 0.0f;
-            for (int i = 0; i < d; i++) {
-                float r = B->p[i][l] - o[i], w = B->v[i][l] - ov[i];
-                float q = r + braking_offset(r, w, c);
-                float o1 = o[i] + ov[i] * c->dt;
-                float r1 = B->p1[i][l] - o1, w1 = B->v1[i][l] - ov[i];
-                float q1 = r1 + braking_offset(r1, w1, c);
-                dist_sq = dist_sq + r * r;
-                gap_sq = gap_sq + q * q;
-                dist1_sq = dist1_sq + r1 * r1;
-                gap1_sq = gap1_sq + q1 * q1;
+    /* The obstacles, SLOT_CHUNK slots at a time: gathered into per-lane arrays first, so
+     * that the arithmetic loop reads contiguous lanes (full-width vectors). */
+    for (int j0 = 0; j0 < m; j0 += SLOT_CHUNK) {
+        const int slots = m - j0 < SLOT_CHUNK ? m - j0 : SLOT_CHUNK;
+        float o[SLOT_CHUNK][MAX_DIM][LANES], ov[SLOT_CHUNK][MAX_DIM][LANES];
+        float radius_of[SLOT_CHUNK][LANES];
+        int real_of[SLOT_CHUNK][LANES];
+        for (int l = 0; l < LANES; l++)
+            for (int j = 0; j < slots; j++) {
+                const int64_t at = (e0 + l) * m + j0 + j;
+                for (int i = 0; i < d; i++) {
+                    o[j][i][l] = x->obstacle_position[at * d + i];
+                    ov[j][i][l] = x->obstacle_velocity[at * d + i];
+                }
+                radius_of[j][l] = x->obstacle_radius[at];
+                real_of[j][l] = x->obstacle_mask[at] != 0;
             }
-            float rad = radius[l * m + j];
-            int real = x->obstacle_mask[e * m + j] != 0;
-            float hard = dist_sq - rad * rad, hard1 = dist1_sq - rad * rad;
-            float soft = sqrtf(gap_sq) - rad - 1e-3f, soft1 = sqrtf(gap1_sq) - rad - 1e-3f;
-            int pass = (hard1 >= keep * hard) & (soft1 >= keep * soft);
-            B->accepted[l] &= pass | !real;
-            B->hard[l] = real ? min_f(B->hard[l], hard1) : B->hard[l];
-            B->soft[l] = real ? min_f(B->soft[l], soft1) : B->soft[l];
-        }
+        for (int j = 0; j < slots; j++)
+            for (int l = 0; l < LANES; l++) { /* barrier_rows() now and at the next state */
+                float dist_sq = 0.0f, gap_sq = 0.0f, dist1_sq = 0.0f, gap1_sq = 0.0f;
+                for (int i = 0; i < d; i++) {
+                    float r = B->p[i][l] - o[j][i][l], w = B->v[i][l] - ov[j][i][l];
+                    float q = r + braking_offset(r, w, c);
+                    float o1 = o[j][i][l] + ov[j][i][l] * c->dt;
+                    float r1 = B->p1[i][l] - o1, w1 = B->v1[i][l] - ov[j][i][l];
+                    float q1 = r1 + braking_offset(r1, w1, c);
+                    dist_sq = dist_sq + r * r;
+                    gap_sq = gap_sq + q * q;
+                    dist1_sq = dist1_sq + r1 * r1;
+                    gap1_sq = gap1_sq + q1 * q1;
+                }
+                float rad = radius_of[j][l];
+                int real = real_of[j][l];
+                float hard = dist_sq - rad * rad, hard1 = dist1_sq - rad * rad;
+                float soft = sqrtf(gap_sq) - rad - 1e-3f, soft1 = sqrtf(gap1_sq) - rad - 1e-3f;
+                int pass = (hard1 >= keep * hard) & (soft1 >= keep * soft);
+                B->accepted[l] &= pass | !real;
+                B->hard[l] = real ? min_f(B->hard[l], hard1) : B->hard[l];
+                B->soft[l] = real ? min_f(B->soft[l], soft1) : B->soft[l];
+            }
     }
     for (int i = 0; i < d; i++)
         for (int l = 0; l < LANES; l++) { /* the walls */
@@ -637,7 +659,7 @@ static inline INLINE int64_t filter_range(const Consts *c, const int d, const in
         for (int l = 0; l < lanes; l++) {
             const int64_t e = e0 + l;
             if (!screened || !B.accepted[l]) {
-                invalid += filter_env(c, d, m, x, e);
+                invalid += filter_env(c, d, m, x, e, screened);
                 continue;
             }
             for (int i = 0; i < d; i++) x->action_out[e * d + i] = B.u[i][l];
@@ -679,6 +701,51 @@ int64_t dual_barrier_filter_f32(
                      hard_out, soft_out, intervened_out, fallback_out};
     if ((d != 2 && d != 3) || m < 0 || 2 * (m + 2 * d) > MAX_ROWS) return -1;
     return d == 2 ? filter_range(&c, 2, m, &x, start, end) : filter_range(&c, 3, m, &x, start, end);
+}
+
+/* Envs [0, n) split across `threads` OpenMP threads, in whole blocks of LANES envs. The
+ * OpenMP runtime is the process's: torch's, when torch has loaded its libgomp (same soname),
+ * so the kernel runs on torch's warm thread team instead of competing with its spinning
+ * threads. Without OpenMP, one thread does it all. Returns as dual_barrier_filter_f32. */
+int64_t dual_barrier_filter_f32_parallel(
+    int64_t n, int threads, int m, int d,
+    const float *position, const float *velocity, const float *obstacle_position,
+    const float *obstacle_velocity, const float *obstacle_radius, const uint8_t *obstacle_mask,
+    const float *arena_low, const float *arena_high, int arena_stride, const float *nominal,
+    double accel_limit, double dt, double gamma, int refinements, double feas_tol,
+    float *action_out, uint8_t *intervened_out, uint8_t *fallback_out, float *hard_out,
+    float *soft_out) {
+    int64_t invalid = 0;
+#ifdef _OPENMP
+#pragma omp parallel num_threads(threads) reduction(+ : invalid)
+    {
+        const int64_t k = omp_get_num_threads(), t = omp_get_thread_num();
+        const int64_t blocks = (n + LANES - 1) / LANES;
+        const int64_t start = blocks * t / k * LANES, stop = blocks * (t + 1) / k * LANES;
+        invalid += dual_barrier_filter_f32(
+            start, stop < n ? stop : n, m, d, position, velocity, obstacle_position,
+            obstacle_velocity, obstacle_radius, obstacle_mask, arena_low, arena_high,
+            arena_stride, nominal, accel_limit, dt, gamma, refinements, feas_tol, action_out,
+            intervened_out, fallback_out, hard_out, soft_out);
+    }
+#else
+    (void)threads;
+    invalid = dual_barrier_filter_f32(0, n, m, d, position, velocity, obstacle_position,
+                                      obstacle_velocity, obstacle_radius, obstacle_mask,
+                                      arena_low, arena_high, arena_stride, nominal, accel_limit,
+                                      dt, gamma, refinements, feas_tol, action_out,
+                                      intervened_out, fallback_out, hard_out, soft_out);
+#endif
+    return invalid;
+}
+
+/* 1 if this build runs dual_barrier_filter_f32_parallel on OpenMP threads. */
+int dual_barrier_openmp(void) {
+#ifdef _OPENMP
+    return 1;
+#else
+    return 0;
+#endif
 }
 
 /* The kernel's QP on its own, for tests against OSQP and qp.solve_box_qp: n instances of

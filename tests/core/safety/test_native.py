@@ -215,9 +215,38 @@ def test_kernel_builds_into_a_fresh_cache(tmp_path: Path) -> None:
 
 
 @needs_kernel
+def test_kernel_without_openmp_splits_across_python_threads(tmp_path: Path) -> None:
+    """A compiler without OpenMP: the kernel builds without it, and a 2-thread call (Python
+    threads then) answers exactly as a 1-thread call."""
+    script = """
+import torch
+from parallelcbf_core.algorithms.nominal import random_actions
+from parallelcbf_core.safety import DualBarrierCBF, native
+from parallelcbf_core.safety.sampling import random_certified_states
+native.OPENMP_FLAGS = ("-fno-such-option",)
+assert native.available(), native.unavailable_reason()
+assert native.library().dual_barrier_openmp() == 0
+gen = torch.Generator().manual_seed(4)
+state = random_certified_states(3 * native.PARALLEL_MIN_ENVS, 3, generator=gen)
+u = random_actions(state, gen)
+answers = []
+for threads in (1, 2):
+    torch.set_num_threads(threads)
+    answers.append(DualBarrierCBF(native=True).filter_action(None, u, state).action)
+assert torch.equal(*answers)
+print("ok")
+"""
+    env = {**os.environ, "PARALLELCBF_CACHE_DIR": str(tmp_path)}
+    out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True,
+                         text=True, check=False)
+    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
+
+
+@needs_kernel
 @pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork")
 def test_a_forked_child_filters_in_parallel_too() -> None:
-    """The parent's thread pool does not survive a fork; the child gets its own."""
+    """The parent's threads (its OpenMP team or its thread pool) do not survive a fork; the
+    child splits the batch across a pool of its own."""
     gen = torch.Generator().manual_seed(2)
     state = random_certified_states(2 * native.PARALLEL_MIN_ENVS, 2, generator=gen)
     u = random_actions(state, gen)
