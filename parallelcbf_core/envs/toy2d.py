@@ -235,8 +235,10 @@ class Toy2DWorld:
         state = (self.position, self.velocity, self.goal, self.obstacle_position,
                  self.obstacle_velocity, self.obstacle_radius, self.obstacle_mask)
         if idx is None:
-            return self._observe(*state, self.config.robot_radius)
-        return observe(*(x[idx] for x in state), self.config.robot_radius)
+            full: Tensor = self._observe(*state, self.config.robot_radius)
+            return full
+        p, v, goal, o, ov, radius, mask = (x[idx] for x in state)
+        return observe(p, v, goal, o, ov, radius, mask, self.config.robot_radius)
 
     @property
     def obs_dim(self) -> int:
