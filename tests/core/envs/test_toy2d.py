@@ -163,6 +163,24 @@ def test_autoreset_only_resets_finished_envs() -> None:
     assert int(env.world.t[0]) == 0 and int(env.world.t[1]) == 1
 
 
+def test_autoreset_observation_is_the_new_episodes() -> None:
+    """After an autoreset the returned observation is the whole batch's current one (the
+    respawned rows observed again), and ``final_obs`` the batch's before the respawn."""
+    env = Toy2DAvoidanceVecEnv(6, scene="multi", seed=3)
+    env.reset(seed=3)
+    before = env.world.observation()
+    env.world.position[[1, 4]] = env.world.goal[[1, 4]]
+    obs, _, terminated, _, info = env.step(torch.zeros(6, 2))
+    assert terminated.tolist() == [False, True, False, False, True, False]
+    assert torch.equal(obs, env.world.observation())
+    assert torch.equal(env.world.observation(torch.tensor([4, 1])), obs[[4, 1]])
+    assert not torch.equal(obs[[1, 4]], info["final_obs"][[1, 4]])
+    # the running envs' rows are the same in both, one step on from the reset
+    running = [0, 2, 3, 5]
+    assert torch.equal(obs[running], info["final_obs"][running])
+    assert torch.equal(obs[running][:, :2], before[running][:, :2])  # at rest, zero action
+
+
 def test_dynamic_obstacles_move_and_bounce() -> None:
     env = Toy2DAvoidanceVecEnv(256, scene="dynamic", seed=0)
     env.reset(seed=0)
