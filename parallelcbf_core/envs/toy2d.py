@@ -183,6 +183,8 @@ class Toy2DWorld:
         )
         self.counts = new_counts()
         self.h_hard_min = float("inf")
+        self._clearance = self.obstacle_radius
+        self._clearance_of: tuple[Tensor, Tensor, tuple[int, int]] | None = None
         self.set_compiled(compile)
 
     def set_compiled(self, enabled: bool) -> None:
@@ -244,15 +246,27 @@ class Toy2DWorld:
     def obs_dim(self) -> int:
         return 3 * self.dim + (2 * self.dim + 2) * self.config.max_obstacles
 
+    def clearance_radius(self) -> Tensor:
+        """(N, M) obstacle radius + robot radius, 0 in empty slots. Kept between calls while
+        neither the radii nor the mask change (their version counters say so: respawns and
+        in-place edits both count), since it changes only with the episodes."""
+        radius, mask = self.obstacle_radius, self.obstacle_mask
+        versions = (radius._version, mask._version)
+        cached = self._clearance_of
+        if cached is None or cached[0] is not radius or cached[1] is not mask or (
+            cached[2] != versions
+        ):
+            self._clearance = torch.where(mask, radius + self.config.robot_radius, 0.0)
+            self._clearance_of = (radius, mask, versions)
+        return self._clearance
+
     def safety_state(self) -> SafetyState:
         return SafetyState(
             position=self.position,
             velocity=self.velocity,
             obstacle_position=self.obstacle_position,
             obstacle_velocity=self.obstacle_velocity,
-            obstacle_radius=torch.where(
-                self.obstacle_mask, self.obstacle_radius + self.config.robot_radius, 0.0
-            ),
+            obstacle_radius=self.clearance_radius(),
             obstacle_mask=self.obstacle_mask,
             arena_low=self.arena_low,
             arena_high=self.arena_high,

@@ -267,3 +267,22 @@ def test_compiled_world_steps_like_the_eager_one(scene: str) -> None:
         ended += int((term_e | trunc_e).sum())
     assert ended >= 256
     assert eager.safety_metrics() == fused.safety_metrics()
+
+
+def test_safety_state_follows_edits_to_the_obstacles() -> None:
+    """The clearance radii are kept between steps, but never stale: respawns and in-place
+    edits of the radii or the mask show in the next safety_state()."""
+    env = Toy2DAvoidanceVecEnv(4, scene="multi", seed=1)
+    env.reset(seed=1)
+    world = env.world
+    first = env.safety_state().obstacle_radius.clone()
+    env.step(torch.zeros(4, 2))
+    assert torch.equal(env.safety_state().obstacle_radius, first)
+    world.obstacle_radius[0] += 1.0
+    world.obstacle_mask[1] = False
+    now = env.safety_state().obstacle_radius
+    assert torch.allclose(now[0], torch.where(world.obstacle_mask[0], first[0] + 1.0, 0.0))
+    assert bool((now[1] == 0).all())
+    world.respawn(torch.tensor([2]))
+    expected = torch.where(world.obstacle_mask[2], world.obstacle_radius[2] + 0.1, 0.0)
+    assert torch.allclose(env.safety_state().obstacle_radius[2], expected)
