@@ -260,7 +260,10 @@ def dual_barrier_filter(
         bounds = [(n + 15) // 16 * k // threads * 16 for k in range(threads + 1)]
         bounds[-1] = n
         jobs = [_pool(threads).submit(run, lo, hi) for lo, hi in pairwise(bounds)]
-        invalid = sum(job.result() for job in jobs)
+        results = [job.result() for job in jobs]
+        invalid = min(results) if min(results) < 0 else sum(results)
+    if invalid == -2:
+        raise MemoryError("the native filter kernel could not allocate its working block")
     if invalid < 0:
         raise ValueError(f"the native kernel cannot filter M = {m} obstacles in D = {d}")
     return NativeResult(action, intervened, fallback, h_hard, h_soft, invalid)

@@ -1,14 +1,15 @@
-/* DualBarrierCBF.filter_action for float32 on the CPU: the whole filter, one env at a time.
+/* DualBarrierCBF.filter_action for float32 on the CPU: the whole filter in one pass.
  *
  * The batched torch path (dual_barrier.py) spends its time in hundreds of small sub-batch
- * tensor operations; here each env runs the same algorithm start to finish in registers, and
- * the caller splits the batch across threads. The algorithm and every float32 barrier
- * expression are the torch path's, operation for operation and in its order (compiled with
- * -ffp-contract=off and without -ffast-math), so the barrier values this kernel verifies are
- * the ones ``barriers.barrier_rows`` computes in eager torch, up to sqrt: this one is correctly
- * rounded, torch's (MKL's, on large tensors) is within 1 ulp of it. The linearisation may
- * round differently (it only shapes the QP; its answer is verified exactly), and the QP is
- * solved in double, as ``qp.solve_box_qp`` does.
+ * tensor operations. Here steps 1-2 run for 16 envs at a time across SIMD lanes
+ * (screen_block); each env whose nominal is not accepted goes on through steps 3-4 on its own
+ * (correct_env), in registers; the caller splits the batch across threads. The algorithm and
+ * every float32 barrier expression are the torch path's, operation for operation and in its
+ * order (compiled with -ffp-contract=off and without -ffast-math), so the barrier values this
+ * kernel verifies are the ones ``barriers.barrier_rows`` computes in eager torch, up to sqrt:
+ * this one is correctly rounded, torch's (MKL's, on large tensors) is within 1 ulp of it. The
+ * linearisation may round differently (it only shapes the QP; its answer is verified
+ * exactly), and the QP is solved in double, as ``qp.solve_box_qp`` does.
  *
  * Per env:
  *   1. state values checked (finite, radii >= 0); current barrier rows h(x);
@@ -21,6 +22,7 @@
  */
 #include <math.h>
 #include <stdint.h>
+#include <stdlib.h>
 #include <string.h>
 #ifdef _OPENMP
 #include <omp.h>
@@ -403,18 +405,6 @@ static inline INLINE int solve_box_qp(const Consts *c, const int d, const int ro
                   : enumerate_3d(u0, k, g, bh, lo, hi, tol, u);
 }
 
-/* Whether every value is finite: an exponent field of all ones is inf or NaN. Branch-free on
- * the bit patterns, so it vectorises. */
-static inline INLINE int all_finite(const float *x, int count) {
-    uint32_t special = 0;
-    for (int k = 0; k < count; k++) {
-        uint32_t bits;
-        memcpy(&bits, &x[k], sizeof bits);
-        special |= (uint32_t)((bits & 0x7f800000u) == 0x7f800000u);
-    }
-    return !special;
-}
-
 /* The batch: the caller's arrays (shapes as SafetyState) and the outputs. */
 typedef struct {
     const float *position, *velocity, *obstacle_position, *obstacle_velocity, *obstacle_radius;
@@ -425,10 +415,192 @@ typedef struct {
     uint8_t *intervened_out, *fallback_out;
 } Batch;
 
-/* The whole filter for env e. Returns 1 if its state is invalid (non-finite value or negative
- * radius), else 0; `checked`: the caller has found it valid already. */
-static inline INLINE int filter_env(const Consts *cp, const int d, const int m, const Batch *x,
-                                    int64_t e, const int checked) {
+/* ---- steps 1-2, LANES envs at once ----
+ * Up to and including the exact check of its nominal action, every env runs the same
+ * straight-line arithmetic: here it runs across envs, one lane per env (the loops over lanes
+ * vectorise), with barrier_rows' operations in its order, so a lane accepts its nominal
+ * exactly when the scalar algorithm would, with the same next-state minima. For the envs it
+ * does not accept, each lane keeps h(x), h(x'(u)) and the parts of the latter, from which
+ * correct_env goes on. */
+#define LANES 16
+#define SLOT_CHUNK 8 /* obstacle slots gathered into lanes at a time */
+#define MAX_SLOTS (MAX_ROWS / 2)
+
+typedef struct {
+    float p[MAX_DIM][LANES], v[MAX_DIM][LANES], u[MAX_DIM][LANES];
+    float p1[MAX_DIM][LANES], v1[MAX_DIM][LANES], low[MAX_DIM][LANES], high[MAX_DIM][LANES];
+    float h0[MAX_ROWS][LANES], h1[MAX_ROWS][LANES]; /* rows at x and at x'(u) */
+    float rel[MAX_SLOTS * MAX_DIM][LANES], w[MAX_SLOTS * MAX_DIM][LANES]; /* parts at x'(u) */
+    float off[MAX_SLOTS * MAX_DIM][LANES], gap_len[MAX_SLOTS][LANES];
+    int valid[LANES];    /* every state value finite, radii >= 0 */
+    int finite[LANES];   /* the nominal is finite */
+    int in_box[LANES];   /* ... and inside the actuator box */
+    int accepted[LANES]; /* ... and passes the exact check: executed as it is */
+    float hard[LANES], soft[LANES]; /* the minima at x'(u) */
+} Block;
+
+static inline INLINE uint32_t is_special(float x) { /* inf or NaN: exponent bits all ones */
+    uint32_t bits;
+    memcpy(&bits, &x, sizeof bits);
+    return (uint32_t)((bits & 0x7f800000u) == 0x7f800000u);
+}
+
+/* Any inf or NaN among count values (branch-free, so it vectorises). */
+static inline INLINE uint32_t any_special(const float *x, int64_t count) {
+    uint32_t special = 0;
+    for (int64_t k = 0; k < count; k++) special |= is_special(x[k]);
+    return special;
+}
+
+/* Whether env e's state values are all finite and its radii >= 0. */
+static inline INLINE int env_valid(const int d, const int m, const Batch *x, int64_t e) {
+    const int64_t stride = x->arena_stride;
+    uint32_t bad = any_special(x->position + e * d, d) | any_special(x->velocity + e * d, d) |
+                   any_special(x->obstacle_position + e * m * d, m * d) |
+                   any_special(x->obstacle_velocity + e * m * d, m * d) |
+                   any_special(x->arena_low + e * stride, d) |
+                   any_special(x->arena_high + e * stride, d);
+    for (int j = 0; j < m; j++) {
+        float r = x->obstacle_radius[e * m + j];
+        bad |= is_special(r) | !(r >= 0.0f);
+    }
+    return !bad;
+}
+
+/* Whether envs e0 .. e0 + n - 1 are all valid: contiguous scans, fast for the common case. */
+static inline INLINE int block_valid(const int d, const int m, const Batch *x, int64_t e0,
+                                     int n) {
+    const int64_t stride = x->arena_stride;
+    const float *radius = x->obstacle_radius + e0 * m;
+    uint32_t bad = any_special(x->position + e0 * d, (int64_t)n * d) |
+                   any_special(x->velocity + e0 * d, (int64_t)n * d) |
+                   any_special(x->obstacle_position + e0 * m * d, (int64_t)n * m * d) |
+                   any_special(x->obstacle_velocity + e0 * m * d, (int64_t)n * m * d) |
+                   any_special(x->arena_low + e0 * stride, stride ? (int64_t)n * d : d) |
+                   any_special(x->arena_high + e0 * stride, stride ? (int64_t)n * d : d);
+    for (int64_t k = 0; k < (int64_t)n * m; k++)
+        bad |= is_special(radius[k]) | !(radius[k] >= 0.0f);
+    return !bad;
+}
+
+/* Envs e0 .. e0 + lanes - 1; the lanes beyond repeat the last (their answers are not used). */
+static inline INLINE void screen_block(const Consts *c, const int d, const int m, const Batch *x,
+                                       int64_t e0, int lanes, Block *B) {
+    const int half = m + 2 * d, stride = x->arena_stride;
+    const float keep = c->keep;
+    int pass[LANES];
+    const int all_valid = block_valid(d, m, x, e0, lanes);
+    for (int l = 0; l < LANES; l++) {
+        const int64_t e = e0 + (l < lanes ? l : lanes - 1);
+        uint32_t nominal_special = 0;
+        int in_box = 1;
+        for (int i = 0; i < d; i++) {
+            float p = x->position[e * d + i], v = x->velocity[e * d + i];
+            float u = x->nominal[e * d + i];
+            float low = x->arena_low[e * stride + i], high = x->arena_high[e * stride + i];
+            nominal_special |= is_special(u);
+            in_box &= fabsf(u) <= c->a;
+            B->p[i][l] = p;
+            B->v[i][l] = v;
+            B->u[i][l] = u;
+            B->low[i][l] = low;
+            B->high[i][l] = high;
+        }
+        B->valid[l] = all_valid || env_valid(d, m, x, e);
+        B->finite[l] = !nominal_special;
+        B->in_box[l] = in_box;
+        B->hard[l] = B->soft[l] = INFINITY;
+        pass[l] = 1;
+    }
+    for (int i = 0; i < d; i++)
+        for (int l = 0; l < LANES; l++) { /* step(): the robot's next state under u */
+            B->p1[i][l] = B->p[i][l] + B->v[i][l] * c->dt + B->u[i][l] * c->half_dt2;
+            B->v1[i][l] = B->v[i][l] + B->u[i][l] * c->dt;
+        }
+    /* The obstacles, SLOT_CHUNK slots at a time: gathered into lanes first, so that the
+     * arithmetic reads contiguous lanes (full-width vectors). */
+    for (int j0 = 0; j0 < m; j0 += SLOT_CHUNK) {
+        const int slots = m - j0 < SLOT_CHUNK ? m - j0 : SLOT_CHUNK;
+        float o[SLOT_CHUNK][MAX_DIM][LANES], ov[SLOT_CHUNK][MAX_DIM][LANES];
+        float radius_of[SLOT_CHUNK][LANES];
+        int real_of[SLOT_CHUNK][LANES];
+        for (int l = 0; l < LANES; l++) {
+            const int64_t e = e0 + (l < lanes ? l : lanes - 1);
+            for (int j = 0; j < slots; j++) {
+                const int64_t at = e * m + j0 + j;
+                for (int i = 0; i < d; i++) {
+                    o[j][i][l] = x->obstacle_position[at * d + i];
+                    ov[j][i][l] = x->obstacle_velocity[at * d + i];
+                }
+                radius_of[j][l] = x->obstacle_radius[at];
+                real_of[j][l] = x->obstacle_mask[at] != 0;
+            }
+        }
+        for (int j = 0; j < slots; j++) {
+            const int slot = j0 + j;
+#pragma GCC ivdep /* the lanes are independent: no runtime aliasing checks */
+            for (int l = 0; l < LANES; l++) { /* barrier_rows() now and at the next state */
+                float dist_sq = 0.0f, gap_sq = 0.0f, dist1_sq = 0.0f, gap1_sq = 0.0f;
+                for (int i = 0; i < d; i++) {
+                    float r = B->p[i][l] - o[j][i][l], w = B->v[i][l] - ov[j][i][l];
+                    float q = r + braking_offset(r, w, c);
+                    float o1 = o[j][i][l] + ov[j][i][l] * c->dt;
+                    float r1 = B->p1[i][l] - o1, w1 = B->v1[i][l] - ov[j][i][l];
+                    float off1 = braking_offset(r1, w1, c);
+                    float q1 = r1 + off1;
+                    dist_sq = dist_sq + r * r;
+                    gap_sq = gap_sq + q * q;
+                    dist1_sq = dist1_sq + r1 * r1;
+                    gap1_sq = gap1_sq + q1 * q1;
+                    B->rel[slot * d + i][l] = r1;
+                    B->w[slot * d + i][l] = w1;
+                    B->off[slot * d + i][l] = off1;
+                }
+                float rad = radius_of[j][l], gap_len1 = sqrtf(gap1_sq);
+                int real = real_of[j][l];
+                float hard = dist_sq - rad * rad, hard1 = dist1_sq - rad * rad;
+                float soft = sqrtf(gap_sq) - rad - 1e-3f, soft1 = gap_len1 - rad - 1e-3f;
+                B->gap_len[slot][l] = gap_len1;
+                B->h0[slot][l] = real ? hard : INFINITY;
+                B->h0[half + slot][l] = real ? soft : INFINITY;
+                B->h1[slot][l] = real ? hard1 : INFINITY;
+                B->h1[half + slot][l] = real ? soft1 : INFINITY;
+                pass[l] &= ((hard1 >= keep * hard) & (soft1 >= keep * soft)) | !real;
+                B->hard[l] = real ? min_f(B->hard[l], hard1) : B->hard[l];
+                B->soft[l] = real ? min_f(B->soft[l], soft1) : B->soft[l];
+            }
+        }
+    }
+    for (int i = 0; i < d; i++)
+#pragma GCC ivdep
+        for (int l = 0; l < LANES; l++) { /* the walls */
+            float p = B->p[i][l], v = B->v[i][l], p1 = B->p1[i][l], v1 = B->v1[i][l];
+            float to_high = B->high[i][l] - p, to_low = p - B->low[i][l];
+            float to_high1 = B->high[i][l] - p1, to_low1 = p1 - B->low[i][l];
+            float soft_high = to_high - braking_distance(max_f(v, 0.0f), c) - 1e-3f;
+            float soft_low = to_low - braking_distance(max_f(-v, 0.0f), c) - 1e-3f;
+            float soft_high1 = to_high1 - braking_distance(max_f(v1, 0.0f), c) - 1e-3f;
+            float soft_low1 = to_low1 - braking_distance(max_f(-v1, 0.0f), c) - 1e-3f;
+            B->h0[m + i][l] = to_high;
+            B->h0[m + d + i][l] = to_low;
+            B->h0[half + m + i][l] = soft_high;
+            B->h0[half + m + d + i][l] = soft_low;
+            B->h1[m + i][l] = to_high1;
+            B->h1[m + d + i][l] = to_low1;
+            B->h1[half + m + i][l] = soft_high1;
+            B->h1[half + m + d + i][l] = soft_low1;
+            pass[l] &= (to_high1 >= keep * to_high) & (to_low1 >= keep * to_low) &
+                       (soft_high1 >= keep * soft_high) & (soft_low1 >= keep * soft_low);
+            B->hard[l] = min_f(min_f(B->hard[l], to_high1), to_low1);
+            B->soft[l] = min_f(min_f(B->soft[l], soft_high1), soft_low1);
+        }
+    for (int l = 0; l < LANES; l++)
+        B->accepted[l] = B->valid[l] & B->finite[l] & B->in_box[l] & pass[l];
+}
+
+/* ---- steps 3-4 for env e, lane l of its screened block: its nominal was not accepted ---- */
+static inline INLINE void correct_env(const Consts *cp, const int d, const int m, const Batch *x,
+                                      int64_t e, const Block *B, int l) {
     const Consts c = *cp;
     const int half = m + 2 * d, rows = 2 * half;
     const float *p = x->position + e * d, *v = x->velocity + e * d;
@@ -437,43 +609,39 @@ static inline INLINE int filter_env(const Consts *cp, const int d, const int m, 
     const float *high = x->arena_high + e * x->arena_stride, *nom = x->nominal + e * d;
     const uint8_t *mask = x->obstacle_mask + e * m;
     float *act = x->action_out + e * d;
-    int valid = checked || (all_finite(p, d) && all_finite(v, d) && all_finite(o, m * d) &&
-                            all_finite(ov, m * d) && all_finite(radius, m) &&
-                            all_finite(low, d) && all_finite(high, d));
-    if (!checked)
-        for (int j = 0; j < m; j++)
-            if (!(radius[j] >= 0.0f)) valid = 0;
 
     float h0[MAX_ROWS], h1[MAX_ROWS], G[MAX_ROWS * MAX_DIM], b[MAX_ROWS];
     float target[MAX_DIM], u_lin[MAX_DIM], brake[MAX_DIM];
-    float p1[MAX_DIM], v1[MAX_DIM], o1[MAX_ROWS * MAX_DIM / 2];
+    float p1[MAX_DIM], v1[MAX_DIM], o1[MAX_SLOTS * MAX_DIM];
     uint8_t real[MAX_ROWS], qp_rows[MAX_ROWS];
-    float pad[MAX_ROWS / 2];
+    float pad[MAX_SLOTS];
     Parts parts;
     for (int j = 0; j < m; j++) {
         real[j] = real[half + j] = mask[j] != 0;
         pad[j] = mask[j] ? 0.0f : INFINITY;
     }
     for (int k = m; k < half; k++) real[k] = real[half + k] = 1; /* the walls */
-    barrier_rows(&c, d, m, p, v, o, ov, radius, pad, low, high, h0, &parts);
-    int finite = all_finite(nom, d), in_box = 1;
+    for (int k = 0; k < rows; k++) {
+        h0[k] = B->h0[k][l];
+        h1[k] = B->h1[k][l];
+    }
+    for (int k = 0; k < m * d; k++) {
+        parts.rel[k] = B->rel[k][l];
+        parts.w[k] = B->w[k][l];
+        parts.off[k] = B->off[k][l];
+    }
+    for (int j = 0; j < m; j++) parts.gap_len[j] = B->gap_len[j][l];
+    const int finite = B->finite[l], in_box = B->in_box[l];
+    int accepted = 0;
     for (int i = 0; i < d; i++) {
         target[i] = finite ? nom[i] : 0.0f;
-        if (!(fabsf(target[i]) <= c.a)) in_box = 0;
         u_lin[i] = min_f(max_f(target[i], -c.a), c.a);
         brake[i] = min_f(max_f(-v[i] / c.dt, -c.a), c.a);
     }
 
-    /* 2. the nominal, exactly */
-    step(&c, d, m, p, v, o, ov, target, p1, v1, o1);
-    barrier_rows(&c, d, m, p1, v1, o1, ov, radius, pad, low, high, h1, &parts);
-    /* Masked rows are +inf before and after: they pass. No branch: it vectorises. */
-    int accepted = finite && in_box;
-    for (int k = 0; k < rows; k++) accepted &= h1[k] >= c.keep * h0[k];
-
     /* 3. QP, verify, refine: each pass linearises at u_lin, whose exact next-state rows
-     * h1 verify it when it is a QP answer */
-    if (finite && !accepted) {
+     * h1 (the screen's, for the nominal) verify it when it is a QP answer */
+    if (finite) {
         int candidate = 0, at_brake = 0;
         double u0[MAX_DIM], u[MAX_DIM];
         for (int i = 0; i < d; i++) u0[i] = (double)target[i];
@@ -523,158 +691,39 @@ static inline INLINE int filter_env(const Consts *cp, const int d, const int m, 
     }
     x->intervened_out[e] = (uint8_t)changed;
     x->fallback_out[e] = (uint8_t)!accepted;
-    return !valid;
 }
 
-/* ---- steps 1-2 for LANES envs at once ----
- * Most envs stop at the nominal check, and up to it every env runs the same straight-line
- * arithmetic: here it runs across envs, one lane per env (the loops over lanes vectorise),
- * with the per-env path's operations in its order, so a lane accepts its nominal exactly when
- * filter_env would, with the same next-state minima. The lanes it does not accept (a nominal
- * that is not finite, outside the box or failing its check) go through filter_env, and so do
- * all lanes of a block with an invalid state value (filter_env counts them). */
-#define LANES 16
-#define SLOT_CHUNK 8
-
-typedef struct {
-    float p[MAX_DIM][LANES], v[MAX_DIM][LANES], u[MAX_DIM][LANES];
-    float p1[MAX_DIM][LANES], v1[MAX_DIM][LANES], low[MAX_DIM][LANES], high[MAX_DIM][LANES];
-    int accepted[LANES];
-    float hard[LANES], soft[LANES]; /* the next state's minima */
-} Block;
-
-static inline INLINE uint32_t is_special(float x) { /* inf or NaN: exponent bits all ones */
-    uint32_t bits;
-    memcpy(&bits, &x, sizeof bits);
-    return (uint32_t)((bits & 0x7f800000u) == 0x7f800000u);
-}
-
-/* Any inf or NaN among count values (branch-free, so it vectorises). */
-static inline INLINE uint32_t any_special(const float *x, int64_t count) {
-    uint32_t special = 0;
-    for (int64_t k = 0; k < count; k++) special |= is_special(x[k]);
-    return special;
-}
-
-/* Screens envs e0 .. e0 + LANES - 1; returns 0 without screening if any of their state values
- * is invalid (non-finite, or a negative radius). */
-static inline INLINE int screen_block(const Consts *c, const int d, const int m, const Batch *x,
-                                      int64_t e0, Block *B) {
-    const int stride = x->arena_stride;
-    const float keep = c->keep;
-    const float *radius = x->obstacle_radius + e0 * m;
-    uint32_t invalid = any_special(x->position + e0 * d, LANES * d) |
-                       any_special(x->velocity + e0 * d, LANES * d) |
-                       any_special(x->obstacle_position + e0 * m * d, (int64_t)LANES * m * d) |
-                       any_special(x->obstacle_velocity + e0 * m * d, (int64_t)LANES * m * d) |
-                       any_special(x->arena_low + e0 * stride, stride ? LANES * d : d) |
-                       any_special(x->arena_high + e0 * stride, stride ? LANES * d : d);
-    for (int k = 0; k < LANES * m; k++) invalid |= (uint32_t)!(radius[k] >= 0.0f) | is_special(radius[k]);
-    if (invalid) return 0;
-    for (int i = 0; i < d; i++)
-        for (int l = 0; l < LANES; l++) {
-            const int64_t e = e0 + l;
-            float u = x->nominal[e * d + i];
-            B->p[i][l] = x->position[e * d + i];
-            B->v[i][l] = x->velocity[e * d + i];
-            B->u[i][l] = u;
-            B->low[i][l] = x->arena_low[e * stride + i];
-            B->high[i][l] = x->arena_high[e * stride + i];
-            /* the first axis sets it; a non-finite u fails the box test (NaN compares false) */
-            B->accepted[l] = (i == 0 || B->accepted[l]) & !is_special(u) & (fabsf(u) <= c->a);
-        }
-    for (int i = 0; i < d; i++)
-        for (int l = 0; l < LANES; l++) { /* step(): the robot's next state under u */
-            B->p1[i][l] = B->p[i][l] + B->v[i][l] * c->dt + B->u[i][l] * c->half_dt2;
-            B->v1[i][l] = B->v[i][l] + B->u[i][l] * c->dt;
-        }
-    for (int l = 0; l < LANES; l++) B->hard[l] = B->soft[l] = INFINITY;
-    /* The obstacles, SLOT_CHUNK slots at a time: gathered into per-lane arrays first, so
-     * that the arithmetic loop reads contiguous lanes (full-width vectors). */
-    for (int j0 = 0; j0 < m; j0 += SLOT_CHUNK) {
-        const int slots = m - j0 < SLOT_CHUNK ? m - j0 : SLOT_CHUNK;
-        float o[SLOT_CHUNK][MAX_DIM][LANES], ov[SLOT_CHUNK][MAX_DIM][LANES];
-        float radius_of[SLOT_CHUNK][LANES];
-        int real_of[SLOT_CHUNK][LANES];
-        for (int l = 0; l < LANES; l++)
-            for (int j = 0; j < slots; j++) {
-                const int64_t at = (e0 + l) * m + j0 + j;
-                for (int i = 0; i < d; i++) {
-                    o[j][i][l] = x->obstacle_position[at * d + i];
-                    ov[j][i][l] = x->obstacle_velocity[at * d + i];
-                }
-                radius_of[j][l] = x->obstacle_radius[at];
-                real_of[j][l] = x->obstacle_mask[at] != 0;
-            }
-        for (int j = 0; j < slots; j++)
-            for (int l = 0; l < LANES; l++) { /* barrier_rows() now and at the next state */
-                float dist_sq = 0.0f, gap_sq = 0.0f, dist1_sq = 0.0f, gap1_sq = 0.0f;
-                for (int i = 0; i < d; i++) {
-                    float r = B->p[i][l] - o[j][i][l], w = B->v[i][l] - ov[j][i][l];
-                    float q = r + braking_offset(r, w, c);
-                    float o1 = o[j][i][l] + ov[j][i][l] * c->dt;
-                    float r1 = B->p1[i][l] - o1, w1 = B->v1[i][l] - ov[j][i][l];
-                    float q1 = r1 + braking_offset(r1, w1, c);
-                    dist_sq = dist_sq + r * r;
-                    gap_sq = gap_sq + q * q;
-                    dist1_sq = dist1_sq + r1 * r1;
-                    gap1_sq = gap1_sq + q1 * q1;
-                }
-                float rad = radius_of[j][l];
-                int real = real_of[j][l];
-                float hard = dist_sq - rad * rad, hard1 = dist1_sq - rad * rad;
-                float soft = sqrtf(gap_sq) - rad - 1e-3f, soft1 = sqrtf(gap1_sq) - rad - 1e-3f;
-                int pass = (hard1 >= keep * hard) & (soft1 >= keep * soft);
-                B->accepted[l] &= pass | !real;
-                B->hard[l] = real ? min_f(B->hard[l], hard1) : B->hard[l];
-                B->soft[l] = real ? min_f(B->soft[l], soft1) : B->soft[l];
-            }
-    }
-    for (int i = 0; i < d; i++)
-        for (int l = 0; l < LANES; l++) { /* the walls */
-            float p = B->p[i][l], v = B->v[i][l], p1 = B->p1[i][l], v1 = B->v1[i][l];
-            float to_high = B->high[i][l] - p, to_low = p - B->low[i][l];
-            float to_high1 = B->high[i][l] - p1, to_low1 = p1 - B->low[i][l];
-            float soft_high = to_high - braking_distance(max_f(v, 0.0f), c) - 1e-3f;
-            float soft_low = to_low - braking_distance(max_f(-v, 0.0f), c) - 1e-3f;
-            float soft_high1 = to_high1 - braking_distance(max_f(v1, 0.0f), c) - 1e-3f;
-            float soft_low1 = to_low1 - braking_distance(max_f(-v1, 0.0f), c) - 1e-3f;
-            B->accepted[l] &= (to_high1 >= keep * to_high) & (to_low1 >= keep * to_low) &
-                              (soft_high1 >= keep * soft_high) & (soft_low1 >= keep * soft_low);
-            B->hard[l] = min_f(min_f(B->hard[l], to_high1), to_low1);
-            B->soft[l] = min_f(min_f(B->soft[l], soft_high1), soft_low1);
-        }
-    return 1;
-}
-
-/* Envs [start, end): screened LANES at a time, the rest one by one. Inlined into one copy per
- * D, so that every loop over axes unrolls. Returns how many envs have an invalid state. */
+/* Envs [start, end), LANES at a time. Inlined into one copy per D, so that every loop over
+ * axes unrolls. Returns how many envs have an invalid state, or -2 without memory. */
 static inline INLINE int64_t filter_range(const Consts *c, const int d, const int m,
                                           const Batch *x, int64_t start, int64_t end) {
+    Block *B = malloc(sizeof *B); /* ~120 KB: too much for some threads' stacks */
+    if (B == NULL) return -2;
     int64_t invalid = 0;
     for (int64_t e0 = start; e0 < end; e0 += LANES) {
-        Block B;
         const int lanes = end - e0 < LANES ? (int)(end - e0) : LANES;
-        const int screened = lanes == LANES && screen_block(c, d, m, x, e0, &B);
+        screen_block(c, d, m, x, e0, lanes, B);
         for (int l = 0; l < lanes; l++) {
             const int64_t e = e0 + l;
-            if (!screened || !B.accepted[l]) {
-                invalid += filter_env(c, d, m, x, e, screened);
+            invalid += !B->valid[l];
+            if (!B->accepted[l]) {
+                correct_env(c, d, m, x, e, B, l);
                 continue;
             }
-            for (int i = 0; i < d; i++) x->action_out[e * d + i] = B.u[i][l];
+            for (int i = 0; i < d; i++) x->action_out[e * d + i] = B->u[i][l];
             x->intervened_out[e] = 0;
             x->fallback_out[e] = 0;
-            x->hard_out[e] = B.hard[l];
-            x->soft_out[e] = B.soft[l];
+            x->hard_out[e] = B->hard[l];
+            x->soft_out[e] = B->soft[l];
         }
     }
+    free(B);
     return invalid;
 }
 
 /* Filter envs [start, end). Returns how many of them have an invalid state (non-finite value
  * or negative radius): the caller then raises, naming the field; or -1 if M or D is out of
- * range (the caller checks them first). */
+ * range (the caller checks them first), -2 without memory for the working block. */
 int64_t dual_barrier_filter_f32(
     int64_t start, int64_t end, int m, int d,
     const float *position, const float *velocity, const float *obstacle_position,
@@ -715,18 +764,20 @@ int64_t dual_barrier_filter_f32_parallel(
     double accel_limit, double dt, double gamma, int refinements, double feas_tol,
     float *action_out, uint8_t *intervened_out, uint8_t *fallback_out, float *hard_out,
     float *soft_out) {
-    int64_t invalid = 0;
+    int64_t invalid = 0, error = 0;
 #ifdef _OPENMP
-#pragma omp parallel num_threads(threads) reduction(+ : invalid)
+#pragma omp parallel num_threads(threads) reduction(+ : invalid) reduction(min : error)
     {
         const int64_t k = omp_get_num_threads(), t = omp_get_thread_num();
         const int64_t blocks = (n + LANES - 1) / LANES;
         const int64_t start = blocks * t / k * LANES, stop = blocks * (t + 1) / k * LANES;
-        invalid += dual_barrier_filter_f32(
+        int64_t result = dual_barrier_filter_f32(
             start, stop < n ? stop : n, m, d, position, velocity, obstacle_position,
             obstacle_velocity, obstacle_radius, obstacle_mask, arena_low, arena_high,
             arena_stride, nominal, accel_limit, dt, gamma, refinements, feas_tol, action_out,
             intervened_out, fallback_out, hard_out, soft_out);
+        if (result < 0) error = result;
+        else invalid += result;
     }
 #else
     (void)threads;
@@ -736,7 +787,7 @@ int64_t dual_barrier_filter_f32_parallel(
                                       dt, gamma, refinements, feas_tol, action_out,
                                       intervened_out, fallback_out, hard_out, soft_out);
 #endif
-    return invalid;
+    return error < 0 ? error : invalid;
 }
 
 /* 1 if this build runs dual_barrier_filter_f32_parallel on OpenMP threads. */

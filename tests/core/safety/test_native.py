@@ -268,3 +268,31 @@ def test_a_forked_child_filters_in_parallel_too() -> None:
             os.waitpid(pid, 0)
             pytest.fail("the forked child's filter call hung")
     assert os.waitstatus_to_exitcode(done[1]) == 0
+
+
+@needs_kernel
+@pytest.mark.parametrize("env", [0, 37, 99])
+@pytest.mark.parametrize(
+    ("field", "index", "value"),
+    [
+        ("position", (1,), float("nan")),
+        ("velocity", (0,), float("inf")),
+        ("obstacle_position", (2, 0), float("nan")),  # a masked slot counts too
+        ("obstacle_velocity", (1, 1), float("-inf")),
+        ("obstacle_radius", (0,), -0.5),
+    ],
+)
+def test_one_bad_value_in_a_large_batch_raises_naming_the_field(
+    env: int, field: str, index: tuple[int, ...], value: float
+) -> None:
+    """The kernel checks whole blocks of envs at once; one bad value in one env of one block
+    must still be found and named."""
+    gen = torch.Generator().manual_seed(6)
+    state = random_certified_states(100, 3, generator=gen)
+    mask = state.obstacle_mask.clone()
+    mask[:, 2] = False
+    bad = getattr(state, field).clone()
+    bad[(env, *index)] = value
+    state = replace(state, obstacle_mask=mask, **{field: bad})
+    with pytest.raises(ValueError, match=rf"safety_state\.{field}"):
+        DualBarrierCBF(native=True).filter_action(None, random_actions(state, gen), state)
