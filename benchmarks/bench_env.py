@@ -7,8 +7,10 @@ timed). Variants: the bare env, eager and with its per-step functions compiled
 with the filter's C kernel (``wrapper_native``, the CPU float32 default; over the compiled env:
 ``wrapper_native_env_compiled``) or its batched torch path
 (``DualBarrierCBF(native=False, compile=False|True)``).
-Reported: env-steps/s (N / seconds per step) and, for the wrapper, the intervention and fallback
-fractions and the collision count over the measured steps.
+The episode clocks start spread over the 200-step horizon, so that episodes end and are
+respawned at every step at the rate of a long-running rollout (the autoreset is timed too).
+Reported: env-steps/s (N / seconds per step), the episodes ended and, for the wrapper, the
+intervention and fallback fractions and the collision count over the measured steps.
 
 Run: ``python benchmarks/bench_env.py [--quick]``; writes ``benchmarks/results/env.json``.
 """
@@ -42,7 +44,7 @@ from common import (
 )
 
 from parallelcbf_core.algorithms.nominal import random_actions
-from parallelcbf_core.envs.toy2d import Toy2DAvoidanceVecEnv
+from parallelcbf_core.envs.toy2d import MAX_STEPS, Toy2DAvoidanceVecEnv
 from parallelcbf_core.safety.dual_barrier import DualBarrierCBF
 from parallelcbf_core.safety.wrapper import SafetyWrapper
 
@@ -97,6 +99,9 @@ def start_state(n: int, scene: str) -> StartState:
     env = Toy2DAvoidanceVecEnv(n, scene=scene, seed=SEED)
     env.reset(seed=SEED)
     generator = torch.Generator().manual_seed(SEED + n)
+    # Episode clocks spread over the horizon, as in a long-running rollout: about N / 200
+    # episodes time out (and are respawned) at every step, on top of those that end otherwise.
+    env.world.t = torch.randint(0, MAX_STEPS, (n,), generator=generator, dtype=env.world.t.dtype)
     pool = [random_actions(env.safety_state(), generator) for _ in range(ACTION_POOL)]
     wrapper: Any = SafetyWrapper(env, DualBarrierCBF())  # the vector-env flavour
     start = time.perf_counter()
@@ -287,8 +292,10 @@ def build_payload(
             "action_pool": ACTION_POOL,
             "burn_in": (
                 f"{BURN_IN_STEPS} untimed steps through an eager SafetyWrapper after "
-                "reset(seed), once per (scene, N); each case starts from a deep copy of "
-                "that env and continues the same action sequence"
+                "reset(seed) with the episode clocks spread uniformly over the 200-step "
+                "horizon (so about N/200 episodes end and respawn at every step, as in a "
+                "long-running rollout), once per (scene, N); each case starts from a deep "
+                "copy of that env and continues the same action sequence"
             ),
             "timing": (
                 f"{WARMUP_STEPS} warm-up steps per case, then the median of "

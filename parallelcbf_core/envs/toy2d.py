@@ -205,6 +205,7 @@ class Toy2DWorld:
             return
         ids = sample_scene_ids(self.weights, n, self.generator)
         layout = sample_layouts(ids, self.config, self.generator, self.dtype)
+        cached = self._clearance_fresh()
         self.position[idx] = layout.start
         self.velocity[idx] = 0.0
         self.goal[idx] = layout.goal
@@ -213,6 +214,11 @@ class Toy2DWorld:
         self.obstacle_radius[idx] = layout.obstacle_radius
         self.obstacle_mask[idx] = layout.obstacle_mask
         self.scene_id[idx] = ids
+        if cached:  # the respawned rows only
+            self._clearance[idx] = torch.where(
+                layout.obstacle_mask, layout.obstacle_radius + self.config.robot_radius, 0.0
+            )
+            self._clearance_of = (self.obstacle_radius, self.obstacle_mask, self._versions())
         self.t[idx] = 0
 
     def advance(self, action: Tensor) -> tuple[Tensor, Tensor]:
@@ -250,15 +256,21 @@ class Toy2DWorld:
         """(N, M) obstacle radius + robot radius, 0 in empty slots. Kept between calls while
         neither the radii nor the mask change (their version counters say so: respawns and
         in-place edits both count), since it changes only with the episodes."""
-        radius, mask = self.obstacle_radius, self.obstacle_mask
-        versions = (radius._version, mask._version)
-        cached = self._clearance_of
-        if cached is None or cached[0] is not radius or cached[1] is not mask or (
-            cached[2] != versions
-        ):
-            self._clearance = torch.where(mask, radius + self.config.robot_radius, 0.0)
-            self._clearance_of = (radius, mask, versions)
+        if not self._clearance_fresh():
+            self._clearance = torch.where(
+                self.obstacle_mask, self.obstacle_radius + self.config.robot_radius, 0.0
+            )
+            self._clearance_of = (self.obstacle_radius, self.obstacle_mask, self._versions())
         return self._clearance
+
+    def _versions(self) -> tuple[int, int]:
+        return (self.obstacle_radius._version, self.obstacle_mask._version)
+
+    def _clearance_fresh(self) -> bool:
+        """Whether the kept clearance radii are those of the current radii and mask."""
+        cached = self._clearance_of
+        return (cached is not None and cached[0] is self.obstacle_radius
+                and cached[1] is self.obstacle_mask and cached[2] == self._versions())
 
     def safety_state(self) -> SafetyState:
         return SafetyState(
