@@ -93,9 +93,9 @@ def sample_layouts(
     half = cfg.spawn_half_width
     start = uniform(n, d, low=-half, high=half)
     goal_cands = uniform(n, _CANDIDATES, d, low=-half, high=half)
-    goal_dist = torch.linalg.vector_norm(goal_cands - start.unsqueeze(1), dim=-1)
-    goal_ok = goal_dist >= cfg.min_goal_distance
-    pick = torch.where(goal_ok.any(-1), _first_true(goal_ok), goal_dist.argmax(-1))
+    goal_sq = _squared_distance(goal_cands, start.unsqueeze(1))
+    goal_ok = goal_sq >= cfg.min_goal_distance**2
+    pick = torch.where(goal_ok.any(-1), _first_true(goal_ok), goal_sq.argmax(-1))
     goal = goal_cands[torch.arange(n, device=device), pick]
 
     # Slot 0 of single and multi: near the start-goal line, 40-60 % along, small lateral offset.
@@ -141,6 +141,16 @@ def sample_layouts(
     return Layout(start, goal, pos, velocity, radius, mask)
 
 
+def _squared_distance(a: Tensor, b: Tensor) -> Tensor:
+    """Squared distance over the last dim, as a sum of per-axis squares: a reduction over a
+    dim of size 2 or 3 is slow in eager torch (this is most of a respawn's cost)."""
+    diffs = [a[..., i] - b[..., i] for i in range(a.shape[-1])]
+    total = diffs[0] * diffs[0]
+    for diff in diffs[1:]:
+        total = total + diff * diff
+    return total
+
+
 def _first_true(flags: Tensor) -> Tensor:
     """Index of the first True along the last dim (0 where none)."""
     first: Tensor = flags.to(torch.int8).argmax(-1)
@@ -164,9 +174,9 @@ def _place(
 ) -> tuple[Tensor, Tensor]:
     """First candidate per slot clear of start (by ``start_gap``) and goal; (n, M, D), (n, M)."""
     clear_r = (radius + cfg.robot_radius).unsqueeze(-1)
-    d_start = torch.linalg.vector_norm(cands - start[:, None, None], dim=-1)
-    d_goal = torch.linalg.vector_norm(cands - goal[:, None, None], dim=-1)
-    ok = (d_start >= clear_r + start_gap) & (d_goal >= clear_r + cfg.clearance)
+    to_start = _squared_distance(cands, start[:, None, None])
+    to_goal = _squared_distance(cands, goal[:, None, None])
+    ok = (to_start >= (clear_r + start_gap) ** 2) & (to_goal >= (clear_r + cfg.clearance) ** 2)
     first = _first_true(ok)
     chosen = torch.gather(cands, 2, first[..., None, None].expand(-1, -1, 1, cands.shape[-1]))
     return chosen.squeeze(2), ok.any(-1)
