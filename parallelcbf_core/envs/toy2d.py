@@ -128,8 +128,8 @@ _COMPILED: dict[tuple[str, int], Callable[..., Any]] = {}
 def _compiled(fn: Callable[..., Any], num_envs: int) -> Callable[..., Any]:
     """One ``torch.compile`` of ``fn`` per process and batch size, shared by the worlds of
     that size: specialised to N (a world's N never changes), which runs 2-3x faster than code
-    dynamic in N. Past torch's recompile limit (8 sizes in one process), further sizes run
-    eager."""
+    dynamic in N. Past torch's recompile limit (8 sizes per function by default), further
+    sizes run eager, with torch's warning."""
     key = (fn.__name__, num_envs)
     if key not in _COMPILED:
         _COMPILED[key] = torch.compile(fn, dynamic=False)
