@@ -11,9 +11,9 @@ filter stays on the torch path; ``unavailable_reason()`` says why.
 A batch is split across ``torch.get_num_threads()`` threads. The kernel is built with OpenMP
 where the compiler has it, and then runs on the process's OpenMP runtime: torch's own (its
 ``libgomp.so.1`` is loaded first, and the kernel's dependency resolves to it), so torch's warm
-thread team does the work instead of spinning beside it (threads of another pool lose about as
-much time to those spinning threads as they gain). Without OpenMP, or in a forked child (whose
-inherited OpenMP team has no threads), Python threads run the slices (ctypes releases the GIL).
+thread team does the work instead of spinning beside it (on threads of another pool, a call
+right after a torch op took 1.7x as long). Without OpenMP, or in a forked child (whose inherited
+OpenMP team has no threads), Python threads run the slices (ctypes releases the GIL).
 """
 
 from __future__ import annotations
@@ -44,6 +44,8 @@ CFLAGS = ("-O3", "-std=c11", "-fPIC", "-shared", "-ffp-contract=off", "-fno-fast
 OPENMP_FLAGS = ("-fopenmp",)
 #: Barrier rows the kernel holds per env, 2 (M + 2 D); more obstacle slots use the torch path.
 MAX_ROWS = 256
+#: Envs the kernel checks at once across SIMD lanes (its LANES): threads get whole blocks.
+LANES = 16
 #: Below this many envs a call runs on the calling thread (threads cost more than they save).
 PARALLEL_MIN_ENVS = 4096
 
@@ -115,9 +117,9 @@ def _build_with(directory: Path, compiler: str) -> Path:
     flags = (*CFLAGS, *_cpu_flags())
     try:
         return _build_in(directory, compiler, (*flags, *OPENMP_FLAGS))
-    except OSError as exc:
-        if isinstance(exc, PermissionError):
-            raise
+    except PermissionError:
+        raise
+    except OSError:  # a compiler without OpenMP
         return _build_in(directory, compiler, flags)
 
 
@@ -256,8 +258,9 @@ def dual_barrier_filter(
         invalid = run(0, n)
     elif lib.dual_barrier_openmp() and os.getpid() == _loaded_pid:
         invalid = int(lib.dual_barrier_filter_f32_parallel(n, threads, *args))
-    else:  # slices of whole blocks of 16 envs (the kernel's SIMD width)
-        bounds = [(n + 15) // 16 * k // threads * 16 for k in range(threads + 1)]
+    else:  # slices of whole blocks of LANES envs
+        blocks = -(-n // LANES)
+        bounds = [blocks * k // threads * LANES for k in range(threads + 1)]
         bounds[-1] = n
         jobs = [_pool(threads).submit(run, lo, hi) for lo, hi in pairwise(bounds)]
         results = [job.result() for job in jobs]
