@@ -55,6 +55,8 @@ _reason: str | None = None
 #: The process that loaded the kernel: only it may use the OpenMP entry (a forked child's
 #: OpenMP runtime is a copy whose team threads do not exist).
 _loaded_pid: int | None = None
+#: Whether the loaded kernel was built with OpenMP.
+_openmp = False
 #: Thread pools by (process id, size): a forked child must not inherit its parent's pool, whose
 #: threads it does not have.
 _pools: dict[tuple[int, int], ThreadPoolExecutor] = {}
@@ -167,7 +169,7 @@ def _declare(lib: ctypes.CDLL) -> None:
 
 def library() -> ctypes.CDLL | None:
     """The loaded kernel, building it on first use; None if it cannot be had."""
-    global _library, _reason, _loaded_pid
+    global _library, _reason, _loaded_pid, _openmp
     with _lock:
         if _library is not None or _reason is not None:
             return _library
@@ -186,6 +188,7 @@ def library() -> ctypes.CDLL | None:
             return None
         _library = lib
         _loaded_pid = os.getpid()
+        _openmp = bool(lib.dual_barrier_openmp())
         return lib
 
 
@@ -256,7 +259,7 @@ def dual_barrier_filter(
     threads = max(1, min(torch.get_num_threads(), n // (PARALLEL_MIN_ENVS // 2)))
     if n < PARALLEL_MIN_ENVS or threads == 1:
         invalid = run(0, n)
-    elif lib.dual_barrier_openmp() and os.getpid() == _loaded_pid:
+    elif _openmp and os.getpid() == _loaded_pid:
         invalid = int(lib.dual_barrier_filter_f32_parallel(n, threads, *args))
     else:  # slices of whole blocks of LANES envs
         blocks = -(-n // LANES)

@@ -452,22 +452,8 @@ static inline INLINE uint32_t any_special(const float *x, int64_t count) {
     return special;
 }
 
-/* Whether env e's state values are all finite and its radii >= 0. */
-static inline INLINE int env_valid(const int d, const int m, const Batch *x, int64_t e) {
-    const int64_t stride = x->arena_stride;
-    uint32_t bad = any_special(x->position + e * d, d) | any_special(x->velocity + e * d, d) |
-                   any_special(x->obstacle_position + e * m * d, m * d) |
-                   any_special(x->obstacle_velocity + e * m * d, m * d) |
-                   any_special(x->arena_low + e * stride, d) |
-                   any_special(x->arena_high + e * stride, d);
-    for (int j = 0; j < m; j++) {
-        float r = x->obstacle_radius[e * m + j];
-        bad |= is_special(r) | !(r >= 0.0f);
-    }
-    return !bad;
-}
-
-/* Whether envs e0 .. e0 + n - 1 are all valid: contiguous scans, fast for the common case. */
+/* Whether envs e0 .. e0 + n - 1 all have finite state values and radii >= 0: contiguous
+ * scans, fast for a whole block (n = 1: one env). */
 static inline INLINE int block_valid(const int d, const int m, const Batch *x, int64_t e0,
                                      int n) {
     const int64_t stride = x->arena_stride;
@@ -506,7 +492,7 @@ static inline INLINE void screen_block(const Consts *c, const int d, const int m
             B->low[i][l] = low;
             B->high[i][l] = high;
         }
-        B->valid[l] = all_valid || env_valid(d, m, x, e);
+        B->valid[l] = all_valid || block_valid(d, m, x, e, 1);
         B->finite[l] = !nominal_special;
         B->in_box[l] = in_box;
         B->hard[l] = B->soft[l] = INFINITY;
@@ -755,7 +741,8 @@ int64_t dual_barrier_filter_f32(
 /* Envs [0, n) split across `threads` OpenMP threads, in whole blocks of LANES envs. The
  * OpenMP runtime is the process's: torch's, when torch has loaded its libgomp (same soname),
  * so the kernel runs on torch's warm thread team instead of competing with its spinning
- * threads. Without OpenMP, one thread does it all. Returns as dual_barrier_filter_f32. */
+ * threads. Without OpenMP, the calling thread does it all. Returns as
+ * dual_barrier_filter_f32. */
 int64_t dual_barrier_filter_f32_parallel(
     int64_t n, int threads, int m, int d,
     const float *position, const float *velocity, const float *obstacle_position,
@@ -765,10 +752,16 @@ int64_t dual_barrier_filter_f32_parallel(
     float *action_out, uint8_t *intervened_out, uint8_t *fallback_out, float *hard_out,
     float *soft_out) {
     int64_t invalid = 0, error = 0;
+    (void)threads; /* unused without OpenMP */
 #ifdef _OPENMP
 #pragma omp parallel num_threads(threads) reduction(+ : invalid) reduction(min : error)
+#endif
     {
+#ifdef _OPENMP
         const int64_t k = omp_get_num_threads(), t = omp_get_thread_num();
+#else
+        const int64_t k = 1, t = 0;
+#endif
         const int64_t blocks = (n + LANES - 1) / LANES;
         const int64_t start = blocks * t / k * LANES, stop = blocks * (t + 1) / k * LANES;
         int64_t result = dual_barrier_filter_f32(
@@ -779,14 +772,6 @@ int64_t dual_barrier_filter_f32_parallel(
         if (result < 0) error = result;
         else invalid += result;
     }
-#else
-    (void)threads;
-    invalid = dual_barrier_filter_f32(0, n, m, d, position, velocity, obstacle_position,
-                                      obstacle_velocity, obstacle_radius, obstacle_mask,
-                                      arena_low, arena_high, arena_stride, nominal, accel_limit,
-                                      dt, gamma, refinements, feas_tol, action_out,
-                                      intervened_out, fallback_out, hard_out, soft_out);
-#endif
     return error < 0 ? error : invalid;
 }
 
