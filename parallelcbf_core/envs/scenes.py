@@ -108,8 +108,8 @@ def sample_layouts(
 
     static_r = uniform(n, m, low=cfg.static_radius[0], high=cfg.static_radius[1])
     moving_r = uniform(n, m, low=cfg.moving_radius[0], high=cfg.moving_radius[1])
-    arena = cfg.arena_half_width - 0.3
-    cands = uniform(n, m, _CANDIDATES, d, low=-arena, high=arena)
+    # Drawn for every env (the stream), scaled to the arena only in the envs that place them.
+    raw_cands = torch.rand(n, m, _CANDIDATES, d, generator=generator, device=device, dtype=dtype)
     heading = torch.randn(n, m, d, generator=generator, device=device, dtype=dtype)
     heading = heading / torch.linalg.vector_norm(heading, dim=-1, keepdim=True).clamp_min(1e-6)
     speed = uniform(n, m, 1, low=cfg.moving_speed[0], high=cfg.moving_speed[1])
@@ -118,11 +118,14 @@ def sample_layouts(
     static_count = torch.randint(0, 3, (n, 1), generator=generator, device=device)
 
     slot = torch.arange(m, device=device).unsqueeze(0)
-    static_pos, static_ok = _place(cands, static_r, start, goal, cfg, cfg.clearance)
-    moving_pos, moving_ok = _place(cands, moving_r, start, goal, cfg, cfg.moving_clearance)
-
     sid = scene_ids.unsqueeze(1)
     is_single, is_multi, is_dyn = sid == 1, sid == 2, sid == 3
+    static_pos, static_ok = _place_in(
+        (is_multi | is_dyn).squeeze(1), raw_cands, static_r, start, goal, cfg, cfg.clearance
+    )
+    moving_pos, moving_ok = _place_in(
+        is_dyn.squeeze(1), raw_cands, moving_r, start, goal, cfg, cfg.moving_clearance
+    )
     first_slot = (slot == 0) & (is_single | is_multi)
     pos = torch.where(first_slot.unsqueeze(-1), near_line.unsqueeze(1), static_pos)
     moving = is_dyn & (slot < moving_count)
@@ -143,7 +146,8 @@ def sample_layouts(
 
 def _squared_distance(a: Tensor, b: Tensor) -> Tensor:
     """Squared distance over the last dim, as a sum of per-axis squares: a reduction over a
-    dim of size 2 or 3 is slow in eager torch (this is most of a respawn's cost)."""
+    dim of size 2 or 3 is slow in eager torch (the candidates' distances are a large part of
+    a respawn's cost)."""
     diffs = [a[..., i] - b[..., i] for i in range(a.shape[-1])]
     total = diffs[0] * diffs[0]
     for diff in diffs[1:]:
@@ -167,6 +171,32 @@ def _perpendicular(v: Tensor) -> Tensor:
         perp = torch.linalg.cross(v, axis)
     unit: Tensor = perp / torch.linalg.vector_norm(perp, dim=-1, keepdim=True).clamp_min(1e-6)
     return unit
+
+
+def _place_in(
+    rows: Tensor,
+    raw_cands: Tensor,
+    radius: Tensor,
+    start: Tensor,
+    goal: Tensor,
+    cfg: SceneConfig,
+    start_gap: float,
+) -> tuple[Tensor, Tensor]:
+    """``_place`` in the envs flagged by ``rows`` (n,) only, from candidates drawn in [0, 1);
+    the other envs get zeros and no valid slot. Placement is most of a respawn's cost, and a
+    `single` or `open` episode places nothing; each env's result is that of placing all."""
+    n, m, _, d = raw_cands.shape
+    arena = cfg.arena_half_width - 0.3
+    count = int(rows.sum())
+    if count == n:
+        return _place(raw_cands * (2 * arena) - arena, radius, start, goal, cfg, start_gap)
+    position = raw_cands.new_zeros(n, m, d)
+    ok = torch.zeros(n, m, dtype=torch.bool, device=raw_cands.device)
+    if count:
+        sel = rows.nonzero().squeeze(1)
+        cands = raw_cands[sel] * (2 * arena) - arena
+        position[sel], ok[sel] = _place(cands, radius[sel], start[sel], goal[sel], cfg, start_gap)
+    return position, ok
 
 
 def _place(

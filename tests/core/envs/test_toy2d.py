@@ -9,6 +9,7 @@ from gymnasium.utils.env_checker import check_env
 from gymnasium.vector import VectorEnv
 
 from parallelcbf_core.envs import SCENES, SafeEnv, Toy2DAvoidanceEnv, Toy2DAvoidanceVecEnv
+from parallelcbf_core.envs.scenes import SceneConfig, sample_layouts
 from parallelcbf_core.safety import barrier_minima
 from parallelcbf_core.types import TerminationReason
 
@@ -107,6 +108,26 @@ def test_curriculum_weights() -> None:
     frac_multi = float((ids == SCENES.index("multi")).float().mean())
     assert abs(frac_multi - 0.8) < 0.02
     assert not bool((ids == SCENES.index("single")).any())
+
+
+def test_an_envs_layout_does_not_depend_on_the_other_envs_scenes() -> None:
+    """Each env's layout is the one it gets in a batch of its own scene: the random stream
+    does not depend on the scene mix, and placing obstacles only in the envs that use them
+    (the sampler's shortcut) places them as placing all would."""
+    mixed = torch.arange(512) % len(SCENES)
+    layouts = {
+        name: sample_layouts(ids, SceneConfig(), torch.Generator().manual_seed(4), torch.float32)
+        for name, ids in [("mixed", mixed)] + [(s, torch.full((512,), i))
+                                                for i, s in enumerate(SCENES)]
+    }
+    for i, scene in enumerate(SCENES):
+        rows = mixed == i
+        for field in ("start", "goal", "obstacle_position", "obstacle_velocity",
+                      "obstacle_radius", "obstacle_mask"):
+            got = getattr(layouts["mixed"], field)[rows]
+            assert torch.equal(got, getattr(layouts[scene], field)[rows]), (scene, field)
+    counts = layouts["dynamic"].obstacle_mask.sum(-1)
+    assert int(counts.min()) >= 1 and int(counts.max()) <= 5
 
 
 def _place(env: Toy2DAvoidanceVecEnv, position: list[float], velocity: list[float]) -> None:
