@@ -64,6 +64,17 @@ def _with_masked_slots(state: SafetyState, gen: torch.Generator) -> SafetyState:
     return replace(state, obstacle_mask=mask, obstacle_position=far)
 
 
+def _with_trailing_slots_masked(state: SafetyState, gen: torch.Generator) -> SafetyState:
+    """Keep each env's first k slots (junk in the rest), k at most a bound drawn per run of
+    16 envs: the kernel leaves out the slots masked in every env of a 16-env block."""
+    n, m = state.obstacle_mask.shape
+    bound = torch.randint(0, m + 1, (n // 16 + 1,), generator=gen).repeat_interleave(16)[:n]
+    kept = (torch.rand(n, generator=gen) * (bound + 1)).long()
+    mask = torch.arange(m) < kept.unsqueeze(1)
+    far = torch.where(mask.unsqueeze(-1), state.obstacle_position, state.position.unsqueeze(1))
+    return replace(state, obstacle_mask=mask, obstacle_position=far)
+
+
 @needs_kernel
 @settings(max_examples=12 * SCALE, deadline=None)
 @given(
@@ -71,16 +82,18 @@ def _with_masked_slots(state: SafetyState, gen: torch.Generator) -> SafetyState:
     n=st.sampled_from([1, 7, 300, 5000]),
     m=st.sampled_from([0, 1, 3, 8]),
     dim=st.sampled_from([2, 3]),
-    masked=st.booleans(),
+    masked=st.sampled_from(["none", "scattered", "trailing"]),
     nominal=st.sampled_from(["random", "obstacle", "huge"]),
 )
 def test_kernel_makes_the_torch_paths_decisions(
-    seed: int, n: int, m: int, dim: int, masked: bool, nominal: str
+    seed: int, n: int, m: int, dim: int, masked: str, nominal: str
 ) -> None:
     gen = torch.Generator().manual_seed(seed)
     state = random_certified_states(n, m, dim=dim, generator=gen)
-    if masked and m:
+    if masked == "scattered" and m:
         state = _with_masked_slots(state, gen)
+    if masked == "trailing" and m:
+        state = _with_trailing_slots_masked(state, gen)
     u = random_actions(state, gen) if nominal == "random" else toward_nearest_obstacle(state)
     if nominal == "huge":
         u = u * 1e3
@@ -156,7 +169,18 @@ def test_kernel_qp_matches_osqp_and_the_torch_qp(seed: int, n: int, k: int, d: i
     assert float(ok_o.double().mean()) >= 0.8  # OSQP's ADMM may run out of iterations
     diff = (u_n - u_o)[ok_o].abs()
     assert diff.numel() == 0 or float(diff.max()) <= 1e-5
-    assert float((u_n - u_t).abs().max()) <= 1e-6
+    # The kernel stops at its feasibility tolerance (1e-6 on normalised rows); the float64
+    # torch solve is exact. Where two active rows are nearly parallel, that tolerance moves
+    # the vertex by 1e-6 / sin(angle) (8.6e-6 at 1 degree, a case Hypothesis found), so the
+    # kernel's answer is held to what it guarantees: feasible within its tolerance, and no
+    # costlier than the exact optimum.
+    norm = G.double().norm(dim=-1)
+    slack = ((G.double() @ u_n.unsqueeze(-1)).squeeze(-1) - b.double()) / norm
+    assert float(slack.min()) >= -1e-6 - 1e-12
+    assert float(u_n.abs().max()) <= 1.0 + 1e-6
+    cost_n, cost_t = ((u_n - u0) ** 2).sum(-1), ((u_t - u0) ** 2).sum(-1)
+    assert bool((cost_n <= cost_t * (1 + 1e-9) + 1e-12).all())
+    assert float((u_n - u_t).abs().max()) <= 1e-4
 
 
 @needs_kernel
