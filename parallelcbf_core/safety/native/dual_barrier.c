@@ -429,7 +429,7 @@ typedef struct {
 typedef struct {
     float p[MAX_DIM][LANES], v[MAX_DIM][LANES], u[MAX_DIM][LANES];
     float p1[MAX_DIM][LANES], v1[MAX_DIM][LANES], low[MAX_DIM][LANES], high[MAX_DIM][LANES];
-    float h0[MAX_ROWS][LANES], h1[MAX_ROWS][LANES]; /* rows at x and at x'(u) (live slots) */
+    float h0[MAX_ROWS][LANES], h1[MAX_ROWS][LANES]; /* rows at x and at x'(u) */
     float rel[MAX_SLOTS * MAX_DIM][LANES], w[MAX_SLOTS * MAX_DIM][LANES]; /* parts at x'(u) */
     float off[MAX_SLOTS * MAX_DIM][LANES], gap_len[MAX_SLOTS][LANES];
     int valid[LANES];    /* every state value finite, radii >= 0 */
@@ -437,7 +437,6 @@ typedef struct {
     int in_box[LANES];   /* ... and inside the actuator box */
     int accepted[LANES]; /* ... and passes the exact check: executed as it is */
     float hard[LANES], soft[LANES]; /* the minima at x'(u) */
-    int live;                       /* slots [live, M) are masked in every env of the block */
 } Block;
 
 static inline INLINE uint32_t is_special(float x) { /* inf or NaN: exponent bits all ones */
@@ -512,11 +511,18 @@ static inline INLINE void screen_block(const Consts *c, const int d, const int m
             B->v1[i][l] = B->v[i][l] + B->u[i][l] * c->dt;
         }
     /* Trailing slots masked in every env of the block (a scene with fewer obstacles than
-     * slots: one in `single`) are left out: a masked slot has no row that counts, here or in
-     * correct_env, which reads the live slots' rows only. */
+     * slots: one in `single`) get their rows, +inf, without the arithmetic, and zero parts:
+     * correct_env reads every slot's (a masked slot's count nowhere, but must be defined). */
     int live = m;
     while (live > 0 && !slot_in_use(m, x, e0, lanes, live - 1)) live--;
-    B->live = live;
+    for (int slot = live; slot < m; slot++)
+        for (int l = 0; l < LANES; l++) {
+            B->h0[slot][l] = B->h0[half + slot][l] = INFINITY;
+            B->h1[slot][l] = B->h1[half + slot][l] = INFINITY;
+            B->gap_len[slot][l] = 0.0f;
+            for (int i = 0; i < d; i++)
+                B->rel[slot * d + i][l] = B->w[slot * d + i][l] = B->off[slot * d + i][l] = 0.0f;
+        }
     /* The obstacles, SLOT_CHUNK slots at a time: gathered into lanes first, so that the
      * arithmetic reads contiguous lanes (full-width vectors). */
     for (int j0 = 0; j0 < live; j0 += SLOT_CHUNK) {
@@ -598,13 +604,11 @@ static inline INLINE void screen_block(const Consts *c, const int d, const int m
         B->accepted[l] = B->valid[l] & B->finite[l] & B->in_box[l] & pass[l];
 }
 
-/* ---- steps 3-4 for env e, lane l of its screened block: its nominal was not accepted ----
- * It works on the block's live slots only (masked slots add no QP row and no minimum, so
- * leaving them out changes no answer): mm of them, then the walls. */
+/* ---- steps 3-4 for env e, lane l of its screened block: its nominal was not accepted ---- */
 static inline INLINE void correct_env(const Consts *cp, const int d, const int m, const Batch *x,
                                       int64_t e, const Block *B, int l) {
     const Consts c = *cp;
-    const int mm = B->live, half = mm + 2 * d, rows = 2 * half, block_half = m + 2 * d;
+    const int half = m + 2 * d, rows = 2 * half;
     const float *p = x->position + e * d, *v = x->velocity + e * d;
     const float *o = x->obstacle_position + e * m * d, *ov = x->obstacle_velocity + e * m * d;
     const float *radius = x->obstacle_radius + e * m, *low = x->arena_low + e * x->arena_stride;
@@ -618,24 +622,21 @@ static inline INLINE void correct_env(const Consts *cp, const int d, const int m
     uint8_t real[MAX_ROWS], qp_rows[MAX_ROWS];
     float pad[MAX_SLOTS];
     Parts parts;
-    for (int j = 0; j < mm; j++) {
+    for (int j = 0; j < m; j++) {
         real[j] = real[half + j] = mask[j] != 0;
         pad[j] = mask[j] ? 0.0f : INFINITY;
     }
-    for (int k = mm; k < half; k++) real[k] = real[half + k] = 1; /* the walls */
-    for (int k = 0; k < half; k++) {
-        const int kb = k < mm ? k : k + (m - mm); /* the block's row */
-        h0[k] = B->h0[kb][l];
-        h1[k] = B->h1[kb][l];
-        h0[half + k] = B->h0[block_half + kb][l];
-        h1[half + k] = B->h1[block_half + kb][l];
+    for (int k = m; k < half; k++) real[k] = real[half + k] = 1; /* the walls */
+    for (int k = 0; k < rows; k++) {
+        h0[k] = B->h0[k][l];
+        h1[k] = B->h1[k][l];
     }
-    for (int k = 0; k < mm * d; k++) {
+    for (int k = 0; k < m * d; k++) {
         parts.rel[k] = B->rel[k][l];
         parts.w[k] = B->w[k][l];
         parts.off[k] = B->off[k][l];
     }
-    for (int j = 0; j < mm; j++) parts.gap_len[j] = B->gap_len[j][l];
+    for (int j = 0; j < m; j++) parts.gap_len[j] = B->gap_len[j][l];
     const int finite = B->finite[l], in_box = B->in_box[l];
     int accepted = 0;
     for (int i = 0; i < d; i++) {
@@ -651,8 +652,8 @@ static inline INLINE void correct_env(const Consts *cp, const int d, const int m
         double u0[MAX_DIM], u[MAX_DIM];
         for (int i = 0; i < d; i++) u0[i] = (double)target[i];
         if (!in_box) {
-            step(&c, d, mm, p, v, o, ov, u_lin, p1, v1, o1);
-            barrier_rows(&c, d, mm, p1, v1, o1, ov, radius, pad, low, high, h1, &parts);
+            step(&c, d, m, p, v, o, ov, u_lin, p1, v1, o1);
+            barrier_rows(&c, d, m, p1, v1, o1, ov, radius, pad, low, high, h1, &parts);
         }
         for (int pass = 0; pass <= c.passes; pass++) {
             if (candidate) {
@@ -664,7 +665,7 @@ static inline INLINE void correct_env(const Consts *cp, const int d, const int m
                 }
             }
             if (pass == c.passes) break;
-            linearise(&c, d, mm, p, v, low, high, &parts, real, u_lin, h0, h1, G, b, qp_rows);
+            linearise(&c, d, m, p, v, low, high, &parts, real, u_lin, h0, h1, G, b, qp_rows);
             if (solve_box_qp(&c, d, rows, u0, G, b, qp_rows, u)) {
                 for (int i = 0; i < d; i++)
                     u_lin[i] = min_f(max_f((float)u[i], -c.a), c.a);
@@ -676,8 +677,8 @@ static inline INLINE void correct_env(const Consts *cp, const int d, const int m
             } else {
                 break;
             }
-            step(&c, d, mm, p, v, o, ov, u_lin, p1, v1, o1);
-            barrier_rows(&c, d, mm, p1, v1, o1, ov, radius, pad, low, high, h1, &parts);
+            step(&c, d, m, p, v, o, ov, u_lin, p1, v1, o1);
+            barrier_rows(&c, d, m, p1, v1, o1, ov, radius, pad, low, high, h1, &parts);
         }
         if (accepted)
             for (int i = 0; i < d; i++) target[i] = u_lin[i];
@@ -685,8 +686,8 @@ static inline INLINE void correct_env(const Consts *cp, const int d, const int m
     /* 4. the backup */
     if (!accepted) {
         for (int i = 0; i < d; i++) target[i] = brake[i];
-        step(&c, d, mm, p, v, o, ov, brake, p1, v1, o1);
-        barrier_rows(&c, d, mm, p1, v1, o1, ov, radius, pad, low, high, h1, &parts);
+        step(&c, d, m, p, v, o, ov, brake, p1, v1, o1);
+        barrier_rows(&c, d, m, p1, v1, o1, ov, radius, pad, low, high, h1, &parts);
     }
     next_minima(half, h1, &x->hard_out[e], &x->soft_out[e]);
     int changed = !finite;
