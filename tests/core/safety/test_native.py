@@ -167,20 +167,20 @@ def test_kernel_qp_matches_osqp_and_the_torch_qp(seed: int, n: int, k: int, d: i
     u_t, ok_t = solve_box_qp(u0, G.double(), b.double(), 1.0)
     assert bool(ok_n.all()) and bool(ok_t.all())
     assert float(ok_o.double().mean()) >= 0.8  # OSQP's ADMM may run out of iterations
-    diff = (u_n - u_o)[ok_o].abs()
-    assert diff.numel() == 0 or float(diff.max()) <= 1e-5
     # The kernel stops at its feasibility tolerance (1e-6 on normalised rows); the float64
-    # torch solve is exact. Where two active rows are nearly parallel, that tolerance moves
-    # the vertex by 1e-6 / sin(angle) (8.6e-6 at 1 degree, a case Hypothesis found), so the
-    # kernel's answer is held to what it guarantees: feasible within its tolerance, and no
-    # costlier than the exact optimum.
+    # torch solve and OSQP's polished answers are exact. Where two active rows are nearly
+    # parallel, that tolerance moves the vertex by up to 1e-6 / sin(angle): in 192,000 random
+    # QPs, 7 answers differed from the exact ones by more than 1e-5 (at most 4.7e-4, rows
+    # 0.6-3.5 degrees apart; Hypothesis found one). So the kernel's answer is held to what it
+    # guarantees, which a wrong answer cannot meet: feasible within its tolerance, and no
+    # costlier than the exact optimum (nor than OSQP's, where OSQP solved).
     norm = G.double().norm(dim=-1)
     slack = ((G.double() @ u_n.unsqueeze(-1)).squeeze(-1) - b.double()) / norm
     assert float(slack.min()) >= -1e-6 - 1e-12
     assert float(u_n.abs().max()) <= 1.0 + 1e-6
-    cost_n, cost_t = ((u_n - u0) ** 2).sum(-1), ((u_t - u0) ** 2).sum(-1)
+    cost_n, cost_t, cost_o = (((u - u0) ** 2).sum(-1) for u in (u_n, u_t, u_o))
     assert bool((cost_n <= cost_t * (1 + 1e-9) + 1e-12).all())
-    assert float((u_n - u_t).abs().max()) <= 1e-4
+    assert bool((cost_n <= cost_o * (1 + 1e-6) + 1e-9)[ok_o].all())
 
 
 @needs_kernel
