@@ -98,8 +98,12 @@ def _incremental_2d(
     )
     feasible = torch.ones(n, dtype=torch.bool, device=u0.device)
     for j in range(k):
-        violated = gx[:, j] * ux + gy[:, j] * uy < b[:, j] - tol
-        idx = (feasible & violated).nonzero().squeeze(-1)
+        # A row violated by less than tol is projected onto too where it can be: that finds
+        # the exact vertex of two nearly parallel rows, which skipping it would move by up to
+        # tol / sin(angle); where it cannot (rounding empties the interval: many rows through
+        # one point), the point satisfies it within tol as it is.
+        violation = b[:, j] - (gx[:, j] * ux + gy[:, j] * uy)
+        idx = (feasible & (violation > 0)).nonzero().squeeze(-1)
         if idx.numel() == 0:
             continue
         nx, ny, offset = gx[idx, j], gy[idx, j], b[idx, j]
@@ -128,9 +132,9 @@ def _incremental_2d(
         # its midpoint, in action units like every other feasibility test here.
         t = torch.where(lo <= hi, torch.minimum(torch.maximum(t0, lo), hi), 0.5 * (lo + hi))
         ok = (slope * t.unsqueeze(-1) >= need - tol).all(-1)
-        ux[idx] = fx + t * ax
-        uy[idx] = fy + t * ay
-        feasible[idx] = ok
+        ux[idx] = torch.where(ok, fx + t * ax, ux[idx])
+        uy[idx] = torch.where(ok, fy + t * ay, uy[idx])
+        feasible[idx] = ok | (violation[idx] <= tol)
     u = torch.stack([ux, uy], dim=-1)
     return u, feasible
 

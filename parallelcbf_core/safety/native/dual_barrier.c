@@ -215,8 +215,12 @@ static int incremental_2d(const double *u0, int k, const double *g, const double
     double ux = min_d(max_d(u0[0], box_lo[0]), box_hi[0]);
     double uy = min_d(max_d(u0[1], box_lo[1]), box_hi[1]);
     for (int j = 0; j < k; j++) {
-        double nx = g[2 * j], ny = g[2 * j + 1];
-        if (!(nx * ux + ny * uy < b[j] - tol)) continue;
+        double nx = g[2 * j], ny = g[2 * j + 1], violation = b[j] - (nx * ux + ny * uy);
+        /* A row violated by less than tol is projected onto too where it can be: that finds
+         * the exact vertex of two nearly parallel rows, which skipping it would move by up to
+         * tol / sin(angle); where it cannot (rounding empties the interval: many rows
+         * through one point), the point satisfies it within tol as it is. */
+        if (!(violation > 0.0)) continue;
         /* On row j's line f + t (ax, ay): the earlier rows and the box sides bound t. */
         double fx = nx * b[j], fy = ny * b[j], ax = -ny, ay = nx;
         double t0 = ax * (u0[0] - fx) + ay * (u0[1] - fy);
@@ -230,13 +234,17 @@ static int incremental_2d(const double *u0, int k, const double *g, const double
         for (int i = 0; i < 4; i++) narrow(box_slope[i], box_need[i], &lo, &hi);
         /* An empty interval within rounding (thin wedges) is judged at its midpoint. */
         double t = lo <= hi ? min_d(max_d(t0, lo), hi) : 0.5 * (lo + hi);
-        for (int i = 0; i < j; i++) {
+        int fits = 1;
+        for (int i = 0; i < j && fits; i++) {
             double slope = g[2 * i] * ax + g[2 * i + 1] * ay;
             double need = b[i] - (g[2 * i] * fx + g[2 * i + 1] * fy);
-            if (!(slope * t >= need - tol)) return 0;
+            fits = slope * t >= need - tol;
         }
-        for (int i = 0; i < 4; i++)
-            if (!(box_slope[i] * t >= box_need[i] - tol)) return 0;
+        for (int i = 0; i < 4 && fits; i++) fits = box_slope[i] * t >= box_need[i] - tol;
+        if (!fits) {
+            if (violation <= tol) continue;
+            return 0;
+        }
         ux = fx + t * ax;
         uy = fy + t * ay;
     }

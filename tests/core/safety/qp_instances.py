@@ -19,3 +19,18 @@ def feasible_instances(
     b = torch.einsum("nkd,nd->nk", G, inside) - slack - min_slack * G.norm(dim=-1)
     u0 = (torch.rand(n, d, generator=gen, dtype=dtype) * 2 - 1) * 2.5  # often outside the box
     return u0, G, b
+
+
+def nearly_parallel_vertex(
+    angle_deg: float = 0.5,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One 2-D QP whose optimum, the origin, is the vertex of two rows ``angle_deg`` apart,
+    with u0 placed so that the first row's projection violates the second by less than 1e-6
+    (a float32 instance's feasibility tolerance): a solver that skips rows violated by less
+    than its tolerance stops 5.7e-5 from the vertex. Returns ``u0, G, b`` (float32) and the
+    optimum (float64)."""
+    theta = torch.tensor(angle_deg, dtype=torch.float64).deg2rad()
+    G = torch.tensor([[[1.0, 0.0], [float(theta.cos()), float(theta.sin())]]])
+    b = torch.zeros(1, 2)
+    u0 = torch.tensor([[-1.0, -0.5e-6 / float(theta.sin())]])
+    return u0, G, b, torch.zeros(1, 2, dtype=torch.float64)

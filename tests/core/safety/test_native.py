@@ -22,7 +22,7 @@ import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from qp_instances import feasible_instances
+from qp_instances import feasible_instances, nearly_parallel_vertex
 
 from parallelcbf_core.algorithms import random_actions, toward_nearest_obstacle
 from parallelcbf_core.dynamics import double_integrator_step
@@ -167,13 +167,15 @@ def test_kernel_qp_matches_osqp_and_the_torch_qp(seed: int, n: int, k: int, d: i
     u_t, ok_t = solve_box_qp(u0, G.double(), b.double(), 1.0)
     assert bool(ok_n.all()) and bool(ok_t.all())
     assert float(ok_o.double().mean()) >= 0.8  # OSQP's ADMM may run out of iterations
-    # The kernel stops at its feasibility tolerance (1e-6 on normalised rows); the float64
-    # torch solve and OSQP's polished answers are exact. Where two active rows are nearly
-    # parallel, that tolerance moves the vertex by up to 1e-6 / sin(angle): in 192,000 random
-    # QPs, 7 answers differed from the exact ones by more than 1e-5 (at most 4.7e-4, rows
-    # 0.6-3.5 degrees apart; Hypothesis found one). So the kernel's answer is held to what it
+    # The kernel works to a feasibility tolerance (1e-6 on normalised rows); the float64 torch
+    # solve and OSQP's polished answers are exact. In 2-D it projects onto rows violated by
+    # less than that too, so it finds the exact vertex even where two rows are nearly parallel
+    # (skipping them moved it by up to 1e-6 / sin(angle): 4.7e-4 at worst in 192,000 random
+    # QPs; Hypothesis found one). In 3-D, vertices of three float32 planes differ by up to
+    # 7.3e-6 (the worst of 192,000). Beyond distance, the kernel's answer is held to what it
     # guarantees, which a wrong answer cannot meet: feasible within its tolerance, and no
     # costlier than the exact optimum (nor than OSQP's, where OSQP solved).
+    assert float((u_n - u_t).abs().max()) <= (1e-9 if d == 2 else 1e-4)
     norm = G.double().norm(dim=-1)
     slack = ((G.double() @ u_n.unsqueeze(-1)).squeeze(-1) - b.double()) / norm
     assert float(slack.min()) >= -1e-6 - 1e-12
@@ -181,6 +183,14 @@ def test_kernel_qp_matches_osqp_and_the_torch_qp(seed: int, n: int, k: int, d: i
     cost_n, cost_t, cost_o = (((u - u0) ** 2).sum(-1) for u in (u_n, u_t, u_o))
     assert bool((cost_n <= cost_t * (1 + 1e-9) + 1e-12).all())
     assert bool((cost_n <= cost_o * (1 + 1e-6) + 1e-9)[ok_o].all())
+
+
+@needs_kernel
+def test_kernel_qp_finds_the_vertex_of_nearly_parallel_rows() -> None:
+    u0, G, b, optimum = nearly_parallel_vertex()
+    u, ok = native.solve_box_qp(u0.double(), G, b, 1.0)
+    assert bool(ok.all())
+    assert float((u - optimum).abs().max()) <= 1e-9
 
 
 @needs_kernel

@@ -8,7 +8,7 @@ import pytest
 import torch
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from qp_instances import feasible_instances
+from qp_instances import feasible_instances, nearly_parallel_vertex
 
 from parallelcbf_core.safety.osqp_backend import OSQPBatchSolver
 from parallelcbf_core.safety.qp import solve_box_qp
@@ -54,6 +54,15 @@ def test_float32_agrees_with_float64() -> None:
     d32, d64 = (u32.double() - u0).norm(dim=-1), (u64 - u0).norm(dim=-1)
     assert bool((d32 <= d64 + 1e-4).all())
     assert float((u32.double() - u64).abs().max()) <= 1e-3
+
+
+def test_float32_finds_the_vertex_of_nearly_parallel_rows() -> None:
+    """Rows violated by less than the tolerance are projected onto too (where that fits), so
+    the answer is the vertex, not a point within tolerance of the rows 5.7e-5 from it."""
+    u0, G, b, optimum = nearly_parallel_vertex()
+    u, ok = solve_box_qp(u0, G, b, 1.0)
+    assert bool(ok.all())
+    assert float((u.double() - optimum).abs().max()) <= 1e-7
 
 
 @settings(max_examples=25 * SCALE, deadline=None)
