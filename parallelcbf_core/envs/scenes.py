@@ -183,8 +183,9 @@ def _place_in(
     start_gap: float,
 ) -> tuple[Tensor, Tensor]:
     """``_place`` in the envs flagged by ``rows`` (n,) only, from candidates drawn in [0, 1);
-    the other envs get zeros and no valid slot. Placement is most of a respawn's cost, and a
-    `single` or `open` episode places nothing; each env's result is that of placing all."""
+    the other envs get zeros and no valid slot. Placing in every env was most of a respawn's
+    cost, and a `single` or `open` episode places nothing; each env's result is that of
+    placing all."""
     n, m, _, d = raw_cands.shape
     arena = cfg.arena_half_width - 0.3
     count = int(rows.sum())
