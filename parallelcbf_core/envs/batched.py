@@ -173,17 +173,15 @@ class WorldVecEnv(WorldSafety, SafeVectorEnv):
         world = self.world
         scene = world.scene_id.clone()
         reward, reason = world.advance(as_action(actions, world))
-        terminated = torch.zeros_like(reason, dtype=torch.bool)
-        for code in _ENDS_EPISODE:
-            terminated |= reason == code
+        done = reason != TerminationReason.RUNNING  # every other reason ends the episode
         truncated = reason == TerminationReason.TIMEOUT
-        done = terminated | truncated
+        terminated = done & ~truncated
         info: dict[str, Any] = {"termination_reason": reason, "scene": scene, **self.step_info()}
         obs = world.observation()
-        if bool(done.any()):
+        ended = done.nonzero().squeeze(-1)
+        if ended.numel():
             # One full observation per step: the ended episodes' rows are observed again
             # after their respawn, into a copy (the original is their final observation).
-            ended = done.nonzero().squeeze(-1)
             info["final_obs"] = obs
             info["_final_obs"] = done
             world.record(reason)

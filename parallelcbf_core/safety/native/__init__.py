@@ -154,12 +154,8 @@ def _declare(lib: ctypes.CDLL) -> None:
     fn = lib.dual_barrier_filter_f32
     i64, i32, f64, ptr = ctypes.c_int64, ctypes.c_int, ctypes.c_double, ctypes.c_void_p
     fn.restype = i64
-    fn.argtypes = [i64, i64, i32, i32, *([ptr] * 8), i32, ptr, f64, f64, f64, i32, f64,
+    fn.argtypes = [i64, i64, i32, i32, i32, *([ptr] * 8), i32, ptr, f64, f64, f64, i32, f64,
                    *([ptr] * 5)]
-    parallel = lib.dual_barrier_filter_f32_parallel
-    parallel.restype = i64
-    parallel.argtypes = [i64, i32, i32, i32, *([ptr] * 8), i32, ptr, f64, f64, f64, i32, f64,
-                         *([ptr] * 5)]
     lib.dual_barrier_openmp.restype = i32
     lib.dual_barrier_openmp.argtypes = []
     qp = lib.dual_barrier_box_qp
@@ -253,14 +249,14 @@ def dual_barrier_filter(
     args = (m, d, *pointers, arena_stride, inputs[8].data_ptr(), accel_limit, dt, gamma,
             refinements, feas_tol, *outputs)
 
-    def run(start: int, end: int) -> int:
-        return int(lib.dual_barrier_filter_f32(start, end, *args))
+    def run(start: int, end: int, threads: int = 1) -> int:
+        return int(lib.dual_barrier_filter_f32(start, end, threads, *args))
 
     threads = max(1, min(torch.get_num_threads(), n // (PARALLEL_MIN_ENVS // 2)))
     if n < PARALLEL_MIN_ENVS or threads == 1:
         invalid = run(0, n)
     elif _openmp and os.getpid() == _loaded_pid:
-        invalid = int(lib.dual_barrier_filter_f32_parallel(n, threads, *args))
+        invalid = run(0, n, threads)
     else:  # slices of whole blocks of LANES envs
         blocks = -(-n // LANES)
         bounds = [blocks * k // threads * LANES for k in range(threads + 1)]

@@ -707,8 +707,8 @@ static inline INLINE void correct_env(const Consts *cp, const int d, const int m
     x->fallback_out[e] = (uint8_t)!accepted;
 }
 
-/* Envs [start, end), LANES at a time. Inlined into one copy per D, so that every loop over
- * axes unrolls. Returns how many envs have an invalid state, or -2 without memory. */
+/* Envs [start, end), LANES at a time. Inlined into one copy per D (and one for M = 1 in 2-D),
+ * so that every loop over axes unrolls. Returns how many envs have an invalid state, or -2 without memory. */
 static inline INLINE int64_t filter_range(const Consts *c, const int d, const int m,
                                           const Batch *x, int64_t start, int64_t end) {
     Block *B = malloc(sizeof *B); /* ~120 KB: too much for some threads' stacks */
@@ -735,11 +735,27 @@ static inline INLINE int64_t filter_range(const Consts *c, const int d, const in
     return invalid;
 }
 
-/* Filter envs [start, end). Returns how many of them have an invalid state (non-finite value
- * or negative radius): the caller then raises, naming the field; or -1 if M or D is out of
- * range (the caller checks them first), -2 without memory for the working block. */
+/* Envs [start, end) on the calling thread. One obstacle in the plane gets a copy of its own,
+ * with every loop over rows and slots of known length: 17 % faster on it (a copy per obstacle
+ * count would double the build). Not inlined: the serial and the OpenMP path share it. */
+static __attribute__((noinline)) int64_t filter_slice(const Consts c, const int d, const int m,
+                                                      const Batch x, int64_t start,
+                                                      int64_t end) {
+    /* c and x are locals here (by value): the compiler can tell that no output aliases them */
+    if (d == 2 && m == 1) return filter_range(&c, 2, 1, &x, start, end);
+    return d == 2 ? filter_range(&c, 2, m, &x, start, end)
+                  : filter_range(&c, 3, m, &x, start, end);
+}
+
+/* Filter envs [start, end): on the calling thread (threads <= 1, or a build without OpenMP),
+ * else split across `threads` OpenMP threads in whole blocks of LANES envs. The OpenMP
+ * runtime is the process's: torch's, when torch has loaded its libgomp (same soname), so the
+ * kernel runs on torch's warm thread team instead of competing with its spinning threads.
+ * Returns how many of the envs have an invalid state (non-finite value or negative radius):
+ * the caller then raises, naming the field; or -1 if M or D is out of range (the caller checks
+ * them first), -2 without memory for a working block. */
 int64_t dual_barrier_filter_f32(
-    int64_t start, int64_t end, int m, int d,
+    int64_t start, int64_t end, int threads, int m, int d,
     const float *position, const float *velocity, const float *obstacle_position,
     const float *obstacle_velocity, const float *obstacle_radius, const uint8_t *obstacle_mask,
     const float *arena_low, const float *arena_high, int arena_stride, const float *nominal,
@@ -763,47 +779,28 @@ int64_t dual_barrier_filter_f32(
                      obstacle_mask, arena_low, arena_high, nominal, arena_stride, action_out,
                      hard_out, soft_out, intervened_out, fallback_out};
     if ((d != 2 && d != 3) || m < 0 || 2 * (m + 2 * d) > MAX_ROWS) return -1;
-    return d == 2 ? filter_range(&c, 2, m, &x, start, end) : filter_range(&c, 3, m, &x, start, end);
-}
-
-/* Envs [0, n) split across `threads` OpenMP threads, in whole blocks of LANES envs. The
- * OpenMP runtime is the process's: torch's, when torch has loaded its libgomp (same soname),
- * so the kernel runs on torch's warm thread team instead of competing with its spinning
- * threads. Without OpenMP, the calling thread does it all. Returns as
- * dual_barrier_filter_f32. */
-int64_t dual_barrier_filter_f32_parallel(
-    int64_t n, int threads, int m, int d,
-    const float *position, const float *velocity, const float *obstacle_position,
-    const float *obstacle_velocity, const float *obstacle_radius, const uint8_t *obstacle_mask,
-    const float *arena_low, const float *arena_high, int arena_stride, const float *nominal,
-    double accel_limit, double dt, double gamma, int refinements, double feas_tol,
-    float *action_out, uint8_t *intervened_out, uint8_t *fallback_out, float *hard_out,
-    float *soft_out) {
-    int64_t invalid = 0, error = 0;
-    (void)threads; /* unused without OpenMP */
 #ifdef _OPENMP
+    if (threads > 1) {
+        int64_t invalid = 0, error = 0;
 #pragma omp parallel num_threads(threads) reduction(+ : invalid) reduction(min : error)
-#endif
-    {
-#ifdef _OPENMP
-        const int64_t k = omp_get_num_threads(), t = omp_get_thread_num();
-#else
-        const int64_t k = 1, t = 0;
-#endif
-        const int64_t blocks = (n + LANES - 1) / LANES;
-        const int64_t start = blocks * t / k * LANES, stop = blocks * (t + 1) / k * LANES;
-        int64_t result = dual_barrier_filter_f32(
-            start, stop < n ? stop : n, m, d, position, velocity, obstacle_position,
-            obstacle_velocity, obstacle_radius, obstacle_mask, arena_low, arena_high,
-            arena_stride, nominal, accel_limit, dt, gamma, refinements, feas_tol, action_out,
-            intervened_out, fallback_out, hard_out, soft_out);
-        if (result < 0) error = result;
-        else invalid += result;
+        {
+            const int64_t k = omp_get_num_threads(), t = omp_get_thread_num();
+            const int64_t blocks = (end - start + LANES - 1) / LANES;
+            const int64_t lo = start + blocks * t / k * LANES;
+            const int64_t hi = start + blocks * (t + 1) / k * LANES;
+            int64_t result = filter_slice(c, d, m, x, lo, hi < end ? hi : end);
+            if (result < 0) error = result;
+            else invalid += result;
+        }
+        return error < 0 ? error : invalid;
     }
-    return error < 0 ? error : invalid;
+#else
+    (void)threads;
+#endif
+    return filter_slice(c, d, m, x, start, end);
 }
 
-/* 1 if this build runs dual_barrier_filter_f32_parallel on OpenMP threads. */
+/* 1 if this build splits dual_barrier_filter_f32 across OpenMP threads. */
 int dual_barrier_openmp(void) {
 #ifdef _OPENMP
     return 1;
