@@ -708,7 +708,8 @@ static inline INLINE void correct_env(const Consts *cp, const int d, const int m
 }
 
 /* Envs [start, end), LANES at a time. Inlined into one copy per D (and one for M = 1 in 2-D),
- * so that every loop over axes unrolls. Returns how many envs have an invalid state, or -2 without memory. */
+ * so that every loop over axes unrolls. Returns how many envs have an invalid state, or -2
+ * without memory. */
 static inline INLINE int64_t filter_range(const Consts *c, const int d, const int m,
                                           const Batch *x, int64_t start, int64_t end) {
     Block *B = malloc(sizeof *B); /* ~120 KB: too much for some threads' stacks */
