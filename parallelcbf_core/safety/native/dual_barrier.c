@@ -3,13 +3,14 @@
  * The batched torch path (dual_barrier.py) spends its time in hundreds of small sub-batch
  * tensor operations. Here steps 1-2 run for 16 envs at a time across SIMD lanes
  * (screen_block); each env whose nominal is not accepted goes on through steps 3-4 on its own
- * (correct_env), in registers; the caller splits the batch across threads. The algorithm and
- * every float32 barrier expression are the torch path's, operation for operation and in its
- * order (compiled with -ffp-contract=off and without -ffast-math), so the barrier values this
- * kernel verifies are the ones ``barriers.barrier_rows`` computes in eager torch, up to sqrt:
- * this one is correctly rounded, torch's (MKL's, on large tensors) is within 1 ulp of it. The
- * linearisation may round differently (it only shapes the QP; its answer is verified
- * exactly), and the QP is solved in double, as ``qp.solve_box_qp`` does.
+ * (correct_env), in registers; a batch is split across OpenMP threads (or by the caller, across
+ * Python threads, without OpenMP). The algorithm and every float32 barrier expression are the
+ * torch path's, operation for operation and in its order (compiled with -ffp-contract=off and
+ * without -ffast-math), so the barrier values this kernel verifies are the ones
+ * ``barriers.barrier_rows`` computes in eager torch, up to sqrt: this one is correctly
+ * rounded, torch's (MKL's, on large tensors) is within 1 ulp of it. The linearisation may
+ * round differently (it only shapes the QP; its answer is verified exactly), and the QP is
+ * solved in double, as ``qp.solve_box_qp`` does.
  *
  * Per env:
  *   1. state values checked (finite, radii >= 0); current barrier rows h(x);
