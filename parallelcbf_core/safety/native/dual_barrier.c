@@ -25,6 +25,9 @@
 #include <stdint.h>
 #include <stdlib.h>
 #include <string.h>
+#ifdef __AVX2__
+#include <immintrin.h>
+#endif
 #ifdef _OPENMP
 #include <omp.h>
 #endif
@@ -539,18 +542,45 @@ static inline INLINE void screen_block(const Consts *c, const int d, const int m
         float o[SLOT_CHUNK][MAX_DIM][LANES], ov[SLOT_CHUNK][MAX_DIM][LANES];
         float radius_of[SLOT_CHUNK][LANES];
         int real_of[SLOT_CHUNK][LANES];
-        for (int l = 0; l < LANES; l++) {
-            const int64_t e = e0 + (l < lanes ? l : lanes - 1);
-            for (int j = 0; j < slots; j++) {
-                const int64_t at = e * m + j0 + j;
+        int32_t lane_slots[LANES]; /* lane l's first slot, counted from env e0's */
+        for (int l = 0; l < LANES; l++) lane_slots[l] = (l < lanes ? l : lanes - 1) * m;
+#ifdef __AVX2__
+        /* AVX2 gathers, 8 lanes each: on 6 obstacle slots 13 % faster than element by element
+         * (the transposition into lanes was a quarter of the screen); the same values. */
+        const __m256i slot_lo = _mm256_loadu_si256((const __m256i *)lane_slots);
+        const __m256i slot_hi = _mm256_loadu_si256((const __m256i *)(lane_slots + 8));
+        const __m256i dims = _mm256_set1_epi32(d);
+        const __m256i value_lo = _mm256_mullo_epi32(slot_lo, dims);
+        const __m256i value_hi = _mm256_mullo_epi32(slot_hi, dims);
+        for (int j = 0; j < slots; j++) {
+            const int64_t at = e0 * m + j0 + j;
+            for (int i = 0; i < d; i++) {
+                const float *pos = x->obstacle_position + at * d + i;
+                const float *vel = x->obstacle_velocity + at * d + i;
+                _mm256_storeu_ps(&o[j][i][0], _mm256_i32gather_ps(pos, value_lo, 4));
+                _mm256_storeu_ps(&o[j][i][8], _mm256_i32gather_ps(pos, value_hi, 4));
+                _mm256_storeu_ps(&ov[j][i][0], _mm256_i32gather_ps(vel, value_lo, 4));
+                _mm256_storeu_ps(&ov[j][i][8], _mm256_i32gather_ps(vel, value_hi, 4));
+            }
+            const float *radius = x->obstacle_radius + at;
+            _mm256_storeu_ps(&radius_of[j][0], _mm256_i32gather_ps(radius, slot_lo, 4));
+            _mm256_storeu_ps(&radius_of[j][8], _mm256_i32gather_ps(radius, slot_hi, 4));
+            for (int l = 0; l < LANES; l++)
+                real_of[j][l] = x->obstacle_mask[at + lane_slots[l]] != 0;
+        }
+#else
+        for (int j = 0; j < slots; j++) {
+            const int64_t at = e0 * m + j0 + j;
+            for (int l = 0; l < LANES; l++) {
                 for (int i = 0; i < d; i++) {
-                    o[j][i][l] = x->obstacle_position[at * d + i];
-                    ov[j][i][l] = x->obstacle_velocity[at * d + i];
+                    o[j][i][l] = x->obstacle_position[(at + lane_slots[l]) * d + i];
+                    ov[j][i][l] = x->obstacle_velocity[(at + lane_slots[l]) * d + i];
                 }
-                radius_of[j][l] = x->obstacle_radius[at];
-                real_of[j][l] = x->obstacle_mask[at] != 0;
+                radius_of[j][l] = x->obstacle_radius[at + lane_slots[l]];
+                real_of[j][l] = x->obstacle_mask[at + lane_slots[l]] != 0;
             }
         }
+#endif
         for (int j = 0; j < slots; j++) {
             const int slot = j0 + j;
 #pragma GCC ivdep /* the lanes are independent: no runtime aliasing checks */

@@ -277,6 +277,42 @@ print("ok")
 
 
 @needs_kernel
+def test_kernel_without_avx2_answers_as_the_default_build(tmp_path: Path) -> None:
+    """A CPU without AVX2: the kernel builds without -mavx2 (obstacle slots gathered into
+    lanes one by one, not with AVX2 gathers) and answers as this machine's build, bit for bit,
+    with slots masked in some envs and in whole 16-env blocks."""
+    gen = torch.Generator().manual_seed(8)
+    parts = [random_certified_states(1000, 6, generator=gen) for _ in range(3)]
+    parts[1] = _with_masked_slots(parts[1], gen)
+    parts[2] = _with_trailing_slots_masked(parts[2], gen)
+    names = ("position", "velocity", "obstacle_position", "obstacle_velocity",
+             "obstacle_radius", "obstacle_mask")
+    state = replace(parts[0], **{k: torch.cat([getattr(p, k) for p in parts]) for k in names})
+    u = torch.cat([random_actions(state, gen)[:1500], toward_nearest_obstacle(state)[1500:]])
+    torch.save({"state": state, "u": u}, tmp_path / "input.pt")
+    script = f"""
+import torch
+from parallelcbf_core.safety import DualBarrierCBF, native
+native._cpu_flags = lambda: ()
+assert native.available(), native.unavailable_reason()
+case = torch.load({str(tmp_path / "input.pt")!r}, weights_only=False)
+out = DualBarrierCBF(native=True).filter_action(None, case["u"], case["state"])
+torch.save((out.action, out.intervened, out.fallback, out.barriers), {str(tmp_path / "out.pt")!r})
+"""
+    env = {**os.environ, "PARALLELCBF_CACHE_DIR": str(tmp_path / "cache")}
+    run = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True,
+                         text=True, check=False)
+    assert run.returncode == 0, run.stderr
+    action, intervened, fallback, barriers = torch.load(tmp_path / "out.pt")
+    ours = DualBarrierCBF(native=True).filter_action(None, u, state)
+    assert bool(ours.intervened.any()) and bool((~ours.intervened).any())
+    assert torch.equal(action, ours.action)
+    assert torch.equal(intervened, ours.intervened) and torch.equal(fallback, ours.fallback)
+    for key in ("h_hard", "h_soft"):
+        assert torch.equal(barriers[key], ours.barriers[key])
+
+
+@needs_kernel
 @pytest.mark.skipif(not hasattr(os, "fork"), reason="needs os.fork")
 def test_a_forked_child_filters_in_parallel_too() -> None:
     """The parent's threads (its OpenMP team or its thread pool) do not survive a fork; the
