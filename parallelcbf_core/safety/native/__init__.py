@@ -94,8 +94,8 @@ def _compiler() -> str | None:
 def _cpu_flags() -> tuple[str, ...]:
     """``-mavx2`` where this CPU has AVX2 (the obstacle loops run 8 floats wide and the
     obstacle slots are gathered into lanes with AVX2 gathers: about 30 % fewer instructions,
-    the same results); nothing elsewhere. Part of the cache key, so a
-    cache shared between machines never hands one a library its CPU cannot run."""
+    the same results); nothing elsewhere. Part of the cache key, so a cache shared between
+    machines never hands one a library its CPU cannot run."""
     if platform.machine().lower() not in ("x86_64", "amd64"):
         return ()
     try:
