@@ -9,6 +9,8 @@ with the filter's C kernel (``wrapper_native``, the CPU float32 default; over th
 (``DualBarrierCBF(native=False, compile=False|True)``).
 The episode clocks start spread over the 200-step horizon, so that episodes end and are
 respawned at every step at the rate of a long-running rollout (the autoreset is timed too).
+The variants of one scene, N and thread count are timed interleaved, a few steps each in turn
+(each on its own copy of the env), so that the machine's changes of speed reach them alike.
 Reported: env-steps/s (N / seconds per step), the episodes ended and, for the wrapper, the
 intervention and fallback fractions and the collision count over the measured steps.
 
@@ -22,7 +24,7 @@ import copy
 import itertools
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -39,7 +41,7 @@ from common import (
     set_threads,
     si,
     thread_counts,
-    time_call,
+    time_interleaved,
     write_result,
 )
 
@@ -68,6 +70,10 @@ WRAPPER_VARIANTS: tuple[str, ...] = (
 )
 ACTION_POOL = 16
 WARMUP_STEPS = 3
+#: The timed steps of the variants of one (scene, N, threads) are interleaved, this many
+#: rounds of TIMED_STEPS // TIMED_ROUNDS steps each: the machine's speed changes over
+#: seconds, and interleaved every variant sees the same phases.
+TIMED_ROUNDS = 4
 #: Untimed steps (safe: through an eager SafetyWrapper) from the reset before any variant is
 #: timed: robots spawn at rest, so the first steps would hardly exercise the filter.
 BURN_IN_STEPS = 50
@@ -120,54 +126,54 @@ def make_env(variant: str, start: StartState) -> Any:
     return SafetyWrapper(env, DualBarrierCBF(native=False, compile=variant == "wrapper_compiled"))
 
 
-def measure(variant: str, start: StartState, threads: int) -> dict[str, Any]:
-    env = make_env(variant, start)
+def measure(variants: Sequence[str], start: StartState, threads: int) -> list[dict[str, Any]]:
+    """Time every variant on its own copy of ``start``, interleaved; one record each."""
     n, scene = start.env.num_envs, start.env.scene
-    # Continue the burn-in's action sequence.
-    offset = BURN_IN_STEPS % ACTION_POOL
-    actions = itertools.cycle(start.pool[offset:] + start.pool[:offset])
-    before = env.safety_metrics()
-    calls = [0]
+    envs = {variant: make_env(variant, start) for variant in variants}
+    before = {variant: env.safety_metrics() for variant, env in envs.items()}
 
-    def step() -> None:
-        env.step(next(actions))
-        calls[0] += 1
+    def stepper(env: Any) -> Callable[[], None]:
+        # Continue the burn-in's action sequence: with a fixed step count every variant of a
+        # (scene, N) follows the same trajectory, so the intervention fractions are
+        # comparable (the actions and seeds are the same too).
+        offset = BURN_IN_STEPS % ACTION_POOL
+        actions = itertools.cycle(start.pool[offset:] + start.pool[:offset])
+        return lambda: env.step(next(actions))
 
-    # A fixed step count: every variant of a (scene, N) follows the same trajectory, so the
-    # intervention fractions are comparable (the actions and seeds are the same too).
-    timing = time_call(
-        step,
+    timings = time_interleaved(
+        {variant: stepper(env) for variant, env in envs.items()},
         warmup=WARMUP_STEPS,
-        min_time_s=0.0,
-        min_repeats=TIMED_STEPS,
-        max_repeats=TIMED_STEPS,
+        rounds=TIMED_ROUNDS,
+        per_round=TIMED_STEPS // TIMED_ROUNDS,
     )
-    after = env.safety_metrics()
-    steps = calls[0]
-    record: dict[str, Any] = {
-        "scene": scene,
-        "n": n,
-        "threads": threads,
-        "variant": variant,
-        "seconds_per_step": timing.median_s,
-        "us_per_step": timing.median_s * 1e6,
-        "env_steps_per_s": n / timing.median_s,
-        "steps_run": steps,
-        "episodes_ended": after["episodes"] - before["episodes"],
-        "collisions": after["collision"] - before["collision"],
-        "out_of_arena": after["out_of_arena"] - before["out_of_arena"],
-        "timing": timing.as_dict(),
-        "load_average_1min": load1(),
-    }
-    if variant in WRAPPER_VARIANTS:
-        filtered = after["filter_calls"] - before["filter_calls"]
-        record["intervention_fraction"] = (after["interventions"] - before["interventions"]) / max(
-            filtered, 1.0
-        )
-        record["fallback_fraction"] = (after["fallbacks"] - before["fallbacks"]) / max(
-            filtered, 1.0
-        )
-    return record
+    records = []
+    for variant, env in envs.items():
+        timing, after, first = timings[variant], env.safety_metrics(), before[variant]
+        record: dict[str, Any] = {
+            "scene": scene,
+            "n": n,
+            "threads": threads,
+            "variant": variant,
+            "seconds_per_step": timing.median_s,
+            "us_per_step": timing.median_s * 1e6,
+            "env_steps_per_s": n / timing.median_s,
+            "steps_run": WARMUP_STEPS + timing.repeats,
+            "episodes_ended": after["episodes"] - first["episodes"],
+            "collisions": after["collision"] - first["collision"],
+            "out_of_arena": after["out_of_arena"] - first["out_of_arena"],
+            "timing": timing.as_dict(),
+            "load_average_1min": load1(),
+        }
+        if variant in WRAPPER_VARIANTS:
+            filtered = after["filter_calls"] - first["filter_calls"]
+            record["intervention_fraction"] = (
+                after["interventions"] - first["interventions"]
+            ) / max(filtered, 1.0)
+            record["fallback_fraction"] = (after["fallbacks"] - first["fallbacks"]) / max(
+                filtered, 1.0
+            )
+        records.append(record)
+    return records
 
 
 def check_targets(cases: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -300,7 +306,9 @@ def build_payload(
             "timing": (
                 f"{WARMUP_STEPS} warm-up steps per case, then the median of "
                 f"{TIMED_STEPS} timed steps (a fixed count, so that all variants of a "
-                "scene and N follow the same trajectory)"
+                f"scene and N follow the same trajectory), taken in {TIMED_ROUNDS} rounds "
+                f"of {TIMED_STEPS // TIMED_ROUNDS} steps per variant, the variants of a "
+                "scene, N and thread count interleaved"
             ),
         },
         "public_baseline": PUBLIC_BASELINE,
@@ -350,9 +358,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                         f"burn-in {scene} N={n}: {BURN_IN_STEPS} steps, "
                         f"{starts[(scene, n)].burn_in_s:.2f} s",
                     )
-                for variant in args.variants:
-                    record = measure(variant, starts[(scene, n)], threads)
+                for record in measure(args.variants, starts[(scene, n)], threads):
                     cases.append(record)
+                    variant = record["variant"]
                     extra = ""
                     if "intervention_fraction" in record:
                         extra = (

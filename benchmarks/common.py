@@ -78,6 +78,42 @@ def time_call(
     )
 
 
+def time_interleaved(
+    fns: dict[str, Callable[[], object]], *, warmup: int, rounds: int, per_round: int
+) -> dict[str, Timing]:
+    """Time several callables side by side: ``warmup`` untimed calls of each, then ``rounds``
+    rounds in which each callable in turn makes ``per_round`` timed single calls.
+
+    A shared machine changes speed over seconds (by +-30 % here); interleaved, every
+    callable sees the same phases, so the figures of one run compare like for like. Each
+    ``Timing`` is the median of its ``rounds * per_round`` calls.
+    """
+    warm: dict[str, list[float]] = {name: [] for name in fns}
+    for name, fn in fns.items():
+        for _ in range(warmup):
+            start = time.perf_counter()
+            fn()
+            warm[name].append(time.perf_counter() - start)
+    samples: dict[str, list[float]] = {name: [] for name in fns}
+    for _ in range(rounds):
+        for name, fn in fns.items():
+            for _ in range(per_round):
+                start = time.perf_counter()
+                fn()
+                samples[name].append(time.perf_counter() - start)
+    return {
+        name: Timing(
+            median_s=statistics.median(times),
+            min_s=min(times),
+            max_s=max(times),
+            repeats=len(times),
+            warmup_calls=warmup,
+            warmup_s=warm[name],
+        )
+        for name, times in samples.items()
+    }
+
+
 def set_threads(n: int) -> int:
     """Set torch's intra-op thread count; returns the previous value."""
     previous = torch.get_num_threads()
