@@ -2,10 +2,9 @@
 
 ``Toy2DWorld`` holds the batched state and does the physics, termination and respawning as
 tensor operations; its per-step work is two pure functions of the state, ``physics_step`` and
-``observe``, which ``compile=True`` fuses with ``torch.compile`` (the observation in its
-by-column form, ``observe_by_column``, which inductor writes in one pass).
-``Toy2DAvoidanceVecEnv`` composes the world with same-step autoreset into a
-``gymnasium.vector.VectorEnv``; ``Toy2DAvoidanceEnv`` is the one-env view without autoreset.
+``observe``, which ``compile=True`` fuses with ``torch.compile``. ``Toy2DAvoidanceVecEnv``
+composes the world with same-step autoreset into a ``gymnasium.vector.VectorEnv``;
+``Toy2DAvoidanceEnv`` is the one-env view without autoreset.
 
 Observation (float32, length ``3 D + 6 M`` with D = 2, M = 6 obstacle slots)::
 
@@ -109,54 +108,37 @@ def observe(
     obstacle_mask: Tensor,
     robot_radius: float,
 ) -> Tensor:
-    """The (N, 3 D + (2 D + 2) M) observation of the batched state (layout: module doc)."""
-    rel = obstacle_position - position.unsqueeze(1)
-    clearance = torch.where(obstacle_mask, obstacle_radius + robot_radius, 0.0)
-    slots = torch.cat(
-        [
-            rel * obstacle_mask.unsqueeze(-1),
-            obstacle_velocity,
-            clearance.unsqueeze(-1),
-            obstacle_mask.unsqueeze(-1).to(position.dtype),
-        ],
-        dim=-1,
-    )
-    return torch.cat([position, velocity, goal - position, slots.flatten(1)], dim=-1)
+    """The (N, 3 D + (2 D + 2) M) observation of the batched state (layout: module doc).
 
-
-def observe_by_column(
-    position: Tensor,
-    velocity: Tensor,
-    goal: Tensor,
-    obstacle_position: Tensor,
-    obstacle_velocity: Tensor,
-    obstacle_radius: Tensor,
-    obstacle_mask: Tensor,
-    robot_radius: float,
-) -> Tensor:
-    """``observe`` for D = 2, written for ``torch.compile``: the same values, bit for bit.
-
-    In 2-D the robot's part and an obstacle slot are both 6 wide, so the observation is an
-    (N, M + 1, 6) block with the robot in row 0. Built as one stack of its 6 columns, each a
-    pointwise select (row 0 the robot's value, the rest its slot field padded by one row),
-    inductor writes it in one pass: 1.6 ms against 2.2 at N = 65,536 with 6 slots, where
-    ``observe``'s cat nested in a cat is materialised and then copied. Eager, the extra ops
-    make it slower than ``observe``.
+    Under ``torch.compile`` in 2-D it is built by column (``_by_column``), the same values bit
+    for bit in a form inductor writes in one pass; eager, as nested cats, fewer ops.
     """
-    n, m, d = obstacle_position.shape
-    if d != 2:
-        raise ValueError(f"observe_by_column needs D = 2, got D = {d}")
     rel = (obstacle_position - position.unsqueeze(1)) * obstacle_mask.unsqueeze(-1)
     clearance = torch.where(obstacle_mask, obstacle_radius + robot_radius, 0.0)
-    to_goal = goal - position
-    robot = (position[:, 0], position[:, 1], velocity[:, 0], velocity[:, 1], to_goal[:, 0],
-             to_goal[:, 1])
-    fields = (rel[..., 0], rel[..., 1], obstacle_velocity[..., 0], obstacle_velocity[..., 1],
-              clearance, obstacle_mask.to(position.dtype))
-    robot_row = torch.arange(m + 1, device=position.device) == 0
-    columns = [torch.where(robot_row, value.unsqueeze(1), F.pad(field, (1, 0)))
-               for value, field in zip(robot, fields, strict=True)]
-    return torch.stack(columns, dim=-1).reshape(n, 6 * (m + 1))
+    robot = (position, velocity, goal - position)
+    slot = (rel, obstacle_velocity, clearance.unsqueeze(-1),
+            obstacle_mask.unsqueeze(-1).to(position.dtype))
+    if torch.compiler.is_compiling() and position.shape[-1] == 2:
+        return _by_column(robot, slot)
+    return torch.cat([*robot, torch.cat(slot, dim=-1).flatten(1)], dim=-1)
+
+
+def _by_column(robot: tuple[Tensor, ...], slot: tuple[Tensor, ...]) -> Tensor:
+    """The observation from its robot fields (N, 2) and slot fields (N, M, w), in 2-D.
+
+    There the robot's part and an obstacle slot are both 6 wide, so the observation is an
+    (N, M + 1, 6) block with the robot in row 0. Built as one stack of its 6 columns, each a
+    pointwise select (row 0 the robot's value, the rest its slot field padded by one row),
+    inductor writes it in one pass: 1.6 ms against 2.2 at N = 65,536 with 6 slots, where the
+    cat nested in a cat is materialised and then copied. Eager, the extra ops make it slower.
+    """
+    n, m = slot[0].shape[:2]
+    robot_row = torch.arange(m + 1, device=slot[0].device) == 0
+    robot_columns = [field[:, i] for field in robot for i in range(field.shape[-1])]
+    slot_columns = [field[..., i] for field in slot for i in range(field.shape[-1])]
+    columns = [torch.where(robot_row, value.unsqueeze(1), F.pad(column, (1, 0)))
+               for value, column in zip(robot_columns, slot_columns, strict=True)]
+    return torch.stack(columns, dim=-1).reshape(n, len(columns) * (m + 1))
 
 
 _COMPILED: dict[tuple[str, int], Callable[..., Any]] = {}
@@ -176,9 +158,9 @@ def _compiled(fn: Callable[..., Any], num_envs: int) -> Callable[..., Any]:
 class Toy2DWorld:
     """Batched state and physics of N Toy2D episodes; no gymnasium API, no autoreset policy.
 
-    ``compile=True`` runs ``physics_step`` and ``observe`` (in 2-D as ``observe_by_column``)
-    through ``torch.compile``: the same arithmetic fused into a few loops (several times
-    faster per step at large N; the first step of a process compiles for 10-30 s).
+    ``compile=True`` runs ``physics_step`` and ``observe`` through ``torch.compile``: the same
+    arithmetic fused into a few loops (several times faster per step at large N; the first
+    step of a process compiles for 10-30 s).
     """
 
     def __init__(
@@ -228,8 +210,7 @@ class Toy2DWorld:
         """Run the per-step functions compiled (``torch.compile``) or eager from now on."""
         self.compiled = enabled
         self._physics = _compiled(physics_step, self.num_envs) if enabled else physics_step
-        by_column = observe_by_column if self.dim == 2 else observe
-        self._observe = _compiled(by_column, self.num_envs) if enabled else observe
+        self._observe = _compiled(observe, self.num_envs) if enabled else observe
 
     def seed(self, seed: int) -> None:
         self.generator.manual_seed(int(seed))

@@ -10,7 +10,7 @@ from gymnasium.vector import VectorEnv
 
 from parallelcbf_core.envs import SCENES, SafeEnv, Toy2DAvoidanceEnv, Toy2DAvoidanceVecEnv
 from parallelcbf_core.envs.scenes import SceneConfig, sample_layouts
-from parallelcbf_core.envs.toy2d import observe, observe_by_column
+from parallelcbf_core.envs.toy2d import observe
 from parallelcbf_core.safety import barrier_minima
 from parallelcbf_core.types import TerminationReason
 
@@ -268,26 +268,22 @@ def test_runs_on_cuda() -> None:
     assert obs.device.type == "cuda"
 
 
-@pytest.mark.parametrize("num_envs", [1, 7, 300])
-def test_observe_by_column_is_observe_bit_for_bit(num_envs: int) -> None:
-    """The compiled env's form of the observation gives ``observe``'s values exactly, with
+def test_compiled_observation_is_the_eager_one_bit_for_bit() -> None:
+    """Compiled, ``observe`` builds the observation by column: the eager values exactly, with
     masked slots, moving obstacles and every scene mixed in."""
-    env = Toy2DAvoidanceVecEnv(num_envs, scene={s: 1.0 for s in SCENES}, seed=num_envs)
-    env.reset(seed=num_envs)
+    num_envs = 300
+    env = Toy2DAvoidanceVecEnv(num_envs, scene={s: 1.0 for s in SCENES}, seed=5)
+    env.reset(seed=5)
     gen = torch.Generator().manual_seed(1)
     for _ in range(30):
         env.step(torch.rand(num_envs, 2, generator=gen) * 2 - 1)
     w = env.world
     state = (w.position, w.velocity, w.goal, w.obstacle_position, w.obstacle_velocity,
              w.obstacle_radius, w.obstacle_mask, w.config.robot_radius)
-    assert not bool(w.obstacle_mask.all())
-    assert num_envs == 1 or bool(w.obstacle_mask.any())
-    by_column = observe_by_column(*state)
-    assert by_column.shape == (num_envs, 42)
-    assert torch.equal(by_column, observe(*state))
-    with pytest.raises(ValueError, match="D = 2"):
-        observe_by_column(w.position, w.velocity, w.goal, torch.zeros(num_envs, 6, 3),
-                          w.obstacle_velocity, w.obstacle_radius, w.obstacle_mask, 0.1)
+    assert bool(w.obstacle_mask.any()) and not bool(w.obstacle_mask.all())
+    eager = observe(*state)
+    assert eager.shape == (num_envs, 42)
+    assert torch.equal(torch.compile(observe, dynamic=False)(*state), eager)
 
 
 @pytest.mark.slow
