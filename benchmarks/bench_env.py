@@ -138,7 +138,11 @@ def measure(variants: Sequence[str], start: StartState, threads: int) -> list[di
         # comparable (the actions and seeds are the same too).
         offset = BURN_IN_STEPS % ACTION_POOL
         actions = itertools.cycle(start.pool[offset:] + start.pool[:offset])
-        return lambda: env.step(next(actions))
+
+        def step() -> None:
+            env.step(next(actions))
+
+        return step
 
     timings = time_interleaved(
         {variant: stepper(env) for variant, env in envs.items()},
