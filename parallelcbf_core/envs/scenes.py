@@ -20,6 +20,8 @@ SCENES: tuple[str, ...] = ("open", "single", "multi", "dynamic")
 SCENE_IDS: dict[str, int] = {name: i for i, name in enumerate(SCENES)}
 
 _CANDIDATES = 16
+#: candidates per slot checked first (``_place``)
+_HEAD = 4
 
 
 @dataclass(frozen=True)
@@ -187,27 +189,44 @@ def _place_in(
     cost, and a `single` or `open` episode places nothing; each env's result is that of
     placing all."""
     n, m, _, d = raw_cands.shape
-    arena = cfg.arena_half_width - 0.3
     count = int(rows.sum())
     if count == n:
-        return _place(raw_cands * (2 * arena) - arena, radius, start, goal, cfg, start_gap)
+        return _place(raw_cands, radius, start, goal, cfg, start_gap)
     position = raw_cands.new_zeros(n, m, d)
     ok = torch.zeros(n, m, dtype=torch.bool, device=raw_cands.device)
     if count:
         sel = rows.nonzero().squeeze(1)
-        cands = raw_cands[sel] * (2 * arena) - arena
-        position[sel], ok[sel] = _place(cands, radius[sel], start[sel], goal[sel], cfg, start_gap)
+        position[sel], ok[sel] = _place(raw_cands[sel], radius[sel], start[sel], goal[sel], cfg,
+                                        start_gap)
     return position, ok
 
 
 def _place(
-    cands: Tensor, radius: Tensor, start: Tensor, goal: Tensor, cfg: SceneConfig, start_gap: float
+    raw_cands: Tensor, radius: Tensor, start: Tensor, goal: Tensor, cfg: SceneConfig,
+    start_gap: float
 ) -> tuple[Tensor, Tensor]:
-    """First candidate per slot clear of start (by ``start_gap``) and goal; (n, M, D), (n, M)."""
-    clear_r = (radius + cfg.robot_radius).unsqueeze(-1)
-    to_start = _squared_distance(cands, start[:, None, None])
-    to_goal = _squared_distance(cands, goal[:, None, None])
-    ok = (to_start >= (clear_r + start_gap) ** 2) & (to_goal >= (clear_r + cfg.clearance) ** 2)
-    first = _first_true(ok)
-    chosen = torch.gather(cands, 2, first[..., None, None].expand(-1, -1, 1, cands.shape[-1]))
-    return chosen.squeeze(2), ok.any(-1)
+    """First candidate per slot clear of start (by ``start_gap``) and goal; (n, M, D), (n, M).
+
+    Candidates are drawn in [0, 1) and scaled to the arena. Most slots take one of their first
+    ``_HEAD`` candidates, so those are checked first and the rest only for the slots none of
+    them fits: the same choice as checking all, at a fraction of the arithmetic.
+    """
+    arena = cfg.arena_half_width - 0.3
+
+    def clear(raw: Tensor, radius: Tensor, start: Tensor, goal: Tensor) -> Tensor:
+        """Whether each candidate (drawn in [0, 1)) is clear of start and goal."""
+        cands = raw * (2 * arena) - arena
+        clear_r = (radius + cfg.robot_radius).unsqueeze(-1)
+        to_start = _squared_distance(cands, start.unsqueeze(-2))
+        to_goal = _squared_distance(cands, goal.unsqueeze(-2))
+        far_from_goal = to_goal >= (clear_r + cfg.clearance) ** 2
+        return (to_start >= (clear_r + start_gap) ** 2) & far_from_goal
+
+    fits = clear(raw_cands[:, :, :_HEAD], radius, start[:, None], goal[:, None])
+    found, first = fits.any(-1), _first_true(fits)
+    if not bool(found.all()):
+        env, slot = (~found).nonzero(as_tuple=True)
+        fits_all = clear(raw_cands[env, slot], radius[env, slot], start[env], goal[env])
+        found[env, slot], first[env, slot] = fits_all.any(-1), _first_true(fits_all)
+    index = first[..., None, None].expand(-1, -1, 1, raw_cands.shape[-1])
+    return torch.gather(raw_cands, 2, index).squeeze(2) * (2 * arena) - arena, found

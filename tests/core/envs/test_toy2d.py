@@ -8,7 +8,7 @@ import torch
 from gymnasium.utils.env_checker import check_env
 from gymnasium.vector import VectorEnv
 
-from parallelcbf_core.envs import SCENES, SafeEnv, Toy2DAvoidanceEnv, Toy2DAvoidanceVecEnv
+from parallelcbf_core.envs import SCENES, SafeEnv, Toy2DAvoidanceEnv, Toy2DAvoidanceVecEnv, scenes
 from parallelcbf_core.envs.scenes import SceneConfig, sample_layouts
 from parallelcbf_core.envs.toy2d import observe
 from parallelcbf_core.safety import barrier_minima
@@ -129,6 +129,34 @@ def test_an_envs_layout_does_not_depend_on_the_other_envs_scenes() -> None:
             assert torch.equal(got, getattr(layouts[scene], field)[rows]), (scene, field)
     counts = layouts["dynamic"].obstacle_mask.sum(-1)
     assert int(counts.min()) >= 1 and int(counts.max()) <= 5
+
+
+@pytest.mark.parametrize("cramped", [False, True])
+def test_checking_the_first_candidates_first_places_as_checking_all(
+    cramped: bool, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The sampler checks each slot's first few candidates, and the rest only where none of
+    them fits: the same layouts as checking every candidate. In a cramped arena many slots
+    need the rest, and some fit none (masked off)."""
+    config = (SceneConfig(arena_half_width=1.2, spawn_half_width=0.9, min_goal_distance=0.5)
+              if cramped else SceneConfig())
+    ids = torch.arange(600) % len(SCENES)
+
+    def layouts(config: SceneConfig) -> dict[str, torch.Tensor]:
+        got = sample_layouts(ids, config, torch.Generator().manual_seed(9), torch.float32)
+        return {f: getattr(got, f) for f in ("start", "goal", "obstacle_position",
+                                              "obstacle_velocity", "obstacle_radius",
+                                              "obstacle_mask")}
+
+    first_few = layouts(config)
+    monkeypatch.setattr(scenes, "_HEAD", scenes._CANDIDATES)
+    every = layouts(config)
+    for field, value in every.items():
+        assert torch.equal(first_few[field], value), field
+    if cramped:  # the same draws place fewer obstacles: some slots fit no candidate at all
+        multi = ids == SCENES.index("multi")
+        placed = int(every["obstacle_mask"][multi].sum())
+        assert placed < int(layouts(SceneConfig())["obstacle_mask"][multi].sum())
 
 
 def _place(env: Toy2DAvoidanceVecEnv, position: list[float], velocity: list[float]) -> None:
