@@ -12,6 +12,7 @@ Run: ``python benchmarks/bench_filter.py [--quick]``; writes ``benchmarks/result
 from __future__ import annotations
 
 import argparse
+import functools
 import sys
 import time
 from collections.abc import Sequence
@@ -32,6 +33,7 @@ from common import (
     si,
     thread_counts,
     time_call,
+    time_interleaved,
     write_result,
 )
 
@@ -56,6 +58,18 @@ TORCH_VARIANTS: tuple[str, ...] = ("native", "torch_eager", "torch_compiled")
 #: generator throughout): the same distribution, and it keeps the sampler's temporaries small.
 GEN_CHUNK = 16384
 SEED = 0
+#: The per-env fields of ``SafetyState`` (the arena bounds and constants are shared).
+BATCH_FIELDS: tuple[str, ...] = (
+    "position",
+    "velocity",
+    "obstacle_position",
+    "obstacle_velocity",
+    "obstacle_radius",
+    "obstacle_mask",
+)
+#: The outcome split (``outcome_split``) is measured for this set at the largest N run.
+SPLIT_SET = "one_obstacle"
+SPLIT_TARGET = "one_obstacle_throughput_at_1M"
 
 TARGETS: tuple[dict[str, Any], ...] = (
     {
@@ -120,23 +134,32 @@ def certified_states(n: int, m: int, generator: torch.Generator) -> SafetyState:
         for start in range(0, n, GEN_CHUNK)
     ]
     first = parts[0]
-    batched = {
-        name: torch.cat([getattr(p, name) for p in parts])
-        for name in (
-            "position",
-            "velocity",
-            "obstacle_position",
-            "obstacle_velocity",
-            "obstacle_radius",
-            "obstacle_mask",
-        )
-    }
+    batched = {name: torch.cat([getattr(p, name) for p in parts]) for name in BATCH_FIELDS}
     return SafetyState(
         **batched,
         arena_low=first.arena_low,
         arena_high=first.arena_high,
         accel_limit=first.accel_limit,
         dt=first.dt,
+    )
+
+
+def tiled(
+    state: SafetyState, nominal: torch.Tensor, envs: torch.Tensor, n: int
+) -> tuple[SafetyState, torch.Tensor]:
+    """The envs ``envs`` (indices) repeated in order up to ``n`` envs, as fresh contiguous
+    copies: a batch of N that holds only those envs' states and nominal actions."""
+    take = envs[torch.arange(n) % envs.numel()]
+    batched = {name: getattr(state, name)[take] for name in BATCH_FIELDS}
+    return (
+        SafetyState(
+            **batched,
+            arena_low=state.arena_low,
+            arena_high=state.arena_high,
+            accel_limit=state.accel_limit,
+            dt=state.dt,
+        ),
+        nominal[take],
     )
 
 
@@ -190,6 +213,51 @@ def measure(
         "load_average_1min": load1(),
     }
     return record, result
+
+
+def outcome_split(workload: Workload, threads: int) -> dict[str, Any]:
+    """Where the kernel's time goes: the envs it executes unchanged (accepted by the nominal
+    check, done across SIMD lanes) and the envs it corrects (QP, exact check, maybe more
+    passes or braking), each tiled to a batch of N, timed interleaved with the whole batch.
+
+    With ``f`` the corrected fraction, the whole batch takes ``(1 - f) / unchanged + f /
+    corrected`` seconds per env (``mix_predicted``); ``corrected_needed_for_target`` is the
+    corrected-env throughput at which the whole batch would reach the 30 M target (None
+    where the unchanged envs alone are too slow for it).
+    """
+    flt = make_filter("native")
+    state, nominal, n = workload.state, workload.nominal, workload.n
+    corrected = flt.filter_action(None, nominal, state).intervened
+    fraction = float(corrected.float().mean())
+    batches = {
+        "all": (state, nominal),
+        "unchanged": tiled(state, nominal, (~corrected).nonzero().squeeze(1), n),
+        "corrected": tiled(state, nominal, corrected.nonzero().squeeze(1), n),
+    }
+    calls = {
+        name: functools.partial(flt.filter_action, None, batch_nominal, batch_state)
+        for name, (batch_state, batch_nominal) in batches.items()
+    }
+    timings = time_interleaved(calls, warmup=1, rounds=5, per_round=3)
+    rate = {name: n / timing.median_s for name, timing in timings.items()}
+    target = next(t["threshold"] for t in TARGETS if t["name"] == SPLIT_TARGET)
+    budget = 1.0 / target - (1.0 - fraction) / rate["unchanged"]
+    return {
+        "constraint_set": workload.constraint_set,
+        "n": n,
+        "threads": threads,
+        "corrected_fraction": fraction,
+        "actions_per_s": rate,
+        "intervention_fraction": {
+            name: float(flt.filter_action(None, u, s).intervened.float().mean())
+            for name, (s, u) in batches.items()
+        },
+        "mix_predicted_actions_per_s": 1.0
+        / ((1.0 - fraction) / rate["unchanged"] + fraction / rate["corrected"]),
+        "target_actions_per_s": target,
+        "corrected_needed_for_target": fraction / budget if budget > 0 else None,
+        "timing": {name: timing.as_dict() for name, timing in timings.items()},
+    }
 
 
 def agreement_with_osqp(ours: SafetyFilterResult, osqp: SafetyFilterResult) -> dict[str, Any]:
@@ -311,12 +379,37 @@ def print_targets(targets: list[dict[str, Any]]) -> None:
         print(f"  {t['status'].upper():12s} {t['description']}: {shown}{where}")
 
 
+def print_splits(splits: list[dict[str, Any]]) -> None:
+    print(f"\nOutcome split ({SPLIT_SET}, N={splits[0]['n']}, the C kernel):")
+    headers = ["thr", "corrected", "all", "unchanged", "corrected", "mix", "needed for 30 M"]
+    rows = []
+    for s in splits:
+        rate, needed = s["actions_per_s"], s["corrected_needed_for_target"]
+        rows.append(
+            [
+                str(s["threads"]),
+                f"{s['corrected_fraction']:.3f}",
+                si(rate["all"]),
+                si(rate["unchanged"]),
+                si(rate["corrected"]),
+                si(s["mix_predicted_actions_per_s"]),
+                "unreachable" if needed is None else si(needed),
+            ]
+        )
+    print(format_table(headers, rows))
+    print(
+        "(actions/s; 'needed': the corrected envs' throughput at which the whole batch "
+        "would reach the target)"
+    )
+
+
 def build_payload(
     args: argparse.Namespace,
     ns: tuple[int, ...],
     thread_list: tuple[int, ...],
     workloads: dict[tuple[str, int], Workload],
     cases: list[dict[str, Any]],
+    splits: list[dict[str, Any]],
     started: float,
     complete: bool,
 ) -> dict[str, Any]:
@@ -367,6 +460,12 @@ def build_payload(
         "targets_note": (
             "each target is checked against the best torch case (any thread count) at its N; "
             "all cases are recorded"
+        ),
+        "outcome_split": splits,
+        "outcome_split_note": (
+            f"{SPLIT_SET} at the largest N, the C kernel: the envs it executes unchanged and "
+            "the envs it corrects, each tiled to a batch of N, timed interleaved with the "
+            "whole batch (5 rounds of 3 calls each)"
         ),
         "wall_time_s": time.perf_counter() - started,
     }
@@ -443,15 +542,25 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                     write_result(
                         RESULT_NAME,
                         build_payload(
-                            args, ns, thread_list, workloads, cases, started, complete=False
+                            args, ns, thread_list, workloads, cases, [], started, complete=False
                         ),
                     )
 
-    payload = build_payload(args, ns, thread_list, workloads, cases, started, complete=True)
+    splits: list[dict[str, Any]] = []
+    split_key = (SPLIT_SET, max(ns))
+    if "native" in args.variants and split_key in workloads:
+        for threads in thread_list:
+            set_threads(threads)
+            splits.append(outcome_split(workloads[split_key], threads))
+            log(started, f"outcome split {SPLIT_SET} N={max(ns)} thr={threads} measured")
+
+    payload = build_payload(args, ns, thread_list, workloads, cases, splits, started, complete=True)
     print()
     print_cases(cases)
     print("\nTargets:")
     print_targets(payload["targets"])
+    if splits:
+        print_splits(splits)
     if not args.no_write:
         path = write_result(RESULT_NAME, payload)
         log(started, f"wrote {path}")
