@@ -187,13 +187,15 @@ def _git(*args: str) -> str | None:
 @functools.cache
 def code_version() -> dict[str, Any]:
     """The git commit measured, the files that differ from it outside ``benchmarks/``, and a
-    digest of the library sources. Cached: call it once before measuring, so that it describes
-    the code that was imported even if the tree changes during the run."""
+    digest of the library sources (Python and the C kernel's). Cached: call it once before
+    measuring, so that it describes the code that was imported even if the tree changes
+    during the run."""
     import parallelcbf_core
 
     digest = hashlib.sha256()
     package = Path(parallelcbf_core.__file__).resolve().parent
-    for source in sorted(package.rglob("*.py")):
+    sources = [*package.rglob("*.py"), *package.rglob("*.c")]
+    for source in sorted(sources):
         digest.update(source.relative_to(package).as_posix().encode())
         digest.update(source.read_bytes())
     status = _git("status", "--porcelain", "--untracked-files=no")
