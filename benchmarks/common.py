@@ -14,7 +14,7 @@ import subprocess
 import sys
 import tempfile
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Mapping
 from contextlib import contextmanager
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -79,7 +79,7 @@ def time_call(
 
 
 def time_interleaved(
-    fns: dict[str, Callable[[], object]], *, warmup: int, rounds: int, per_round: int
+    fns: Mapping[str, Callable[[], object]], *, warmup: int, rounds: int, per_round: int
 ) -> dict[str, Timing]:
     """Time several callables side by side: ``warmup`` untimed calls of each, then ``rounds``
     rounds in which each callable in turn makes ``per_round`` timed single calls.
