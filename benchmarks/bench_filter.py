@@ -215,7 +215,7 @@ def measure(
     return record, result
 
 
-def outcome_split(workload: Workload, threads: int) -> dict[str, Any]:
+def outcome_split(workload: Workload, threads: int) -> dict[str, Any] | None:
     """Where the kernel's time goes: the envs it executes unchanged (accepted by the nominal
     check, done across SIMD lanes) and the envs it corrects (QP, exact check, maybe more
     passes or braking), each tiled to a batch of N, timed interleaved with the whole batch.
@@ -223,12 +223,15 @@ def outcome_split(workload: Workload, threads: int) -> dict[str, Any]:
     With ``f`` the corrected fraction, the whole batch takes ``(1 - f) / unchanged + f /
     corrected`` seconds per env (``mix_predicted``); ``corrected_needed_for_target`` is the
     corrected-env throughput at which the whole batch would reach the 30 M target (None
-    where the unchanged envs alone are too slow for it).
+    where the unchanged envs alone are too slow for it). None when the batch has no env of
+    one of the two kinds (at N = 1, say): there is nothing to split.
     """
     flt = make_filter("native")
     state, nominal, n = workload.state, workload.nominal, workload.n
     corrected = flt.filter_action(None, nominal, state).intervened
     fraction = float(corrected.float().mean())
+    if not 0.0 < fraction < 1.0:
+        return None
     batches = {
         "all": (state, nominal),
         "unchanged": tiled(state, nominal, (~corrected).nonzero().squeeze(1), n),
@@ -551,7 +554,11 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     if "native" in args.variants and split_key in workloads:
         for threads in thread_list:
             set_threads(threads)
-            splits.append(outcome_split(workloads[split_key], threads))
+            split = outcome_split(workloads[split_key], threads)
+            if split is None:
+                log(started, f"outcome split skipped: N={max(ns)} has no env of one kind")
+                break
+            splits.append(split)
             log(started, f"outcome split {SPLIT_SET} N={max(ns)} thr={threads} measured")
 
     payload = build_payload(args, ns, thread_list, workloads, cases, splits, started, complete=True)
