@@ -738,6 +738,412 @@ static inline INLINE void correct_env(const Consts *cp, const int d, const int m
     x->fallback_out[e] = (uint8_t)!accepted;
 }
 
+/* ---- steps 3-4 for one obstacle in the plane, QLANES corrected envs at once ----
+ * The corrected envs of consecutive blocks are queued, and their corrections run across lanes
+ * too: correct_env's passes with each branch a select, its QP (solve_box_qp and
+ * incremental_2d for the at most two rows that are not bounds of the box) with every
+ * candidate row's work done in every lane. Every operation is correct_env's, in its order, so
+ * the answers are its answers bit for bit. Rows: 0 the obstacle's hard one, 1-2 the upper
+ * walls', 3-4 the lower walls', then 5-9 the soft ones likewise. */
+#define QLANES 16
+#define QROWS 10
+
+/* Queued envs: their inputs and where their correction stands. correct_lanes takes the first
+ * QLANES (the lanes beyond count: copies of the last, whose answers are not written); the
+ * rest of the capacity holds what a pass moves on to the later stage beyond them. */
+#define QCAP (2 * QLANES)
+typedef struct {
+    int64_t env[QCAP];
+    int count;
+    float p[2][QCAP], v[2][QCAP], o[2][QCAP], ov[2][QCAP], radius[QCAP];
+    float low[2][QCAP], high[2][QCAP], nominal[2][QCAP];
+    float u_lin[2][QCAP]; /* the later stage: where its first pass linearises */
+    int real[QCAP], finite[QCAP], candidate[QCAP], at_brake[QCAP];
+} Queue;
+
+static inline INLINE void copy_lane(Queue *to, int n, const Queue *from, int l) {
+    to->env[n] = from->env[l];
+    for (int i = 0; i < 2; i++) {
+        to->p[i][n] = from->p[i][l];
+        to->v[i][n] = from->v[i][l];
+        to->o[i][n] = from->o[i][l];
+        to->ov[i][n] = from->ov[i][l];
+        to->low[i][n] = from->low[i][l];
+        to->high[i][n] = from->high[i][l];
+        to->nominal[i][n] = from->nominal[i][l];
+        to->u_lin[i][n] = from->u_lin[i][l];
+    }
+    to->radius[n] = from->radius[l];
+    to->real[n] = from->real[l];
+    to->finite[n] = from->finite[l];
+    to->candidate[n] = from->candidate[l];
+    to->at_brake[n] = from->at_brake[l];
+}
+
+/* Barrier rows (and the linearisation's parts) at one state of every lane. */
+typedef struct {
+    float h[QROWS][QLANES], rel[2][QLANES], w[2][QLANES], off[2][QLANES], gap_len[QLANES];
+} LaneRows;
+
+/* barrier_rows at the queued states (next = 0), or at their next states under u (next = 1,
+ * step()'s arithmetic), for every lane. */
+static inline INLINE void lane_rows(const Consts *c, const Queue *q, int next,
+                                    const float (*u)[QLANES], LaneRows *R) {
+#pragma GCC ivdep
+    for (int l = 0; l < QLANES; l++) {
+        float dist_sq = 0.0f, gap_sq = 0.0f;
+        for (int i = 0; i < 2; i++) {
+            float p = q->p[i][l], v = q->v[i][l], o = q->o[i][l];
+            if (next) {
+                p = p + v * c->dt + u[i][l] * c->half_dt2;
+                v = v + u[i][l] * c->dt;
+                o = o + q->ov[i][l] * c->dt;
+            }
+            float r = p - o, w = v - q->ov[i][l];
+            float off = braking_offset(r, w, c);
+            float gap = r + off;
+            dist_sq = dist_sq + r * r;
+            gap_sq = gap_sq + gap * gap;
+            R->rel[i][l] = r;
+            R->w[i][l] = w;
+            R->off[i][l] = off;
+            float to_high = q->high[i][l] - p, to_low = p - q->low[i][l];
+            R->h[1 + i][l] = to_high;
+            R->h[3 + i][l] = to_low;
+            R->h[6 + i][l] = to_high - braking_distance(max_f(v, 0.0f), c) - 1e-3f;
+            R->h[8 + i][l] = to_low - braking_distance(max_f(-v, 0.0f), c) - 1e-3f;
+        }
+        float rad = q->radius[l], gap_len = sqrtf(gap_sq);
+        R->gap_len[l] = gap_len;
+        R->h[0][l] = q->real[l] ? dist_sq - rad * rad : INFINITY;
+        R->h[5][l] = q->real[l] ? gap_len - rad - 1e-3f : INFINITY;
+    }
+}
+
+/* The QP in double, 4 lanes to a vector (GCC's vector extensions: AVX registers where the
+ * build has them, pairs of SSE2 ones otherwise; the same arithmetic either way). Comparisons
+ * give masks of all ones or zeros; select, min and max are min_d's and max_d's (a NaN in y
+ * leaves x). */
+typedef double v4d __attribute__((vector_size(32)));
+typedef int64_t v4i __attribute__((vector_size(32)));
+typedef float v4f __attribute__((vector_size(16)));
+typedef int32_t v4s __attribute__((vector_size(16)));
+
+#ifdef __AVX__
+static inline INLINE v4d select_d(v4i mask, v4d x, v4d y) {
+    return _mm256_blendv_pd(y, x, (__m256d)mask);
+}
+/* vminpd a, b is a < b ? a : b, vmaxpd a > b ? a : b */
+static inline INLINE v4d min_v(v4d x, v4d y) { return _mm256_min_pd(y, x); }
+static inline INLINE v4d max_v(v4d x, v4d y) { return _mm256_max_pd(y, x); }
+#else
+static inline INLINE v4d select_d(v4i mask, v4d x, v4d y) {
+    return (v4d)(((v4i)x & mask) | ((v4i)y & ~mask));
+}
+static inline INLINE v4d min_v(v4d x, v4d y) { return select_d(y < x, y, x); }
+static inline INLINE v4d max_v(v4d x, v4d y) { return select_d(y > x, y, x); }
+#endif
+static inline INLINE v4d abs_v(v4d x) { return (v4d)((v4i)x & INT64_MAX); }
+static inline INLINE v4d sqrt_v(v4d x) {
+#ifdef __AVX__
+    return _mm256_sqrt_pd(x);
+#else
+    return (v4d){sqrt(x[0]), sqrt(x[1]), sqrt(x[2]), sqrt(x[3])};
+#endif
+}
+static inline INLINE v4d load_f(const float *x) { /* 4 floats as doubles */
+    v4f f;
+    memcpy(&f, x, sizeof f);
+    return __builtin_convertvector(f, v4d);
+}
+static inline INLINE v4i load_flags(const int *x) { /* 4 flags (0 or 1) as masks */
+    v4s f;
+    memcpy(&f, x, sizeof f);
+    return __builtin_convertvector(f, v4i) != 0;
+}
+static inline INLINE v4d load_d(const double *x) {
+    v4d v;
+    memcpy(&v, x, sizeof v);
+    return v;
+}
+
+/* One side of incremental_2d's interval on the line: narrow() for 4 lanes. */
+static inline INLINE void narrow_v(v4i use, v4d slope, v4d need, v4d *lo, v4d *hi) {
+    v4d bound = need / slope;
+    use &= ~(abs_v(slope) <= 1e-12);
+    *lo = select_d(use & (slope > 0), max_v(*lo, bound), *lo);
+    *hi = select_d(use & ~(slope > 0), min_v(*hi, bound), *hi);
+}
+
+/* linearise at u_lin, then solve_box_qp: feasible[l] and u[l] (u0 where u0 is feasible). */
+static inline INLINE void lane_qp(const Consts *c, const Queue *q, const float (*h0)[QLANES],
+                                  const LaneRows *R, const float (*u_lin)[QLANES],
+                                  const double (*u0)[QLANES], int *feasible,
+                                  double (*u)[QLANES]) {
+    const double a = c->a64, tol = c->tol;
+    float G[2][2][QLANES], b[QROWS][QLANES]; /* G: the obstacle's rows (0 and 5) */
+    int cand[QROWS][QLANES];
+#pragma GCC ivdep
+    for (int l = 0; l < QLANES; l++) {
+        float inv_norm = 1.0f / max_f(R->gap_len[l], 1e-12f);
+        for (int i = 0; i < 2; i++) {
+            float rel = R->rel[i][l], off = R->off[i][l];
+            G[0][i][l] = c->dt2 * rel;
+            int at_reach = (off != 0.0f) && (off != -rel);
+            float slope = c->half_dt2 +
+                          (at_reach ? c->dt * (fabsf(R->w[i][l]) * c->inv_a + c->half_dt) : 0.0f);
+            G[1][i][l] = (rel + off) * inv_norm * slope;
+        }
+        for (int s = 0; s < 2; s++) { /* rows 0 and 5 */
+            const int k = 5 * s;
+            float gu = 0.0f, box_min = 0.0f;
+            for (int i = 0; i < 2; i++) {
+                gu = gu + G[s][i][l] * u_lin[i][l];
+                box_min = box_min - c->a * fabsf(G[s][i][l]);
+            }
+            float h1 = R->h[k][l];
+            float tighten = c->tighten * (1.0f + fabsf(h1));
+            b[k][l] = c->keep * h0[k][l] - h1 + tighten + gu;
+            cand[k][l] = q->real[l] & !(b[k][l] <= box_min * (1.0f + 1e-5f));
+        }
+        for (int k = 1; k < 5; k++) { /* G: -half_dt2 (upper walls) or half_dt2 on one axis */
+            const int i = (k - 1) % 2;
+            const float g = k < 3 ? -c->half_dt2 : c->half_dt2;
+            /* linearise's sums over both axes, the other axis's coefficient 0 */
+            float gu = i == 0 ? (0.0f + g * u_lin[0][l]) + 0.0f * u_lin[1][l]
+                              : (0.0f + 0.0f * u_lin[0][l]) + g * u_lin[1][l];
+            float box_min = 0.0f - c->a * fabsf(g);
+            float h1 = R->h[k][l];
+            float tighten = c->tighten * (1.0f + fabsf(h1));
+            b[k][l] = c->keep * h0[k][l] - h1 + tighten + gu;
+            cand[k][l] = !(b[k][l] <= box_min * (1.0f + 1e-5f));
+        }
+        for (int i = 0; i < 2; i++) {
+            const int k_high = 6 + i, k_low = 8 + i;
+            float p = q->p[i][l], v = q->v[i][l];
+            float target_high = c->keep * h0[k_high][l] + c->tighten * (1.0f + fabsf(R->h[k_high][l]));
+            float target_low = c->keep * h0[k_low][l] + c->tighten * (1.0f + fabsf(R->h[k_low][l]));
+            b[k_high][l] = -wall_soft_limit(c, q->high[i][l] - p - 1e-3f - target_high, v);
+            b[k_low][l] = -wall_soft_limit(c, p - q->low[i][l] - 1e-3f - target_low, -v);
+            cand[k_high][l] = !(b[k_high][l] <= -c->a * (1.0f + 1e-5f));
+            cand[k_low][l] = !(b[k_low][l] <= -c->a * (1.0f + 1e-5f));
+        }
+    }
+    /* solve_box_qp, then incremental_2d over the rows it keeps (the obstacle's, when they
+     * are not bounds of the box), in order */
+    for (int l = 0; l < QLANES; l += 4) {
+        const v4d u0x = load_d(&u0[0][l]), u0y = load_d(&u0[1][l]);
+        v4i bad = {0, 0, 0, 0}, u0_ok = ~bad;
+        v4d lo0 = -a + (v4d){0, 0, 0, 0}, lo1 = lo0, hi0 = -lo0, hi1 = hi0;
+        v4d gx[2], gy[2], rhs_n[2];
+        v4i pushed[2];
+        for (int s = 0; s < 2; s++) { /* rows 0 and 5 */
+            const int k = 5 * s;
+            const v4d r0 = load_f(&G[s][0][l]), r1 = load_f(&G[s][1][l]), rhs = load_f(&b[k][l]);
+            const v4i on = load_flags(&cand[k][l]);
+            const v4d norm_sq = 0.0 + r0 * r0 + r1 * r1;
+            const v4d box_min = 0.0 - a * abs_v(r0) - a * abs_v(r1);
+            const v4i nz0 = r0 != 0.0, nz1 = r1 != 0.0;
+            bad |= on & ~nz0 & ~nz1 & ~(rhs <= 0.0);
+            /* one nonzero: a bound on its axis */
+            const v4d along = select_d(nz1, r1, r0), bound = rhs / along;
+            const v4i one = on & (nz0 ^ nz1), up = along > 0.0;
+            lo0 = select_d(one & ~nz1 & up, max_v(lo0, bound), lo0);
+            hi0 = select_d(one & ~nz1 & ~up, min_v(hi0, bound), hi0);
+            lo1 = select_d(one & nz1 & up, max_v(lo1, bound), lo1);
+            hi1 = select_d(one & nz1 & ~up, min_v(hi1, bound), hi1);
+            /* two: normalised, unless the whole box satisfies it */
+            pushed[s] = on & nz0 & nz1 & (box_min < rhs);
+            const v4d inv = 1.0 / sqrt_v(norm_sq);
+            gx[s] = r0 * inv;
+            gy[s] = r1 * inv;
+            rhs_n[s] = rhs * inv;
+            const v4d lhs = 0.0 + gx[s] * u0x + gy[s] * u0y;
+            u0_ok &= ~(pushed[s] & ~(lhs >= rhs_n[s] - tol));
+        }
+        /* the walls' hard rows: -+half_dt2 u_i >= b; their soft rows: -+u_i >= b */
+        const double g = (double)c->half_dt2;
+        hi0 = select_d(load_flags(&cand[1][l]), min_v(hi0, load_f(&b[1][l]) / -g), hi0);
+        hi1 = select_d(load_flags(&cand[2][l]), min_v(hi1, load_f(&b[2][l]) / -g), hi1);
+        lo0 = select_d(load_flags(&cand[3][l]), max_v(lo0, load_f(&b[3][l]) / g), lo0);
+        lo1 = select_d(load_flags(&cand[4][l]), max_v(lo1, load_f(&b[4][l]) / g), lo1);
+        hi0 = select_d(load_flags(&cand[6][l]), min_v(hi0, -load_f(&b[6][l])), hi0);
+        hi1 = select_d(load_flags(&cand[7][l]), min_v(hi1, -load_f(&b[7][l])), hi1);
+        lo0 = select_d(load_flags(&cand[8][l]), max_v(lo0, load_f(&b[8][l])), lo0);
+        lo1 = select_d(load_flags(&cand[9][l]), max_v(lo1, load_f(&b[9][l])), lo1);
+        bad |= ~(lo0 <= hi0 + tol) | ~(lo1 <= hi1 + tol);
+        u0_ok &= (u0x >= lo0 - tol) & (u0x <= hi0 + tol) & (u0y >= lo1 - tol) & (u0y <= hi1 + tol);
+        v4d ux = min_v(max_v(u0x, lo0), hi0), uy = min_v(max_v(u0y, lo1), hi1);
+        v4i stuck = {0, 0, 0, 0};
+        for (int j = 0; j < 2; j++) {
+            const v4d nx = gx[j], ny = gy[j], bj = rhs_n[j];
+            const v4d violation = bj - (nx * ux + ny * uy);
+            const v4i active = pushed[j] & (violation > 0.0);
+            const v4d fx = nx * bj, fy = ny * bj, ax = -ny, ay = nx;
+            const v4d t0 = ax * (u0x - fx) + ay * (u0y - fy);
+            v4d t_lo = -INFINITY + (v4d){0, 0, 0, 0}, t_hi = -t_lo;
+            const v4i earlier = j == 1 ? pushed[0] : (v4i){0, 0, 0, 0};
+            const v4d e_slope = gx[0] * ax + gy[0] * ay;
+            const v4d e_need = rhs_n[0] - (gx[0] * fx + gy[0] * fy);
+            if (j == 1) narrow_v(earlier, e_slope, e_need, &t_lo, &t_hi);
+            const v4d box_slope[4] = {ax, ay, -ax, -ay};
+            const v4d box_need[4] = {lo0 - fx, lo1 - fy, fx - hi0, fy - hi1};
+            for (int i = 0; i < 4; i++) narrow_v(~(v4i){0, 0, 0, 0}, box_slope[i], box_need[i], &t_lo, &t_hi);
+            const v4d t = select_d(t_lo <= t_hi, min_v(max_v(t0, t_lo), t_hi), 0.5 * (t_lo + t_hi));
+            v4i fits = ~earlier | (e_slope * t >= e_need - tol);
+            for (int i = 0; i < 4; i++) fits &= box_slope[i] * t >= box_need[i] - tol;
+            stuck |= active & ~fits & ~(violation <= tol);
+            const v4i move = active & fits;
+            ux = select_d(move, fx + t * ax, ux);
+            uy = select_d(move, fy + t * ay, uy);
+        }
+        const v4i ok = ~bad & (u0_ok | ~stuck);
+        const v4d sx = select_d(u0_ok, u0x, ux), sy = select_d(u0_ok, u0y, uy);
+        for (int i = 0; i < 4; i++) {
+            feasible[l + i] = ok[i] != 0;
+            u[0][l + i] = sx[i];
+            u[1][l + i] = sy[i];
+        }
+    }
+}
+
+/* correct_env for the first QLANES queued envs, across lanes, from pass 0 (later given) or
+ * from pass 1 (the later stage: later NULL). Nearly every group of 16 has some env that needs
+ * a second QP, and a quarter of them do: after pass 0 those move on to `later`, so that the
+ * second pass runs on full lanes. Writes the outputs of the envs it finishes. */
+static inline INLINE void correct_lanes(const Consts *cp, const Batch *x, const Queue *q,
+                                        Queue *later) {
+    const Consts c = *cp;
+    float h0[QROWS][QLANES], target[2][QLANES], u_lin[2][QLANES], brake[2][QLANES];
+    float hard[QLANES], soft[QLANES];
+    double u0[2][QLANES], u[2][QLANES];
+    int done[QLANES], accepted[QLANES], candidate[QLANES], at_brake[QLANES], feasible[QLANES];
+    int moved[QLANES];
+    LaneRows R;
+    lane_rows(&c, q, 0, NULL, &R);
+    memcpy(h0, R.h, sizeof h0);
+#pragma GCC ivdep
+    for (int l = 0; l < QLANES; l++) {
+        for (int i = 0; i < 2; i++) {
+            target[i][l] = q->finite[l] ? q->nominal[i][l] : 0.0f;
+            u_lin[i][l] = later ? min_f(max_f(target[i][l], -c.a), c.a) : q->u_lin[i][l];
+            brake[i][l] = min_f(max_f(-q->v[i][l] / c.dt, -c.a), c.a);
+            u0[i][l] = (double)target[i][l];
+        }
+        done[l] = !q->finite[l];
+        candidate[l] = later ? 0 : q->candidate[l];
+        at_brake[l] = later ? 0 : q->at_brake[l];
+        accepted[l] = moved[l] = 0;
+        hard[l] = soft[l] = INFINITY;
+    }
+    lane_rows(&c, q, 1, u_lin, &R);
+    for (int pass = later ? 0 : 1; pass <= c.passes; pass++) {
+        int remaining = 0;
+#pragma GCC ivdep
+        for (int l = 0; l < QLANES; l++) { /* a verified candidate is executed */
+            int ok = 1;
+            for (int k = 0; k < QROWS; k++) ok &= R.h[k][l] >= min_f(h0[k][l], 0.0f);
+            const int now = (!done[l]) & candidate[l] & ok;
+            float lo_h = INFINITY, lo_s = INFINITY;
+            for (int k = 0; k < QROWS / 2; k++) {
+                lo_h = min_f(lo_h, R.h[k][l]);
+                lo_s = min_f(lo_s, R.h[QROWS / 2 + k][l]);
+            }
+            hard[l] = now ? lo_h : hard[l];
+            soft[l] = now ? lo_s : soft[l];
+            for (int i = 0; i < 2; i++) target[i][l] = now ? u_lin[i][l] : target[i][l];
+            accepted[l] |= now;
+            done[l] |= now;
+            remaining += !done[l];
+        }
+        if (pass == c.passes || remaining == 0) break;
+        if (later && pass == 1) { /* the rest go on in the later stage */
+            for (int l = 0; l < q->count; l++) {
+                if (done[l]) continue;
+                const int n = later->count++;
+                copy_lane(later, n, q, l);
+                for (int i = 0; i < 2; i++) later->u_lin[i][n] = u_lin[i][l];
+                later->candidate[n] = candidate[l];
+                later->at_brake[n] = at_brake[l];
+                moved[l] = 1;
+            }
+            break;
+        }
+        lane_qp(&c, q, h0, &R, u_lin, u0, feasible, u);
+#pragma GCC ivdep
+        for (int l = 0; l < QLANES; l++) {
+            const int solved = (!done[l]) & feasible[l];
+            const int to_brake = (!done[l]) & (!feasible[l]) & (!at_brake[l]);
+            for (int i = 0; i < 2; i++) {
+                float solution = min_f(max_f((float)u[i][l], -c.a), c.a);
+                u_lin[i][l] = solved ? solution : (to_brake ? brake[i][l] : u_lin[i][l]);
+            }
+            candidate[l] = solved ? 1 : (to_brake ? 0 : candidate[l]);
+            done[l] |= (!feasible[l]) & at_brake[l];
+            at_brake[l] |= to_brake;
+        }
+        lane_rows(&c, q, 1, u_lin, &R);
+    }
+    int braking = 0;
+    for (int l = 0; l < QLANES; l++) braking |= (!accepted[l]) & (!moved[l]);
+    if (braking) { /* 4. the backup */
+        lane_rows(&c, q, 1, brake, &R);
+#pragma GCC ivdep
+        for (int l = 0; l < QLANES; l++) {
+            float lo_h = INFINITY, lo_s = INFINITY;
+            for (int k = 0; k < QROWS / 2; k++) {
+                lo_h = min_f(lo_h, R.h[k][l]);
+                lo_s = min_f(lo_s, R.h[QROWS / 2 + k][l]);
+            }
+            hard[l] = accepted[l] ? hard[l] : lo_h;
+            soft[l] = accepted[l] ? soft[l] : lo_s;
+            for (int i = 0; i < 2; i++) target[i][l] = accepted[l] ? target[i][l] : brake[i][l];
+        }
+    }
+    for (int l = 0; l < q->count; l++) {
+        if (moved[l]) continue;
+        const int64_t e = q->env[l];
+        int changed = !q->finite[l];
+        for (int i = 0; i < 2; i++) {
+            x->action_out[e * 2 + i] = target[i][l];
+            changed |= target[i][l] != q->nominal[i][l];
+        }
+        x->intervened_out[e] = (uint8_t)changed;
+        x->fallback_out[e] = (uint8_t)!accepted[l];
+        x->hard_out[e] = hard[l];
+        x->soft_out[e] = soft[l];
+    }
+}
+
+/* Queues env e, lane l of its screened block (one obstacle in the plane). */
+static inline INLINE void enqueue(const Batch *x, const Block *B, int l, int64_t e, Queue *q) {
+    const int n = q->count++;
+    q->env[n] = e;
+    for (int i = 0; i < 2; i++) {
+        q->p[i][n] = B->p[i][l];
+        q->v[i][n] = B->v[i][l];
+        q->nominal[i][n] = B->u[i][l];
+        q->low[i][n] = B->low[i][l];
+        q->high[i][n] = B->high[i][l];
+        q->o[i][n] = x->obstacle_position[e * 2 + i];
+        q->ov[i][n] = x->obstacle_velocity[e * 2 + i];
+    }
+    q->radius[n] = x->obstacle_radius[e];
+    q->real[n] = x->obstacle_mask[e] != 0;
+    q->finite[n] = B->finite[l];
+}
+
+/* Corrects the first QLANES queued envs (or all, if fewer: the lanes beyond repeat the last),
+ * from pass 0 (later given) or on in the later stage; what is left moves to the front. */
+static inline INLINE void flush_queue(const Consts *c, const Batch *x, Queue *q, Queue *later) {
+    const int taken = q->count < QLANES ? q->count : QLANES, left = q->count - taken;
+    q->count = taken;
+    for (int n = taken; n < QLANES; n++) copy_lane(q, n, q, taken - 1);
+    correct_lanes(c, x, q, later);
+    for (int n = 0; n < left; n++) copy_lane(q, n, q, QLANES + n);
+    q->count = left;
+}
+
 /* Envs [start, end), LANES at a time. Inlined into one copy per D (and one for M = 1 in 2-D),
  * so that every loop over axes unrolls. Returns how many envs have an invalid state, or -2
  * without memory. */
@@ -745,6 +1151,17 @@ static inline INLINE int64_t filter_range(const Consts *c, const int d, const in
                                           const Batch *x, int64_t start, int64_t end) {
     Block *B = malloc(sizeof *B); /* ~120 KB: too much for some threads' stacks */
     if (B == NULL) return -2;
+    const int queued = d == 2 && m == 1;
+    Queue *q = NULL, *later = NULL;
+    if (queued) {
+        q = malloc(2 * sizeof *q);
+        if (q == NULL) {
+            free(B);
+            return -2;
+        }
+        later = q + 1;
+        q->count = later->count = 0;
+    }
     int64_t invalid = 0;
     for (int64_t e0 = start; e0 < end; e0 += LANES) {
         const int lanes = end - e0 < LANES ? (int)(end - e0) : LANES;
@@ -753,7 +1170,13 @@ static inline INLINE int64_t filter_range(const Consts *c, const int d, const in
             const int64_t e = e0 + l;
             invalid += !B->valid[l];
             if (!B->accepted[l]) {
-                correct_env(c, d, m, x, e, B, l);
+                if (queued) {
+                    enqueue(x, B, l, e, q);
+                    if (q->count == QLANES) flush_queue(c, x, q, later);
+                    if (later->count >= QLANES) flush_queue(c, x, later, NULL);
+                } else {
+                    correct_env(c, d, m, x, e, B, l);
+                }
                 continue;
             }
             for (int i = 0; i < d; i++) x->action_out[e * d + i] = B->u[i][l];
@@ -762,6 +1185,11 @@ static inline INLINE int64_t filter_range(const Consts *c, const int d, const in
             x->hard_out[e] = B->hard[l];
             x->soft_out[e] = B->soft[l];
         }
+    }
+    if (queued) {
+        if (q->count > 0) flush_queue(c, x, q, later);
+        while (later->count > 0) flush_queue(c, x, later, NULL);
+        free(q);
     }
     free(B);
     return invalid;
