@@ -843,6 +843,13 @@ static inline INLINE v4d select_d(v4i mask, v4d x, v4d y) {
 static inline INLINE v4d min_v(v4d x, v4d y) { return select_d(y < x, y, x); }
 static inline INLINE v4d max_v(v4d x, v4d y) { return select_d(y > x, y, x); }
 #endif
+static inline INLINE int any_v(v4i mask) { /* some lane's mask is set */
+#ifdef __AVX__
+    return _mm256_movemask_pd((__m256d)mask) != 0;
+#else
+    return (mask[0] | mask[1] | mask[2] | mask[3]) != 0;
+#endif
+}
 static inline INLINE v4d abs_v(v4d x) { return (v4d)((v4i)x & INT64_MAX); }
 static inline INLINE v4d sqrt_v(v4d x) {
 #ifdef __AVX__
@@ -946,12 +953,15 @@ static inline INLINE void lane_qp(const Consts *c, const Queue *q, const float (
             const v4i nz0 = r0 != 0.0, nz1 = r1 != 0.0;
             bad |= on & ~nz0 & ~nz1 & ~(rhs <= 0.0);
             /* one nonzero: a bound on its axis */
-            const v4d along = select_d(nz1, r1, r0), bound = rhs / along;
-            const v4i one = on & (nz0 ^ nz1), up = along > 0.0;
-            lo0 = select_d(one & ~nz1 & up, max_v(lo0, bound), lo0);
-            hi0 = select_d(one & ~nz1 & ~up, min_v(hi0, bound), hi0);
-            lo1 = select_d(one & nz1 & up, max_v(lo1, bound), lo1);
-            hi1 = select_d(one & nz1 & ~up, min_v(hi1, bound), hi1);
+            const v4i one = on & (nz0 ^ nz1);
+            if (any_v(one)) { /* the divisions only where a lane needs them, here and below */
+                const v4d along = select_d(nz1, r1, r0), bound = rhs / along;
+                const v4i up = along > 0.0;
+                lo0 = select_d(one & ~nz1 & up, max_v(lo0, bound), lo0);
+                hi0 = select_d(one & ~nz1 & ~up, min_v(hi0, bound), hi0);
+                lo1 = select_d(one & nz1 & up, max_v(lo1, bound), lo1);
+                hi1 = select_d(one & nz1 & ~up, min_v(hi1, bound), hi1);
+            }
             /* two: normalised, unless the whole box satisfies it */
             pushed[s] = on & nz0 & nz1 & (box_min < rhs);
             const v4d inv = 1.0 / sqrt_v(norm_sq);
@@ -963,10 +973,14 @@ static inline INLINE void lane_qp(const Consts *c, const Queue *q, const float (
         }
         /* the walls' hard rows: -+half_dt2 u_i >= b; their soft rows: -+u_i >= b */
         const double g = (double)c->half_dt2;
-        hi0 = select_d(load_flags(&cand[1][l]), min_v(hi0, load_f(&b[1][l]) / -g), hi0);
-        hi1 = select_d(load_flags(&cand[2][l]), min_v(hi1, load_f(&b[2][l]) / -g), hi1);
-        lo0 = select_d(load_flags(&cand[3][l]), max_v(lo0, load_f(&b[3][l]) / g), lo0);
-        lo1 = select_d(load_flags(&cand[4][l]), max_v(lo1, load_f(&b[4][l]) / g), lo1);
+        const v4i wall[4] = {load_flags(&cand[1][l]), load_flags(&cand[2][l]),
+                             load_flags(&cand[3][l]), load_flags(&cand[4][l])};
+        if (any_v(wall[0] | wall[1] | wall[2] | wall[3])) { /* near a wall */
+            hi0 = select_d(wall[0], min_v(hi0, load_f(&b[1][l]) / -g), hi0);
+            hi1 = select_d(wall[1], min_v(hi1, load_f(&b[2][l]) / -g), hi1);
+            lo0 = select_d(wall[2], max_v(lo0, load_f(&b[3][l]) / g), lo0);
+            lo1 = select_d(wall[3], max_v(lo1, load_f(&b[4][l]) / g), lo1);
+        }
         hi0 = select_d(load_flags(&cand[6][l]), min_v(hi0, -load_f(&b[6][l])), hi0);
         hi1 = select_d(load_flags(&cand[7][l]), min_v(hi1, -load_f(&b[7][l])), hi1);
         lo0 = select_d(load_flags(&cand[8][l]), max_v(lo0, load_f(&b[8][l])), lo0);
@@ -979,6 +993,7 @@ static inline INLINE void lane_qp(const Consts *c, const Queue *q, const float (
             const v4d nx = gx[j], ny = gy[j], bj = rhs_n[j];
             const v4d violation = bj - (nx * ux + ny * uy);
             const v4i active = pushed[j] & (violation > 0.0);
+            if (!any_v(active)) continue;
             const v4d fx = nx * bj, fy = ny * bj, ax = -ny, ay = nx;
             const v4d t0 = ax * (u0x - fx) + ay * (u0y - fy);
             v4d t_lo = -INFINITY + (v4d){0, 0, 0, 0}, t_hi = -t_lo;
