@@ -643,6 +643,94 @@ static inline INLINE void screen_block(const Consts *c, const int d, const int m
         B->accepted[l] = B->valid[l] & B->finite[l] & B->in_box[l] & pass[l];
 }
 
+/* screen_block for one obstacle in the plane and a whole block of envs: the same values, with
+ * only what the queued correction reads kept (it computes the rows again, across lanes). The
+ * inputs are first copied into lanes (loops that vectorise as deinterleaving loads), then
+ * screened in one loop. */
+static inline INLINE void screen_one(const Consts *c, const Batch *x, int64_t e0, Block *B) {
+    const float keep = c->keep;
+    const float *position = x->position + e0 * 2, *velocity = x->velocity + e0 * 2;
+    const float *nominal = x->nominal + e0 * 2, *obstacle = x->obstacle_position + e0 * 2;
+    const float *obstacle_velocity = x->obstacle_velocity + e0 * 2;
+    const float *radius = x->obstacle_radius + e0;
+    const uint8_t *mask = x->obstacle_mask + e0;
+    float o[2][LANES], ov[2][LANES];
+    int real[LANES];
+    for (int l = 0; l < LANES; l++)
+        for (int i = 0; i < 2; i++) {
+            B->p[i][l] = position[2 * l + i];
+            B->v[i][l] = velocity[2 * l + i];
+            B->u[i][l] = nominal[2 * l + i];
+            o[i][l] = obstacle[2 * l + i];
+            ov[i][l] = obstacle_velocity[2 * l + i];
+        }
+    if (x->arena_stride == 0)
+        for (int i = 0; i < 2; i++)
+            for (int l = 0; l < LANES; l++) {
+                B->low[i][l] = x->arena_low[i];
+                B->high[i][l] = x->arena_high[i];
+            }
+    else
+        for (int l = 0; l < LANES; l++)
+            for (int i = 0; i < 2; i++) {
+                B->low[i][l] = x->arena_low[(e0 + l) * 2 + i];
+                B->high[i][l] = x->arena_high[(e0 + l) * 2 + i];
+            }
+    for (int l = 0; l < LANES; l++) real[l] = mask[l] != 0;
+#pragma GCC ivdep
+    for (int l = 0; l < LANES; l++) {
+        uint32_t special = 0, nominal_special = 0;
+        int in_box = 1, pass = 1;
+        float dist_sq = 0.0f, gap_sq = 0.0f, dist1_sq = 0.0f, gap1_sq = 0.0f;
+        float p1[2], v1[2];
+        for (int i = 0; i < 2; i++) {
+            float p = B->p[i][l], v = B->v[i][l], u = B->u[i][l];
+            special |= is_special(p) | is_special(v) | is_special(o[i][l]) |
+                       is_special(ov[i][l]) | is_special(B->low[i][l]) |
+                       is_special(B->high[i][l]);
+            nominal_special |= is_special(u);
+            in_box &= fabsf(u) <= c->a;
+            p1[i] = p + v * c->dt + u * c->half_dt2;
+            v1[i] = v + u * c->dt;
+            float r = p - o[i][l], w = v - ov[i][l];
+            float q = r + braking_offset(r, w, c);
+            float o1 = o[i][l] + ov[i][l] * c->dt;
+            float r1 = p1[i] - o1, w1 = v1[i] - ov[i][l];
+            float q1 = r1 + braking_offset(r1, w1, c);
+            dist_sq = dist_sq + r * r;
+            gap_sq = gap_sq + q * q;
+            dist1_sq = dist1_sq + r1 * r1;
+            gap1_sq = gap1_sq + q1 * q1;
+        }
+        float rad = radius[l];
+        special |= is_special(rad) | !(rad >= 0.0f);
+        float hard = dist_sq - rad * rad, hard1 = dist1_sq - rad * rad;
+        float soft = sqrtf(gap_sq) - rad - 1e-3f, soft1 = sqrtf(gap1_sq) - rad - 1e-3f;
+        pass &= ((hard1 >= keep * hard) & (soft1 >= keep * soft)) | !real[l];
+        float lo_h = real[l] ? min_f(INFINITY, hard1) : INFINITY;
+        float lo_s = real[l] ? min_f(INFINITY, soft1) : INFINITY;
+        for (int i = 0; i < 2; i++) { /* the walls */
+            float p = B->p[i][l], v = B->v[i][l], low = B->low[i][l], high = B->high[i][l];
+            float to_high = high - p, to_low = p - low;
+            float to_high1 = high - p1[i], to_low1 = p1[i] - low;
+            float soft_high = to_high - braking_distance(max_f(v, 0.0f), c) - 1e-3f;
+            float soft_low = to_low - braking_distance(max_f(-v, 0.0f), c) - 1e-3f;
+            float soft_high1 = to_high1 - braking_distance(max_f(v1[i], 0.0f), c) - 1e-3f;
+            float soft_low1 = to_low1 - braking_distance(max_f(-v1[i], 0.0f), c) - 1e-3f;
+            pass &= (to_high1 >= keep * to_high) & (to_low1 >= keep * to_low) &
+                    (soft_high1 >= keep * soft_high) & (soft_low1 >= keep * soft_low);
+            lo_h = min_f(min_f(lo_h, to_high1), to_low1);
+            lo_s = min_f(min_f(lo_s, soft_high1), soft_low1);
+        }
+        B->valid[l] = !special;
+        B->finite[l] = !nominal_special;
+        B->in_box[l] = in_box;
+        B->hard[l] = lo_h;
+        B->soft[l] = lo_s;
+        B->accepted[l] = (!special) & (!nominal_special) & in_box & pass;
+    }
+}
+
 /* ---- steps 3-4 for env e, lane l of its screened block: its nominal was not accepted ---- */
 static inline INLINE void correct_env(const Consts *cp, const int d, const int m, const Batch *x,
                                       int64_t e, const Block *B, int l) {
@@ -1180,7 +1268,8 @@ static inline INLINE int64_t filter_range(const Consts *c, const int d, const in
     int64_t invalid = 0;
     for (int64_t e0 = start; e0 < end; e0 += LANES) {
         const int lanes = end - e0 < LANES ? (int)(end - e0) : LANES;
-        screen_block(c, d, m, x, e0, lanes, B);
+        if (queued && lanes == LANES) screen_one(c, x, e0, B);
+        else screen_block(c, d, m, x, e0, lanes, B);
         for (int l = 0; l < lanes; l++) {
             const int64_t e = e0 + l;
             invalid += !B->valid[l];
