@@ -1268,8 +1268,33 @@ static inline INLINE int64_t filter_range(const Consts *c, const int d, const in
     int64_t invalid = 0;
     for (int64_t e0 = start; e0 < end; e0 += LANES) {
         const int lanes = end - e0 < LANES ? (int)(end - e0) : LANES;
-        if (queued && lanes == LANES) screen_one(c, x, e0, B);
-        else screen_block(c, d, m, x, e0, lanes, B);
+        if (queued && lanes == LANES) {
+            screen_one(c, x, e0, B);
+            /* every env's outputs as accepted (vector stores; the corrected envs' are written
+             * again when their queue is flushed), then the rest queued without a branch each */
+            float *action = x->action_out + e0 * 2;
+            int lane_of[LANES], rejected = 0;
+            for (int l = 0; l < LANES; l++)
+                for (int i = 0; i < 2; i++) action[2 * l + i] = B->u[i][l];
+            for (int l = 0; l < LANES; l++) {
+                x->intervened_out[e0 + l] = 0;
+                x->fallback_out[e0 + l] = 0;
+                x->hard_out[e0 + l] = B->hard[l];
+                x->soft_out[e0 + l] = B->soft[l];
+                invalid += !B->valid[l];
+            }
+            for (int l = 0; l < LANES; l++) {
+                lane_of[rejected] = l;
+                rejected += !B->accepted[l];
+            }
+            for (int n = 0; n < rejected; n++) {
+                enqueue(x, B, lane_of[n], e0 + lane_of[n], q);
+                if (q->count == QLANES) flush_queue(c, x, q, later);
+                if (later->count >= QLANES) flush_queue(c, x, later, NULL);
+            }
+            continue;
+        }
+        screen_block(c, d, m, x, e0, lanes, B);
         for (int l = 0; l < lanes; l++) {
             const int64_t e = e0 + l;
             invalid += !B->valid[l];
