@@ -873,16 +873,16 @@ typedef struct {
     float h[QROWS][QLANES], rel[2][QLANES], w[2][QLANES], off[2][QLANES], gap_len[QLANES];
 } LaneRows;
 
-/* barrier_rows at the queued states (next = 0), or at their next states under u (next = 1,
- * step()'s arithmetic), for every lane. */
-static inline INLINE void lane_rows(const Consts *c, const Queue *q, int next,
-                                    const float (*u)[QLANES], LaneRows *R) {
+/* barrier_rows for every lane into h: at the queued states (u NULL), or at their next states
+ * under u (step()'s arithmetic), then with the linearisation's parts too (R). */
+static inline INLINE void lane_rows(const Consts *c, const Queue *q, const float (*u)[QLANES],
+                                    float (*h)[QLANES], LaneRows *R) {
 #pragma GCC ivdep
     for (int l = 0; l < QLANES; l++) {
         float dist_sq = 0.0f, gap_sq = 0.0f;
         for (int i = 0; i < 2; i++) {
             float p = q->p[i][l], v = q->v[i][l], o = q->o[i][l];
-            if (next) {
+            if (u) {
                 p = p + v * c->dt + u[i][l] * c->half_dt2;
                 v = v + u[i][l] * c->dt;
                 o = o + q->ov[i][l] * c->dt;
@@ -892,19 +892,21 @@ static inline INLINE void lane_rows(const Consts *c, const Queue *q, int next,
             float gap = r + off;
             dist_sq = dist_sq + r * r;
             gap_sq = gap_sq + gap * gap;
-            R->rel[i][l] = r;
-            R->w[i][l] = w;
-            R->off[i][l] = off;
+            if (R) {
+                R->rel[i][l] = r;
+                R->w[i][l] = w;
+                R->off[i][l] = off;
+            }
             float to_high = q->high[i][l] - p, to_low = p - q->low[i][l];
-            R->h[1 + i][l] = to_high;
-            R->h[3 + i][l] = to_low;
-            R->h[6 + i][l] = to_high - braking_distance(max_f(v, 0.0f), c) - 1e-3f;
-            R->h[8 + i][l] = to_low - braking_distance(max_f(-v, 0.0f), c) - 1e-3f;
+            h[1 + i][l] = to_high;
+            h[3 + i][l] = to_low;
+            h[6 + i][l] = to_high - braking_distance(max_f(v, 0.0f), c) - 1e-3f;
+            h[8 + i][l] = to_low - braking_distance(max_f(-v, 0.0f), c) - 1e-3f;
         }
         float rad = q->radius[l], gap_len = sqrtf(gap_sq);
-        R->gap_len[l] = gap_len;
-        R->h[0][l] = q->real[l] ? dist_sq - rad * rad : INFINITY;
-        R->h[5][l] = q->real[l] ? gap_len - rad - 1e-3f : INFINITY;
+        if (R) R->gap_len[l] = gap_len;
+        h[0][l] = q->real[l] ? dist_sq - rad * rad : INFINITY;
+        h[5][l] = q->real[l] ? gap_len - rad - 1e-3f : INFINITY;
     }
 }
 
@@ -951,10 +953,10 @@ static inline INLINE v4d load_f(const float *x) { /* 4 floats as doubles */
     memcpy(&f, x, sizeof f);
     return __builtin_convertvector(f, v4d);
 }
-static inline INLINE v4i load_flags(const int *x) { /* 4 flags (0 or 1) as masks */
+static inline INLINE v4i load_flags(const int *x) { /* 4 masks (0 or -1), widened */
     v4s f;
     memcpy(&f, x, sizeof f);
-    return __builtin_convertvector(f, v4i) != 0;
+    return __builtin_convertvector(f, v4i);
 }
 static inline INLINE v4d load_d(const double *x) {
     v4d v;
@@ -977,7 +979,7 @@ static inline INLINE void lane_qp(const Consts *c, const Queue *q, const float (
                                   double (*u)[QLANES]) {
     const double a = c->a64, tol = c->tol;
     float G[2][2][QLANES], b[QROWS][QLANES]; /* G: the obstacle's rows (0 and 5) */
-    int cand[QROWS][QLANES];
+    int cand[QROWS][QLANES]; /* masks: -1 where the row is one of the QP's candidates */
 #pragma GCC ivdep
     for (int l = 0; l < QLANES; l++) {
         float inv_norm = 1.0f / max_f(R->gap_len[l], 1e-12f);
@@ -999,7 +1001,7 @@ static inline INLINE void lane_qp(const Consts *c, const Queue *q, const float (
             float h1 = R->h[k][l];
             float tighten = c->tighten * (1.0f + fabsf(h1));
             b[k][l] = c->keep * h0[k][l] - h1 + tighten + gu;
-            cand[k][l] = q->real[l] & !(b[k][l] <= box_min * (1.0f + 1e-5f));
+            cand[k][l] = -(q->real[l] & !(b[k][l] <= box_min * (1.0f + 1e-5f)));
         }
         for (int k = 1; k < 5; k++) { /* G: -half_dt2 (upper walls) or half_dt2 on one axis */
             const int i = (k - 1) % 2;
@@ -1011,7 +1013,7 @@ static inline INLINE void lane_qp(const Consts *c, const Queue *q, const float (
             float h1 = R->h[k][l];
             float tighten = c->tighten * (1.0f + fabsf(h1));
             b[k][l] = c->keep * h0[k][l] - h1 + tighten + gu;
-            cand[k][l] = !(b[k][l] <= box_min * (1.0f + 1e-5f));
+            cand[k][l] = -!(b[k][l] <= box_min * (1.0f + 1e-5f));
         }
         for (int i = 0; i < 2; i++) {
             const int k_high = 6 + i, k_low = 8 + i;
@@ -1020,8 +1022,8 @@ static inline INLINE void lane_qp(const Consts *c, const Queue *q, const float (
             float target_low = c->keep * h0[k_low][l] + c->tighten * (1.0f + fabsf(R->h[k_low][l]));
             b[k_high][l] = -wall_soft_limit(c, q->high[i][l] - p - 1e-3f - target_high, v);
             b[k_low][l] = -wall_soft_limit(c, p - q->low[i][l] - 1e-3f - target_low, -v);
-            cand[k_high][l] = !(b[k_high][l] <= -c->a * (1.0f + 1e-5f));
-            cand[k_low][l] = !(b[k_low][l] <= -c->a * (1.0f + 1e-5f));
+            cand[k_high][l] = -!(b[k_high][l] <= -c->a * (1.0f + 1e-5f));
+            cand[k_low][l] = -!(b[k_low][l] <= -c->a * (1.0f + 1e-5f));
         }
     }
     /* solve_box_qp, then incremental_2d over the rows it keeps (the obstacle's, when they
@@ -1123,8 +1125,7 @@ static inline INLINE void correct_lanes(const Consts *cp, const Batch *x, const 
     int done[QLANES], accepted[QLANES], candidate[QLANES], at_brake[QLANES], feasible[QLANES];
     int moved[QLANES];
     LaneRows R;
-    lane_rows(&c, q, 0, NULL, &R);
-    memcpy(h0, R.h, sizeof h0);
+    lane_rows(&c, q, NULL, h0, NULL);
 #pragma GCC ivdep
     for (int l = 0; l < QLANES; l++) {
         for (int i = 0; i < 2; i++) {
@@ -1139,7 +1140,7 @@ static inline INLINE void correct_lanes(const Consts *cp, const Batch *x, const 
         accepted[l] = moved[l] = 0;
         hard[l] = soft[l] = INFINITY;
     }
-    lane_rows(&c, q, 1, u_lin, &R);
+    lane_rows(&c, q, u_lin, R.h, &R);
     for (int pass = later ? 0 : 1; pass <= c.passes; pass++) {
         int remaining = 0;
 #pragma GCC ivdep
@@ -1185,12 +1186,12 @@ static inline INLINE void correct_lanes(const Consts *cp, const Batch *x, const 
             done[l] |= (!feasible[l]) & at_brake[l];
             at_brake[l] |= to_brake;
         }
-        lane_rows(&c, q, 1, u_lin, &R);
+        lane_rows(&c, q, u_lin, R.h, &R);
     }
     int braking = 0;
     for (int l = 0; l < QLANES; l++) braking |= (!accepted[l]) & (!moved[l]);
     if (braking) { /* 4. the backup */
-        lane_rows(&c, q, 1, brake, &R);
+        lane_rows(&c, q, brake, R.h, &R);
 #pragma GCC ivdep
         for (int l = 0; l < QLANES; l++) {
             float lo_h = INFINITY, lo_s = INFINITY;
@@ -1203,15 +1204,15 @@ static inline INLINE void correct_lanes(const Consts *cp, const Batch *x, const 
             for (int i = 0; i < 2; i++) target[i][l] = accepted[l] ? target[i][l] : brake[i][l];
         }
     }
+    int changed[QLANES];
+    for (int l = 0; l < QLANES; l++)
+        changed[l] = (!q->finite[l]) | (target[0][l] != q->nominal[0][l]) |
+                     (target[1][l] != q->nominal[1][l]);
     for (int l = 0; l < q->count; l++) {
         if (moved[l]) continue;
         const int64_t e = q->env[l];
-        int changed = !q->finite[l];
-        for (int i = 0; i < 2; i++) {
-            x->action_out[e * 2 + i] = target[i][l];
-            changed |= target[i][l] != q->nominal[i][l];
-        }
-        x->intervened_out[e] = (uint8_t)changed;
+        for (int i = 0; i < 2; i++) x->action_out[e * 2 + i] = target[i][l];
+        x->intervened_out[e] = (uint8_t)changed[l];
         x->fallback_out[e] = (uint8_t)!accepted[l];
         x->hard_out[e] = hard[l];
         x->soft_out[e] = soft[l];
