@@ -978,8 +978,11 @@ static inline INLINE void lane_qp(const Consts *c, const Queue *q, const float (
                                   const double (*u0)[QLANES], int *feasible,
                                   double (*u)[QLANES]) {
     const double a = c->a64, tol = c->tol;
-    float G[2][2][QLANES], b[QROWS][QLANES]; /* G: the obstacle's rows (0 and 5) */
-    int cand[QROWS][QLANES]; /* masks: -1 where the row is one of the QP's candidates */
+    /* G: the obstacle's rows (0 and 5). b: -inf for a row that is not one of the QP's
+     * candidates: as a bound of the box it then bounds nothing, and an obstacle row with it
+     * is neither infeasible nor kept (the candidates' b is never -inf: -inf <= any bound). */
+    float G[2][2][QLANES], b[QROWS][QLANES];
+    int near_wall[QLANES]; /* mask: a wall's hard row is a candidate */
 #pragma GCC ivdep
     for (int l = 0; l < QLANES; l++) {
         float inv_norm = 1.0f / max_f(R->gap_len[l], 1e-12f);
@@ -1000,9 +1003,10 @@ static inline INLINE void lane_qp(const Consts *c, const Queue *q, const float (
             }
             float h1 = R->h[k][l];
             float tighten = c->tighten * (1.0f + fabsf(h1));
-            b[k][l] = c->keep * h0[k][l] - h1 + tighten + gu;
-            cand[k][l] = -(q->real[l] & !(b[k][l] <= box_min * (1.0f + 1e-5f)));
+            float row = c->keep * h0[k][l] - h1 + tighten + gu;
+            b[k][l] = q->real[l] & !(row <= box_min * (1.0f + 1e-5f)) ? row : -INFINITY;
         }
+        int near = 0;
         for (int k = 1; k < 5; k++) { /* G: -half_dt2 (upper walls) or half_dt2 on one axis */
             const int i = (k - 1) % 2;
             const float g = k < 3 ? -c->half_dt2 : c->half_dt2;
@@ -1012,18 +1016,21 @@ static inline INLINE void lane_qp(const Consts *c, const Queue *q, const float (
             float box_min = 0.0f - c->a * fabsf(g);
             float h1 = R->h[k][l];
             float tighten = c->tighten * (1.0f + fabsf(h1));
-            b[k][l] = c->keep * h0[k][l] - h1 + tighten + gu;
-            cand[k][l] = -!(b[k][l] <= box_min * (1.0f + 1e-5f));
+            float row = c->keep * h0[k][l] - h1 + tighten + gu;
+            int candidate = !(row <= box_min * (1.0f + 1e-5f));
+            b[k][l] = candidate ? row : -INFINITY;
+            near |= candidate;
         }
+        near_wall[l] = -near;
         for (int i = 0; i < 2; i++) {
             const int k_high = 6 + i, k_low = 8 + i;
             float p = q->p[i][l], v = q->v[i][l];
             float target_high = c->keep * h0[k_high][l] + c->tighten * (1.0f + fabsf(R->h[k_high][l]));
             float target_low = c->keep * h0[k_low][l] + c->tighten * (1.0f + fabsf(R->h[k_low][l]));
-            b[k_high][l] = -wall_soft_limit(c, q->high[i][l] - p - 1e-3f - target_high, v);
-            b[k_low][l] = -wall_soft_limit(c, p - q->low[i][l] - 1e-3f - target_low, -v);
-            cand[k_high][l] = -!(b[k_high][l] <= -c->a * (1.0f + 1e-5f));
-            cand[k_low][l] = -!(b[k_low][l] <= -c->a * (1.0f + 1e-5f));
+            float high = -wall_soft_limit(c, q->high[i][l] - p - 1e-3f - target_high, v);
+            float low = -wall_soft_limit(c, p - q->low[i][l] - 1e-3f - target_low, -v);
+            b[k_high][l] = !(high <= -c->a * (1.0f + 1e-5f)) ? high : -INFINITY;
+            b[k_low][l] = !(low <= -c->a * (1.0f + 1e-5f)) ? low : -INFINITY;
         }
     }
     /* solve_box_qp, then incremental_2d over the rows it keeps (the obstacle's, when they
@@ -1037,13 +1044,12 @@ static inline INLINE void lane_qp(const Consts *c, const Queue *q, const float (
         for (int s = 0; s < 2; s++) { /* rows 0 and 5 */
             const int k = 5 * s;
             const v4d r0 = load_f(&G[s][0][l]), r1 = load_f(&G[s][1][l]), rhs = load_f(&b[k][l]);
-            const v4i on = load_flags(&cand[k][l]);
             const v4d norm_sq = 0.0 + r0 * r0 + r1 * r1;
             const v4d box_min = 0.0 - a * abs_v(r0) - a * abs_v(r1);
             const v4i nz0 = r0 != 0.0, nz1 = r1 != 0.0;
-            bad |= on & ~nz0 & ~nz1 & ~(rhs <= 0.0);
+            bad |= ~nz0 & ~nz1 & ~(rhs <= 0.0);
             /* one nonzero: a bound on its axis */
-            const v4i one = on & (nz0 ^ nz1);
+            const v4i one = (nz0 ^ nz1) & (rhs > -INFINITY);
             if (any_v(one)) { /* the divisions only where a lane needs them, here and below */
                 const v4d along = select_d(nz1, r1, r0), bound = rhs / along;
                 const v4i up = along > 0.0;
@@ -1053,7 +1059,7 @@ static inline INLINE void lane_qp(const Consts *c, const Queue *q, const float (
                 hi1 = select_d(one & nz1 & ~up, min_v(hi1, bound), hi1);
             }
             /* two: normalised, unless the whole box satisfies it */
-            pushed[s] = on & nz0 & nz1 & (box_min < rhs);
+            pushed[s] = nz0 & nz1 & (box_min < rhs);
             const v4d inv = 1.0 / sqrt_v(norm_sq);
             gx[s] = r0 * inv;
             gy[s] = r1 * inv;
@@ -1063,18 +1069,16 @@ static inline INLINE void lane_qp(const Consts *c, const Queue *q, const float (
         }
         /* the walls' hard rows: -+half_dt2 u_i >= b; their soft rows: -+u_i >= b */
         const double g = (double)c->half_dt2;
-        const v4i wall[4] = {load_flags(&cand[1][l]), load_flags(&cand[2][l]),
-                             load_flags(&cand[3][l]), load_flags(&cand[4][l])};
-        if (any_v(wall[0] | wall[1] | wall[2] | wall[3])) { /* near a wall */
-            hi0 = select_d(wall[0], min_v(hi0, load_f(&b[1][l]) / -g), hi0);
-            hi1 = select_d(wall[1], min_v(hi1, load_f(&b[2][l]) / -g), hi1);
-            lo0 = select_d(wall[2], max_v(lo0, load_f(&b[3][l]) / g), lo0);
-            lo1 = select_d(wall[3], max_v(lo1, load_f(&b[4][l]) / g), lo1);
+        if (any_v(load_flags(&near_wall[l]))) {
+            hi0 = min_v(hi0, load_f(&b[1][l]) / -g);
+            hi1 = min_v(hi1, load_f(&b[2][l]) / -g);
+            lo0 = max_v(lo0, load_f(&b[3][l]) / g);
+            lo1 = max_v(lo1, load_f(&b[4][l]) / g);
         }
-        hi0 = select_d(load_flags(&cand[6][l]), min_v(hi0, -load_f(&b[6][l])), hi0);
-        hi1 = select_d(load_flags(&cand[7][l]), min_v(hi1, -load_f(&b[7][l])), hi1);
-        lo0 = select_d(load_flags(&cand[8][l]), max_v(lo0, load_f(&b[8][l])), lo0);
-        lo1 = select_d(load_flags(&cand[9][l]), max_v(lo1, load_f(&b[9][l])), lo1);
+        hi0 = min_v(hi0, -load_f(&b[6][l]));
+        hi1 = min_v(hi1, -load_f(&b[7][l]));
+        lo0 = max_v(lo0, load_f(&b[8][l]));
+        lo1 = max_v(lo1, load_f(&b[9][l]));
         bad |= ~(lo0 <= hi0 + tol) | ~(lo1 <= hi1 + tol);
         u0_ok &= (u0x >= lo0 - tol) & (u0x <= hi0 + tol) & (u0y >= lo1 - tol) & (u0y <= hi1 + tol);
         v4d ux = min_v(max_v(u0x, lo0), hi0), uy = min_v(max_v(u0y, lo1), hi1);
@@ -1104,11 +1108,10 @@ static inline INLINE void lane_qp(const Consts *c, const Queue *q, const float (
         }
         const v4i ok = ~bad & (u0_ok | ~stuck);
         const v4d sx = select_d(u0_ok, u0x, ux), sy = select_d(u0_ok, u0y, uy);
-        for (int i = 0; i < 4; i++) {
-            feasible[l + i] = ok[i] != 0;
-            u[0][l + i] = sx[i];
-            u[1][l + i] = sy[i];
-        }
+        const v4s flags = __builtin_convertvector(ok & 1, v4s);
+        memcpy(&feasible[l], &flags, sizeof flags);
+        memcpy(&u[0][l], &sx, sizeof sx);
+        memcpy(&u[1][l], &sy, sizeof sy);
     }
 }
 
@@ -1126,39 +1129,51 @@ static inline INLINE void correct_lanes(const Consts *cp, const Batch *x, const 
     int moved[QLANES];
     LaneRows R;
     lane_rows(&c, q, NULL, h0, NULL);
-#pragma GCC ivdep
-    for (int l = 0; l < QLANES; l++) {
-        for (int i = 0; i < 2; i++) {
+    /* loops of one element type each: they vectorise well */
+    for (int i = 0; i < 2; i++)
+        for (int l = 0; l < QLANES; l++) {
             target[i][l] = q->finite[l] ? q->nominal[i][l] : 0.0f;
             u_lin[i][l] = later ? min_f(max_f(target[i][l], -c.a), c.a) : q->u_lin[i][l];
             brake[i][l] = min_f(max_f(-q->v[i][l] / c.dt, -c.a), c.a);
-            u0[i][l] = (double)target[i][l];
         }
+    for (int i = 0; i < 2; i++)
+        for (int l = 0; l < QLANES; l++) u0[i][l] = (double)target[i][l];
+    int pending = 0; /* lanes not done */
+    for (int l = 0; l < QLANES; l++) {
         done[l] = !q->finite[l];
+        pending += q->finite[l];
         candidate[l] = later ? 0 : q->candidate[l];
         at_brake[l] = later ? 0 : q->at_brake[l];
         accepted[l] = moved[l] = 0;
-        hard[l] = soft[l] = INFINITY;
     }
+    for (int l = 0; l < QLANES; l++) hard[l] = soft[l] = INFINITY;
     lane_rows(&c, q, u_lin, R.h, &R);
-    for (int pass = later ? 0 : 1; pass <= c.passes; pass++) {
+    const int first = later ? 0 : 1;
+    for (int pass = first; pass <= c.passes; pass++) {
+        /* A verified candidate is executed. No lane has one at the first pass: pass 0 has
+         * no QP answer yet, and the later stage gets the lanes whose check at pass 1 failed
+         * (their rows recomputed here are the same values). */
         int remaining = 0;
+        if (pass > first) {
 #pragma GCC ivdep
-        for (int l = 0; l < QLANES; l++) { /* a verified candidate is executed */
-            int ok = 1;
-            for (int k = 0; k < QROWS; k++) ok &= R.h[k][l] >= min_f(h0[k][l], 0.0f);
-            const int now = (!done[l]) & candidate[l] & ok;
-            float lo_h = INFINITY, lo_s = INFINITY;
-            for (int k = 0; k < QROWS / 2; k++) {
-                lo_h = min_f(lo_h, R.h[k][l]);
-                lo_s = min_f(lo_s, R.h[QROWS / 2 + k][l]);
+            for (int l = 0; l < QLANES; l++) {
+                int ok = 1;
+                for (int k = 0; k < QROWS; k++) ok &= R.h[k][l] >= min_f(h0[k][l], 0.0f);
+                const int now = (!done[l]) & candidate[l] & ok;
+                float lo_h = INFINITY, lo_s = INFINITY;
+                for (int k = 0; k < QROWS / 2; k++) {
+                    lo_h = min_f(lo_h, R.h[k][l]);
+                    lo_s = min_f(lo_s, R.h[QROWS / 2 + k][l]);
+                }
+                hard[l] = now ? lo_h : hard[l];
+                soft[l] = now ? lo_s : soft[l];
+                for (int i = 0; i < 2; i++) target[i][l] = now ? u_lin[i][l] : target[i][l];
+                accepted[l] |= now;
+                done[l] |= now;
+                remaining += !done[l];
             }
-            hard[l] = now ? lo_h : hard[l];
-            soft[l] = now ? lo_s : soft[l];
-            for (int i = 0; i < 2; i++) target[i][l] = now ? u_lin[i][l] : target[i][l];
-            accepted[l] |= now;
-            done[l] |= now;
-            remaining += !done[l];
+        } else {
+            remaining = pending;
         }
         if (pass == c.passes || remaining == 0) break;
         if (later && pass == 1) { /* the rest go on in the later stage */
