@@ -948,15 +948,24 @@ static inline INLINE v4d sqrt_v(v4d x) {
     return (v4d){sqrt(x[0]), sqrt(x[1]), sqrt(x[2]), sqrt(x[3])};
 #endif
 }
+/* (GCC 12 converts vector extensions' 4 floats through memory, 2 at a time) */
 static inline INLINE v4d load_f(const float *x) { /* 4 floats as doubles */
+#ifdef __AVX__
+    return _mm256_cvtps_pd(_mm_loadu_ps(x));
+#else
     v4f f;
     memcpy(&f, x, sizeof f);
     return __builtin_convertvector(f, v4d);
+#endif
 }
 static inline INLINE v4i load_flags(const int *x) { /* 4 masks (0 or -1), widened */
+#ifdef __AVX2__
+    return (v4i)_mm256_cvtepi32_epi64(_mm_loadu_si128((const __m128i *)x));
+#else
     v4s f;
     memcpy(&f, x, sizeof f);
     return __builtin_convertvector(f, v4i);
+#endif
 }
 static inline INLINE v4d load_d(const double *x) {
     v4d v;
