@@ -449,6 +449,9 @@ typedef struct {
     int in_box[LANES];   /* ... and inside the actuator box */
     int accepted[LANES]; /* ... and passes the exact check: executed as it is */
     float hard[LANES], soft[LANES]; /* the minima at x'(u) */
+    /* screen_one's obstacle, kept for the queue */
+    float o[2][LANES], ov[2][LANES], radius[LANES];
+    int real[LANES];
 } Block;
 
 static inline INLINE uint32_t is_special(float x) { /* inf or NaN: exponent bits all ones */
@@ -654,8 +657,8 @@ static inline INLINE void screen_one(const Consts *c, const Batch *x, int64_t e0
     const float *obstacle_velocity = x->obstacle_velocity + e0 * 2;
     const float *radius = x->obstacle_radius + e0;
     const uint8_t *mask = x->obstacle_mask + e0;
-    float o[2][LANES], ov[2][LANES];
-    int real[LANES];
+    float(*o)[LANES] = B->o, (*ov)[LANES] = B->ov;
+    int *real = B->real;
     for (int l = 0; l < LANES; l++)
         for (int i = 0; i < 2; i++) {
             B->p[i][l] = position[2 * l + i];
@@ -677,6 +680,7 @@ static inline INLINE void screen_one(const Consts *c, const Batch *x, int64_t e0
                 B->high[i][l] = x->arena_high[(e0 + l) * 2 + i];
             }
     for (int l = 0; l < LANES; l++) real[l] = mask[l] != 0;
+    for (int l = 0; l < LANES; l++) B->radius[l] = radius[l];
 #pragma GCC ivdep
     for (int l = 0; l < LANES; l++) {
         uint32_t special = 0, nominal_special = 0;
@@ -1268,9 +1272,84 @@ static inline INLINE void flush_queue(const Consts *c, const Batch *x, Queue *q,
     q->count = taken;
     for (int n = taken; n < QLANES; n++) copy_lane(q, n, q, taken - 1);
     correct_lanes(c, x, q, later);
-    for (int n = 0; n < left; n++) copy_lane(q, n, q, QLANES + n);
+    if (left > 0) { /* the second half to the front, whole (the lanes past count unused) */
+        const size_t f = QLANES * sizeof(float), i32 = QLANES * sizeof(int);
+        memcpy(q->env, q->env + QLANES, QLANES * sizeof q->env[0]);
+        for (int i = 0; i < 2; i++) {
+            memcpy(q->p[i], q->p[i] + QLANES, f);
+            memcpy(q->v[i], q->v[i] + QLANES, f);
+            memcpy(q->o[i], q->o[i] + QLANES, f);
+            memcpy(q->ov[i], q->ov[i] + QLANES, f);
+            memcpy(q->low[i], q->low[i] + QLANES, f);
+            memcpy(q->high[i], q->high[i] + QLANES, f);
+            memcpy(q->nominal[i], q->nominal[i] + QLANES, f);
+            memcpy(q->u_lin[i], q->u_lin[i] + QLANES, f);
+        }
+        memcpy(q->radius, q->radius + QLANES, f);
+        memcpy(q->real, q->real + QLANES, i32);
+        memcpy(q->finite, q->finite + QLANES, i32);
+        memcpy(q->candidate, q->candidate + QLANES, i32);
+        memcpy(q->at_brake, q->at_brake + QLANES, i32);
+    }
     q->count = left;
 }
+
+#ifdef __AVX2__
+/* For each 8-bit mask, the positions of its set bits, packed first: a permutation that
+ * compresses the lanes a mask selects (filled when the library loads). */
+static int32_t compress_lanes[256][8];
+
+__attribute__((constructor)) static void fill_compress_lanes(void) {
+    for (int mask = 0; mask < 256; mask++) {
+        int n = 0;
+        for (int l = 0; l < 8; l++)
+            if (mask >> l & 1) compress_lanes[mask][n++] = l;
+        while (n < 8) compress_lanes[mask][n++] = 0;
+    }
+}
+
+/* Queues a screened block's rejected lanes, 8 at a time, with vector permutations (screen_one
+ * kept every input the queue needs in B). Up to 8 entries past count are written. */
+static inline INLINE void enqueue_block(const Block *B, int64_t e0, Queue *q) {
+    const __m256i iota = _mm256_setr_epi32(0, 1, 2, 3, 4, 5, 6, 7);
+    for (int h = 0; h < LANES; h += 8) {
+        const __m256i accepted = _mm256_loadu_si256((const __m256i *)&B->accepted[h]);
+        const int mask = _mm256_movemask_ps(
+            _mm256_castsi256_ps(_mm256_cmpeq_epi32(accepted, _mm256_setzero_si256())));
+        const __m256i order = _mm256_loadu_si256((const __m256i *)compress_lanes[mask]);
+        const int n = q->count;
+#define PACK_F(to, from) \
+    _mm256_storeu_ps(to, _mm256_permutevar8x32_ps(_mm256_loadu_ps(from), order))
+#define PACK_I(to, from)                                                                   \
+    _mm256_storeu_si256((__m256i *)(to),                                                  \
+                        _mm256_permutevar8x32_epi32(                                      \
+                            _mm256_loadu_si256((const __m256i *)(from)), order))
+        for (int i = 0; i < 2; i++) {
+            PACK_F(&q->p[i][n], &B->p[i][h]);
+            PACK_F(&q->v[i][n], &B->v[i][h]);
+            PACK_F(&q->nominal[i][n], &B->u[i][h]);
+            PACK_F(&q->low[i][n], &B->low[i][h]);
+            PACK_F(&q->high[i][n], &B->high[i][h]);
+            PACK_F(&q->o[i][n], &B->o[i][h]);
+            PACK_F(&q->ov[i][n], &B->ov[i][h]);
+        }
+        PACK_F(&q->radius[n], &B->radius[h]);
+        PACK_I(&q->real[n], &B->real[h]);
+        PACK_I(&q->finite[n], &B->finite[h]);
+#undef PACK_F
+#undef PACK_I
+        const __m256i lanes = _mm256_permutevar8x32_epi32(iota, order);
+        const __m256i base = _mm256_set1_epi64x(e0 + h);
+        _mm256_storeu_si256((__m256i *)&q->env[n],
+                            _mm256_add_epi64(base, _mm256_cvtepi32_epi64(
+                                                       _mm256_castsi256_si128(lanes))));
+        _mm256_storeu_si256((__m256i *)&q->env[n + 4],
+                            _mm256_add_epi64(base, _mm256_cvtepi32_epi64(
+                                                       _mm256_extracti128_si256(lanes, 1))));
+        q->count = n + __builtin_popcount((unsigned)mask);
+    }
+}
+#endif
 
 /* Envs [start, end), LANES at a time. Inlined into one copy per D (and one for M = 1 in 2-D),
  * so that every loop over axes unrolls. Returns how many envs have an invalid state, or -2
@@ -1298,7 +1377,6 @@ static inline INLINE int64_t filter_range(const Consts *c, const int d, const in
             /* every env's outputs as accepted (vector stores; the corrected envs' are written
              * again when their queue is flushed), then the rest queued without a branch each */
             float *action = x->action_out + e0 * 2;
-            int lane_of[LANES], rejected = 0;
             for (int l = 0; l < LANES; l++)
                 for (int i = 0; i < 2; i++) action[2 * l + i] = B->u[i][l];
             for (int l = 0; l < LANES; l++) {
@@ -1308,15 +1386,18 @@ static inline INLINE int64_t filter_range(const Consts *c, const int d, const in
                 x->soft_out[e0 + l] = B->soft[l];
                 invalid += !B->valid[l];
             }
+#ifdef __AVX2__
+            enqueue_block(B, e0, q);
+#else
+            int lane_of[LANES], rejected = 0;
             for (int l = 0; l < LANES; l++) {
                 lane_of[rejected] = l;
                 rejected += !B->accepted[l];
             }
-            for (int n = 0; n < rejected; n++) {
-                enqueue(x, B, lane_of[n], e0 + lane_of[n], q);
-                if (q->count == QLANES) flush_queue(c, x, q, later);
-                if (later->count >= QLANES) flush_queue(c, x, later, NULL);
-            }
+            for (int n = 0; n < rejected; n++) enqueue(x, B, lane_of[n], e0 + lane_of[n], q);
+#endif
+            if (q->count >= QLANES) flush_queue(c, x, q, later);
+            if (later->count >= QLANES) flush_queue(c, x, later, NULL);
             continue;
         }
         screen_block(c, d, m, x, e0, lanes, B);
