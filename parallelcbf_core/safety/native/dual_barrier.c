@@ -679,7 +679,15 @@ static inline INLINE void screen_one(const Consts *c, const Batch *x, int64_t e0
                 B->low[i][l] = x->arena_low[(e0 + l) * 2 + i];
                 B->high[i][l] = x->arena_high[(e0 + l) * 2 + i];
             }
+#ifdef __AVX2__
+    for (int l = 0; l < LANES; l += 8) { /* (GCC widens these bytes one at a time) */
+        const __m256i bytes = _mm256_cvtepu8_epi32(_mm_loadl_epi64((const __m128i *)&mask[l]));
+        const __m256i is_zero = _mm256_cmpeq_epi32(bytes, _mm256_setzero_si256());
+        _mm256_storeu_si256((__m256i *)&real[l], _mm256_andnot_si256(is_zero, _mm256_set1_epi32(1)));
+    }
+#else
     for (int l = 0; l < LANES; l++) real[l] = mask[l] != 0;
+#endif
     for (int l = 0; l < LANES; l++) B->radius[l] = radius[l];
 #pragma GCC ivdep
     for (int l = 0; l < LANES; l++) {
@@ -1379,9 +1387,9 @@ static inline INLINE int64_t filter_range(const Consts *c, const int d, const in
             float *action = x->action_out + e0 * 2;
             for (int l = 0; l < LANES; l++)
                 for (int i = 0; i < 2; i++) action[2 * l + i] = B->u[i][l];
+            memset(x->intervened_out + e0, 0, LANES);
+            memset(x->fallback_out + e0, 0, LANES);
             for (int l = 0; l < LANES; l++) {
-                x->intervened_out[e0 + l] = 0;
-                x->fallback_out[e0 + l] = 0;
                 x->hard_out[e0 + l] = B->hard[l];
                 x->soft_out[e0 + l] = B->soft[l];
                 invalid += !B->valid[l];
