@@ -1136,6 +1136,30 @@ static inline INLINE void lane_qp(const Consts *c, const Queue *q, const float (
     }
 }
 
+#ifdef __AVX2__
+/* For each 8-bit mask, the positions of its set bits, packed first: a permutation that
+ * compresses the lanes a mask selects (filled when the library loads). */
+static int32_t compress_lanes[256][8];
+
+__attribute__((constructor)) static void fill_compress_lanes(void) {
+    for (int mask = 0; mask < 256; mask++) {
+        int n = 0;
+        for (int l = 0; l < 8; l++)
+            if (mask >> l & 1) compress_lanes[mask][n++] = l;
+        while (n < 8) compress_lanes[mask][n++] = 0;
+    }
+}
+
+/* The lanes (of 8 from `from`) selected by mask, packed at `to`; 8 values are written. */
+static inline INLINE void compress_f(float *to, const float *from, __m256i order) {
+    _mm256_storeu_ps(to, _mm256_permutevar8x32_ps(_mm256_loadu_ps(from), order));
+}
+static inline INLINE void compress_i(int *to, const int *from, __m256i order) {
+    _mm256_storeu_si256((__m256i *)to, _mm256_permutevar8x32_epi32(
+                                           _mm256_loadu_si256((const __m256i *)from), order));
+}
+#endif
+
 /* correct_env for the first QLANES queued envs, across lanes, from pass 0 (later given) or
  * from pass 1 (the later stage: later NULL). Nearly every group of 16 has some env that needs
  * a second QP, and a quarter of them do: after pass 0 those move on to `later`, so that the
@@ -1198,15 +1222,42 @@ static inline INLINE void correct_lanes(const Consts *cp, const Batch *x, const 
         }
         if (pass == c.passes || remaining == 0) break;
         if (later && pass == 1) { /* the rest go on in the later stage */
+            for (int l = 0; l < QLANES; l++) moved[l] = (!done[l]) & (l < q->count);
+#ifdef __AVX2__
+            for (int h = 0; h < QLANES; h += 8) {
+                const __m256i moving = _mm256_loadu_si256((const __m256i *)&moved[h]);
+                const int mask = 0xff ^ _mm256_movemask_ps(_mm256_castsi256_ps(
+                                            _mm256_cmpeq_epi32(moving, _mm256_setzero_si256())));
+                const __m256i order = _mm256_loadu_si256((const __m256i *)compress_lanes[mask]);
+                const int n = later->count, count = __builtin_popcount((unsigned)mask);
+                for (int i = 0; i < 2; i++) {
+                    compress_f(&later->p[i][n], &q->p[i][h], order);
+                    compress_f(&later->v[i][n], &q->v[i][h], order);
+                    compress_f(&later->o[i][n], &q->o[i][h], order);
+                    compress_f(&later->ov[i][n], &q->ov[i][h], order);
+                    compress_f(&later->low[i][n], &q->low[i][h], order);
+                    compress_f(&later->high[i][n], &q->high[i][h], order);
+                    compress_f(&later->nominal[i][n], &q->nominal[i][h], order);
+                    compress_f(&later->u_lin[i][n], &u_lin[i][h], order);
+                }
+                compress_f(&later->radius[n], &q->radius[h], order);
+                compress_i(&later->real[n], &q->real[h], order);
+                compress_i(&later->finite[n], &q->finite[h], order);
+                compress_i(&later->candidate[n], &candidate[h], order);
+                compress_i(&later->at_brake[n], &at_brake[h], order);
+                for (int k = 0; k < count; k++) later->env[n + k] = q->env[h + compress_lanes[mask][k]];
+                later->count = n + count;
+            }
+#else
             for (int l = 0; l < q->count; l++) {
-                if (done[l]) continue;
+                if (!moved[l]) continue;
                 const int n = later->count++;
                 copy_lane(later, n, q, l);
                 for (int i = 0; i < 2; i++) later->u_lin[i][n] = u_lin[i][l];
                 later->candidate[n] = candidate[l];
                 later->at_brake[n] = at_brake[l];
-                moved[l] = 1;
             }
+#endif
             break;
         }
         lane_qp(&c, q, h0, &R, u_lin, u0, feasible, u);
@@ -1244,8 +1295,7 @@ static inline INLINE void correct_lanes(const Consts *cp, const Batch *x, const 
     for (int l = 0; l < QLANES; l++)
         changed[l] = (!q->finite[l]) | (target[0][l] != q->nominal[0][l]) |
                      (target[1][l] != q->nominal[1][l]);
-    for (int l = 0; l < q->count; l++) {
-        if (moved[l]) continue;
+    for (int l = 0; l < q->count; l++) { /* a moved lane's are written again, later */
         const int64_t e = q->env[l];
         for (int i = 0; i < 2; i++) x->action_out[e * 2 + i] = target[i][l];
         x->intervened_out[e] = (uint8_t)changed[l];
@@ -1303,19 +1353,6 @@ static inline INLINE void flush_queue(const Consts *c, const Batch *x, Queue *q,
 }
 
 #ifdef __AVX2__
-/* For each 8-bit mask, the positions of its set bits, packed first: a permutation that
- * compresses the lanes a mask selects (filled when the library loads). */
-static int32_t compress_lanes[256][8];
-
-__attribute__((constructor)) static void fill_compress_lanes(void) {
-    for (int mask = 0; mask < 256; mask++) {
-        int n = 0;
-        for (int l = 0; l < 8; l++)
-            if (mask >> l & 1) compress_lanes[mask][n++] = l;
-        while (n < 8) compress_lanes[mask][n++] = 0;
-    }
-}
-
 /* Queues a screened block's rejected lanes, 8 at a time, with vector permutations (screen_one
  * kept every input the queue needs in B). Up to 8 entries past count are written. */
 static inline INLINE void enqueue_block(const Block *B, int64_t e0, Queue *q) {
@@ -1326,26 +1363,18 @@ static inline INLINE void enqueue_block(const Block *B, int64_t e0, Queue *q) {
             _mm256_castsi256_ps(_mm256_cmpeq_epi32(accepted, _mm256_setzero_si256())));
         const __m256i order = _mm256_loadu_si256((const __m256i *)compress_lanes[mask]);
         const int n = q->count;
-#define PACK_F(to, from) \
-    _mm256_storeu_ps(to, _mm256_permutevar8x32_ps(_mm256_loadu_ps(from), order))
-#define PACK_I(to, from)                                                                   \
-    _mm256_storeu_si256((__m256i *)(to),                                                  \
-                        _mm256_permutevar8x32_epi32(                                      \
-                            _mm256_loadu_si256((const __m256i *)(from)), order))
         for (int i = 0; i < 2; i++) {
-            PACK_F(&q->p[i][n], &B->p[i][h]);
-            PACK_F(&q->v[i][n], &B->v[i][h]);
-            PACK_F(&q->nominal[i][n], &B->u[i][h]);
-            PACK_F(&q->low[i][n], &B->low[i][h]);
-            PACK_F(&q->high[i][n], &B->high[i][h]);
-            PACK_F(&q->o[i][n], &B->o[i][h]);
-            PACK_F(&q->ov[i][n], &B->ov[i][h]);
+            compress_f(&q->p[i][n], &B->p[i][h], order);
+            compress_f(&q->v[i][n], &B->v[i][h], order);
+            compress_f(&q->nominal[i][n], &B->u[i][h], order);
+            compress_f(&q->low[i][n], &B->low[i][h], order);
+            compress_f(&q->high[i][n], &B->high[i][h], order);
+            compress_f(&q->o[i][n], &B->o[i][h], order);
+            compress_f(&q->ov[i][n], &B->ov[i][h], order);
         }
-        PACK_F(&q->radius[n], &B->radius[h]);
-        PACK_I(&q->real[n], &B->real[h]);
-        PACK_I(&q->finite[n], &B->finite[h]);
-#undef PACK_F
-#undef PACK_I
+        compress_f(&q->radius[n], &B->radius[h], order);
+        compress_i(&q->real[n], &B->real[h], order);
+        compress_i(&q->finite[n], &B->finite[h], order);
         const __m256i lanes = _mm256_permutevar8x32_epi32(iota, order);
         const __m256i base = _mm256_set1_epi64x(e0 + h);
         _mm256_storeu_si256((__m256i *)&q->env[n],
