@@ -3,8 +3,11 @@
  * The batched torch path (dual_barrier.py) spends its time in hundreds of small sub-batch
  * tensor operations. Here steps 1-2 run for 16 envs at a time across SIMD lanes
  * (screen_block); each env whose nominal is not accepted goes on through steps 3-4 on its own
- * (correct_env), in registers; a batch is split across OpenMP threads (or by the caller, across
- * Python threads, without OpenMP). The algorithm and every float32 barrier expression are the
+ * (correct_env), in registers. With one obstacle in the plane (the case where the screen is
+ * cheapest and the corrections dominate) the screen reads whole blocks contiguously
+ * (screen_one) and the rejected envs are queued and corrected 16 at a time across lanes too
+ * (correct_lanes), with correct_env's operations, so with its answers bit for bit. A batch is
+ * split across OpenMP threads (or by the caller, across Python threads, without OpenMP). The algorithm and every float32 barrier expression are the
  * torch path's, operation for operation and in its order (compiled with -ffp-contract=off and
  * without -ffast-math), so the barrier values this kernel verifies are the ones
  * ``barriers.barrier_rows`` computes in eager torch, up to sqrt: this one is correctly
@@ -841,8 +844,9 @@ static inline INLINE void correct_env(const Consts *cp, const int d, const int m
 /* ---- steps 3-4 for one obstacle in the plane, QLANES corrected envs at once ----
  * The corrected envs of consecutive blocks are queued, and their corrections run across lanes
  * too: correct_env's passes with each branch a select, its QP (solve_box_qp and
- * incremental_2d for the at most two rows that are not bounds of the box) with every
- * candidate row's work done in every lane. Every operation is correct_env's, in its order, so
+ * incremental_2d for the at most two rows that are not bounds of the box) with each row's work
+ * done in every lane of a vector where one lane needs it. Every operation is correct_env's, in
+ * its order (the order of mins and maxes aside, which does not change them), so
  * the answers are its answers bit for bit. Rows: 0 the obstacle's hard one, 1-2 the upper
  * walls', 3-4 the lower walls', then 5-9 the soft ones likewise. */
 #define QLANES 16
@@ -850,7 +854,8 @@ static inline INLINE void correct_env(const Consts *cp, const int d, const int m
 
 /* Queued envs: their inputs and where their correction stands. correct_lanes takes the first
  * QLANES (the lanes beyond count: copies of the last, whose answers are not written); the
- * rest of the capacity holds what a pass moves on to the later stage beyond them. */
+ * rest of the capacity takes what arrives past them before the next flush (and the vector
+ * compactions' writes, up to 8 entries past count). */
 #define QCAP (2 * QLANES)
 typedef struct {
     int64_t env[QCAP];
