@@ -118,6 +118,60 @@ def test_kernel_makes_the_torch_paths_decisions(
                               slow.barriers[key][certified | braking], atol=1e-6, rtol=0)
 
 
+def _with_a_second_masked_slot(state: SafetyState) -> SafetyState:
+    """The same scenes with one more obstacle slot, masked in every env (junk far away)."""
+    n, d = state.position.shape
+    return replace(
+        state,
+        obstacle_position=torch.cat([state.obstacle_position, torch.full((n, 1, d), 50.0)], 1),
+        obstacle_velocity=torch.cat([state.obstacle_velocity, torch.ones(n, 1, d)], 1),
+        obstacle_radius=torch.cat([state.obstacle_radius, torch.full((n, 1), 0.3)], 1),
+        obstacle_mask=torch.cat([state.obstacle_mask, torch.zeros(n, 1, dtype=torch.bool)], 1),
+    )
+
+
+@needs_kernel
+@settings(max_examples=12 * SCALE, deadline=None)
+@given(
+    seed=st.integers(0, 2**31 - 1),
+    n=st.sampled_from([1, 15, 16, 17, 300, 5000]),
+    nominal=st.sampled_from(["random", "obstacle", "huge"]),
+    arena=st.sampled_from(["shared", "per_env"]),
+    masked=st.booleans(),
+    moving=st.booleans(),
+)
+def test_one_obstacle_lanes_answer_as_the_per_env_correction(
+    seed: int, n: int, nominal: str, arena: str, masked: bool, moving: bool
+) -> None:
+    """One obstacle in the plane has a path of its own in the kernel (whole blocks screened
+    from contiguous loads, the rejected envs corrected 16 at a time across lanes). The same
+    scenes with a second slot, masked everywhere, go through the per-env correction: the two
+    must give the same answers bit for bit, whatever stage of the lanes an env ends in."""
+    gen = torch.Generator().manual_seed(seed)
+    state = random_certified_states(n, 1, dim=2, generator=gen)
+    if arena == "per_env":
+        state = replace(state, arena_low=state.arena_low.expand(n, 2).clone(),
+                        arena_high=state.arena_high.expand(n, 2).clone())
+    if masked:
+        state = _with_masked_slots(state, gen)
+    if moving:
+        speed = torch.randn(state.obstacle_velocity.shape, generator=gen)
+        state = replace(state, obstacle_velocity=speed)
+    u = random_actions(state, gen) if nominal == "random" else toward_nearest_obstacle(state)
+    if nominal == "huge":
+        u = u * 1e3
+    u[::11] = float("nan")
+    cbf = DualBarrierCBF(native=True)
+    lanes = cbf.filter_action(None, u, state)
+    per_env = cbf.filter_action(None, u, _with_a_second_masked_slot(state))
+    assert bool(lanes.intervened.any())  # some envs do go through the lanes' correction
+    assert torch.equal(lanes.action, per_env.action)
+    assert torch.equal(lanes.intervened, per_env.intervened)
+    assert torch.equal(lanes.fallback, per_env.fallback)
+    for key in ("h_hard", "h_soft"):
+        assert torch.equal(lanes.barriers[key], per_env.barriers[key])
+
+
 @needs_kernel
 def test_kernel_report_is_the_next_state() -> None:
     """What the kernel reports as the next state's barriers is what the env will see."""
