@@ -1,12 +1,14 @@
 """The float32 CPU kernel of ``DualBarrierCBF``: ``dual_barrier.c``, compiled once per machine.
 
 The batched torch path is bound by the number of tensor operations it issues, not by
-arithmetic; the kernel runs the same algorithm per env in registers and is what the filter uses
-on CPU float32 by default. It is built with the system C compiler (``$CC``, else ``cc``) into
-``$PARALLELCBF_CACHE_DIR`` (default ``~/.cache/parallelcbf``), keyed by the SHA-256 of its
-source and flags, and written atomically so concurrent processes cannot see a half-written
-library. Without a compiler, or with ``PARALLELCBF_NATIVE=0``, ``available()`` is False and the
-filter stays on the torch path; ``unavailable_reason()`` says why.
+arithmetic; the kernel runs the same algorithm in registers (per env; with one obstacle in the
+plane, the corrected envs 16 at a time across vector lanes, with the same answers bit for bit)
+and is what the filter uses on CPU float32 by default. It is built with the system C compiler
+(``$CC``, else ``cc``) into ``$PARALLELCBF_CACHE_DIR`` (default ``~/.cache/parallelcbf``),
+keyed by the SHA-256 of its source and flags, and written atomically so concurrent processes
+cannot see a half-written library. Without a compiler, or with ``PARALLELCBF_NATIVE=0``,
+``available()`` is False and the filter stays on the torch path; ``unavailable_reason()`` says
+why.
 
 A batch is split across ``torch.get_num_threads()`` threads. The kernel is built with OpenMP
 where the compiler has it, and then runs on the process's OpenMP runtime: torch's own (its
