@@ -452,6 +452,7 @@ typedef struct {
     int in_box[LANES];   /* ... and inside the actuator box */
     int accepted[LANES]; /* ... and passes the exact check: executed as it is */
     float hard[LANES], soft[LANES]; /* the minima at x'(u) */
+    int live; /* screen_block: the slots in use in some env of the block (the first ones) */
     /* screen_one's obstacle, kept for the queue */
     float o[2][LANES], ov[2][LANES], radius[LANES];
     int real[LANES];
@@ -533,6 +534,7 @@ static inline INLINE void screen_block(const Consts *c, const int d, const int m
      * correct_env reads every slot's (a masked slot's count nowhere, but must be defined). */
     int live = m;
     while (live > 0 && !slot_in_use(m, x, e0, lanes, live - 1)) live--;
+    B->live = live;
     for (int slot = live; slot < m; slot++)
         for (int l = 0; l < LANES; l++) {
             B->h0[slot][l] = B->h0[half + slot][l] = INFINITY;
@@ -1310,8 +1312,10 @@ static inline INLINE void correct_lanes(const Consts *cp, const Batch *x, const 
     }
 }
 
-/* Queues env e, lane l of its screened block (one obstacle in the plane). */
-static inline INLINE void enqueue(const Batch *x, const Block *B, int l, int64_t e, Queue *q) {
+/* Queues env e, lane l of its screened block, of a batch with m slots of which only the first
+ * can be in use (in the plane). */
+static inline INLINE void enqueue(const Batch *x, const int m, const Block *B, int l, int64_t e,
+                                  Queue *q) {
     const int n = q->count++;
     q->env[n] = e;
     for (int i = 0; i < 2; i++) {
@@ -1320,11 +1324,11 @@ static inline INLINE void enqueue(const Batch *x, const Block *B, int l, int64_t
         q->nominal[i][n] = B->u[i][l];
         q->low[i][n] = B->low[i][l];
         q->high[i][n] = B->high[i][l];
-        q->o[i][n] = x->obstacle_position[e * 2 + i];
-        q->ov[i][n] = x->obstacle_velocity[e * 2 + i];
+        q->o[i][n] = x->obstacle_position[e * m * 2 + i];
+        q->ov[i][n] = x->obstacle_velocity[e * m * 2 + i];
     }
-    q->radius[n] = x->obstacle_radius[e];
-    q->real[n] = x->obstacle_mask[e] != 0;
+    q->radius[n] = x->obstacle_radius[e * m];
+    q->real[n] = x->obstacle_mask[e * m] != 0;
     q->finite[n] = B->finite[l];
 }
 
@@ -1400,7 +1404,9 @@ static inline INLINE int64_t filter_range(const Consts *c, const int d, const in
                                           const Batch *x, int64_t start, int64_t end) {
     Block *B = malloc(sizeof *B); /* ~120 KB: too much for some threads' stacks */
     if (B == NULL) return -2;
-    const int queued = d == 2 && m == 1;
+    /* In the plane, the blocks where at most the first obstacle slot is in use (one obstacle,
+     * or a scene padded to more slots) correct their envs across lanes (correct_lanes). */
+    const int queued = d == 2;
     Queue *q = NULL, *later = NULL;
     if (queued) {
         q = malloc(2 * sizeof *q);
@@ -1414,7 +1420,7 @@ static inline INLINE int64_t filter_range(const Consts *c, const int d, const in
     int64_t invalid = 0;
     for (int64_t e0 = start; e0 < end; e0 += LANES) {
         const int lanes = end - e0 < LANES ? (int)(end - e0) : LANES;
-        if (queued && lanes == LANES) {
+        if (d == 2 && m == 1 && lanes == LANES) {
             screen_one(c, x, e0, B);
             /* every env's outputs as accepted (vector stores; the corrected envs' are written
              * again when their queue is flushed), then the rest queued without a branch each */
@@ -1436,19 +1442,20 @@ static inline INLINE int64_t filter_range(const Consts *c, const int d, const in
                 lane_of[rejected] = l;
                 rejected += !B->accepted[l];
             }
-            for (int n = 0; n < rejected; n++) enqueue(x, B, lane_of[n], e0 + lane_of[n], q);
+            for (int n = 0; n < rejected; n++) enqueue(x, 1, B, lane_of[n], e0 + lane_of[n], q);
 #endif
             if (q->count >= QLANES) flush_queue(c, x, q, later);
             if (later->count >= QLANES) flush_queue(c, x, later, NULL);
             continue;
         }
         screen_block(c, d, m, x, e0, lanes, B);
+        const int in_lanes = queued && B->live <= 1;
         for (int l = 0; l < lanes; l++) {
             const int64_t e = e0 + l;
             invalid += !B->valid[l];
             if (!B->accepted[l]) {
-                if (queued) {
-                    enqueue(x, B, l, e, q);
+                if (in_lanes) {
+                    enqueue(x, m, B, l, e, q);
                     if (q->count == QLANES) flush_queue(c, x, q, later);
                     if (later->count >= QLANES) flush_queue(c, x, later, NULL);
                 } else {

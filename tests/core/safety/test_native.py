@@ -118,15 +118,16 @@ def test_kernel_makes_the_torch_paths_decisions(
                               slow.barriers[key][certified | braking], atol=1e-6, rtol=0)
 
 
-def _with_a_second_masked_slot(state: SafetyState) -> SafetyState:
-    """The same scenes with one more obstacle slot, masked in every env (junk far away)."""
+def _with_a_second_slot(state: SafetyState, in_use: bool) -> SafetyState:
+    """The same scenes with one more obstacle slot, far outside the arena: masked in every env,
+    or in use (so far that none of its rows can bind: the same answers)."""
     n, d = state.position.shape
     return replace(
         state,
         obstacle_position=torch.cat([state.obstacle_position, torch.full((n, 1, d), 50.0)], 1),
         obstacle_velocity=torch.cat([state.obstacle_velocity, torch.ones(n, 1, d)], 1),
         obstacle_radius=torch.cat([state.obstacle_radius, torch.full((n, 1), 0.3)], 1),
-        obstacle_mask=torch.cat([state.obstacle_mask, torch.zeros(n, 1, dtype=torch.bool)], 1),
+        obstacle_mask=torch.cat([state.obstacle_mask, torch.full((n, 1), in_use)], 1),
     )
 
 
@@ -143,10 +144,11 @@ def _with_a_second_masked_slot(state: SafetyState) -> SafetyState:
 def test_one_obstacle_lanes_answer_as_the_per_env_correction(
     seed: int, n: int, nominal: str, arena: str, masked: bool, moving: bool
 ) -> None:
-    """One obstacle in the plane has a path of its own in the kernel (whole blocks screened
-    from contiguous loads, the rejected envs corrected 16 at a time across lanes). The same
-    scenes with a second slot, masked everywhere, go through the per-env correction: the two
-    must give the same answers bit for bit, whatever stage of the lanes an env ends in."""
+    """In the plane, the blocks of 16 envs where at most the first obstacle slot is in use
+    correct their envs 16 at a time across lanes (one obstacle, screened by a copy of its own
+    from contiguous loads, or a scene padded to more slots); a block with a second slot in use
+    corrects each env on its own. All three must give the same answers bit for bit, whatever
+    stage of the lanes an env ends in."""
     gen = torch.Generator().manual_seed(seed)
     state = random_certified_states(n, 1, dim=2, generator=gen)
     if arena == "per_env":
@@ -162,14 +164,16 @@ def test_one_obstacle_lanes_answer_as_the_per_env_correction(
         u = u * 1e3
     u[::11] = float("nan")
     cbf = DualBarrierCBF(native=True)
-    lanes = cbf.filter_action(None, u, state)
-    per_env = cbf.filter_action(None, u, _with_a_second_masked_slot(state))
-    assert bool(lanes.intervened.any())  # some envs do go through the lanes' correction
-    assert torch.equal(lanes.action, per_env.action)
-    assert torch.equal(lanes.intervened, per_env.intervened)
-    assert torch.equal(lanes.fallback, per_env.fallback)
-    for key in ("h_hard", "h_soft"):
-        assert torch.equal(lanes.barriers[key], per_env.barriers[key])
+    one = cbf.filter_action(None, u, state)
+    padded = cbf.filter_action(None, u, _with_a_second_slot(state, in_use=False))
+    per_env = cbf.filter_action(None, u, _with_a_second_slot(state, in_use=True))
+    assert bool(one.intervened.any())  # some envs do go through the lanes' correction
+    for lanes in (one, padded):
+        assert torch.equal(lanes.action, per_env.action)
+        assert torch.equal(lanes.intervened, per_env.intervened)
+        assert torch.equal(lanes.fallback, per_env.fallback)
+        for key in ("h_hard", "h_soft"):
+            assert torch.equal(lanes.barriers[key], per_env.barriers[key])
 
 
 @needs_kernel
