@@ -1,19 +1,21 @@
 /* DualBarrierCBF.filter_action for float32 on the CPU: the whole filter in one pass.
  *
  * The batched torch path (dual_barrier.py) spends its time in hundreds of small sub-batch
- * tensor operations. Here steps 1-2 run for 16 envs at a time across SIMD lanes
- * (screen_block); each env whose nominal is not accepted goes on through steps 3-4 on its own
- * (correct_env), in registers. With one obstacle in the plane (the case where the screen is
- * cheapest and the corrections dominate) the screen reads whole blocks contiguously
- * (screen_one) and the rejected envs are queued and corrected 16 at a time across lanes too
- * (correct_lanes), with correct_env's operations, so with its answers bit for bit. A batch is
- * split across OpenMP threads (or by the caller, across Python threads, without OpenMP). The algorithm and every float32 barrier expression are the
+ * tensor operations. Here steps 1-2 run for 16 envs at a time across SIMD lanes (screen_block);
+ * each env whose nominal is not accepted goes on through steps 3-4 on its own (correct_env), in
+ * registers. With one obstacle in the plane (the case where the screen is cheapest and the
+ * corrections dominate) the screen reads whole blocks contiguously (screen_one) and the
+ * rejected envs are queued and corrected 16 at a time across lanes too (correct_lanes), with
+ * correct_env's operations, so with its answers bit for bit; so are the rejected envs of any
+ * block in the plane where only the first obstacle slot is in use (a scene padded to more
+ * slots, after screen_block). A batch is split across OpenMP threads (or by the caller, across
+ * Python threads, without OpenMP). The algorithm and every float32 barrier expression are the
  * torch path's, operation for operation and in its order (compiled with -ffp-contract=off and
  * without -ffast-math), so the barrier values this kernel verifies are the ones
- * ``barriers.barrier_rows`` computes in eager torch, up to sqrt: this one is correctly
- * rounded, torch's (MKL's, on large tensors) is within 1 ulp of it. The linearisation may
- * round differently (it only shapes the QP; its answer is verified exactly), and the QP is
- * solved in double, as ``qp.solve_box_qp`` does.
+ * ``barriers.barrier_rows`` computes in eager torch, up to sqrt: this one is correctly rounded,
+ * torch's (MKL's, on large tensors) is within 1 ulp of it. The linearisation may round
+ * differently (it only shapes the QP; its answer is verified exactly), and the QP is solved in
+ * double, as ``qp.solve_box_qp`` does.
  *
  * Per env:
  *   1. state values checked (finite, radii >= 0); current barrier rows h(x);
@@ -843,7 +845,8 @@ static inline INLINE void correct_env(const Consts *cp, const int d, const int m
     x->fallback_out[e] = (uint8_t)!accepted;
 }
 
-/* ---- steps 3-4 for one obstacle in the plane, QLANES corrected envs at once ----
+/* ---- steps 3-4 for one obstacle in the plane (or only the first slot in use), QLANES
+ * corrected envs at once ----
  * The corrected envs of consecutive blocks are queued, and their corrections run across lanes
  * too: correct_env's passes with each branch a select, its QP (solve_box_qp and
  * incremental_2d for the at most two rows that are not bounds of the box) with each row's work
@@ -1404,8 +1407,8 @@ static inline INLINE int64_t filter_range(const Consts *c, const int d, const in
                                           const Batch *x, int64_t start, int64_t end) {
     Block *B = malloc(sizeof *B); /* ~120 KB: too much for some threads' stacks */
     if (B == NULL) return -2;
-    /* In the plane, the blocks where at most the first obstacle slot is in use (one obstacle,
-     * or a scene padded to more slots) correct their envs across lanes (correct_lanes). */
+    /* In the plane, the blocks where at most the first of M >= 1 obstacle slots is in use (one
+     * obstacle, or a scene padded to more slots) correct their envs across lanes. */
     const int queued = d == 2;
     Queue *q = NULL, *later = NULL;
     if (queued) {
@@ -1449,7 +1452,7 @@ static inline INLINE int64_t filter_range(const Consts *c, const int d, const in
             continue;
         }
         screen_block(c, d, m, x, e0, lanes, B);
-        const int in_lanes = queued && B->live <= 1;
+        const int in_lanes = queued && m >= 1 && B->live <= 1; /* (M = 0: no slot to read) */
         for (int l = 0; l < lanes; l++) {
             const int64_t e = e0 + l;
             invalid += !B->valid[l];
