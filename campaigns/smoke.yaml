@@ -17,6 +17,7 @@ safety:
   native: null              # C kernels for CPU float32: null = where available
   horizon: 200              # steps kept safe around moving obstacles (state without one)
   dodge_steps: 20           # longest dodge of the backup library
+  backup_slack: 0.001       # metres a new acceptance needs above a committed backup's margin
   moving_obstacles: backup  # backup: the backup gate's guarantee; relative: the old baseline
 curriculum:
   total_attempts: 2000

@@ -31,20 +31,25 @@ The certified set
 ``x_0 = x, x_{j+1} = f(x_j, c)`` computed with the environment's own float32 dynamics
 (``dynamics.double_integrator_step``, bit for bit):
 
-* (S) static obstacles and walls: every state ``x_j``, ``0 <= j <= min(tau, k)``, is in the
-  static certified set (every braking barrier ``h_soft >= 0``, ``barriers.barrier_rows``, up
-  to the float32 rounding ``STATIC_TOL``), so braking from ``x_tau`` keeps clear of them
-  forever (the braking-box argument);
+* (S) static obstacles and walls: every state ``x_j`` the maneuver accelerates through,
+  ``1 <= j <= min(tau, k)``, is in the static certified set (every braking barrier
+  ``h_soft >= 0``, ``barriers.barrier_rows``, up to the float32 rounding ``STATIC_TOL``), so
+  braking from ``x_tau`` keeps clear of them forever (the braking-box argument). The current
+  state ``x_0``'s static safety is the static layer's invariant (braking never lowers a static
+  barrier); ``certify`` checks it beside the maneuvers;
 * (M) moving obstacles while the robot moves: for every step ``j = 1 .. min(J, k)`` (``J`` the
   step at which the robot is at rest: exactly zero velocity, which float32 braking reaches),
   the relative chord ``r_{j-1} -> r_j`` clears ``R + m + dev``, checked at its ends as
   ``|r|^2 >= (R + m + dev)^2 + |r_j - r_{j-1}|^2 / 4``; ``dev`` bounds the path's departure
-  from the chord within the step (``a sqrt(D) dt^2 / 8`` for the robot, plus ``|v_o| dt / 2``
-  if the obstacle reflects in it), so the whole continuous path clears ``R + m``;
+  from the chord within the step (``a sqrt(D) dt^2 / 8`` for the robot, plus, where the
+  obstacle reflects in it, ``2 a b / (a + b)`` per reflecting axis, ``a`` and ``b`` its travel
+  before and after the face: continuous in its position), so the whole continuous path
+  clears ``R + m``;
 * (R) at rest: the robot's rest point clears every moving obstacle's continuous polyline
   (its billiard path, exactly, in float64) by ``R + m`` from step ``J`` to step ``k``.
 
-``Cert(x, k)``: some ``c`` in ``L`` has ``Safe_c(x, k)``. The margin ``m = eps + growth k``
+``Cert(x, k)``: ``x`` is in the static certified set and some ``c`` in ``L`` has
+``Safe_c(x, k)``. The margin ``m = eps + growth k``
 (``MARGIN_EPS``, ``MARGIN_GROWTH``) shrinks by ``growth`` each step as ``k`` does, which covers
 the float32 rounding of the env's obstacle step (a few 1e-7 m, against 1e-6): the prediction
 made one step later differs from this one's by less than that.
@@ -61,6 +66,20 @@ closure) and certifies ``x_{t+1}``. By induction: from a certified start, no col
 any obstacle of the class and no exit from the arena for ``k`` steps (between samples too).
 When nothing moves, (M) and (R) are void, ``brake`` certifies every state the static filter
 keeps certified, and the filter is exactly the static one.
+
+Commitments and estimate errors
+-------------------------------
+The proof needs the next call to see the same obstacles as this one, up to ``growth``. Under
+perception noise it does not, and a state certified with zero slack by one estimate is not by
+the next: the robot can lose its backup at a distance of a fraction of a millimetre. So new
+acceptances (the nominal action, a blend, the search) need the margin ``m + s`` (``s``,
+``DualBarrierSettings.backup_slack``, 1 mm by default), and the filter remembers per env the
+maneuver that certified the state its action leads to (``GateMemory``; the tail of that
+maneuver under tail closure). Where the next call's state is exactly that state, the committed
+maneuver is re-verified first with the margin ``m`` alone. The maneuver's clearance in truth is
+the same at both calls, so while every estimate errs by less than ``s / 2`` the commitment is
+never lost and the theorem holds against the true obstacles. Without noise nothing changes but
+``m`` (a state is certified with ``m`` and new actions are accepted with ``m + s``).
 
 Outside the class: obstacles that move otherwise (noisy perception:
 ``ChanceConstrainedDualBarrierCBF``), states no maneuver certifies (obstacles faster than the
@@ -163,12 +182,25 @@ class GateInputs:
     box_width: Tensor  # (n, W, D) float64, +inf without a box
     inv_width: Tensor  # (n, W, D) float64, 1 / box_width (0 without a box)
     horizon: Tensor  # (n,) int64
-    margin: Tensor  # (n,) float64
+    margin: Tensor  # (n,) float64: the certified set's (a committed maneuver's) margin
     accel_limit: float
     dt: float
+    #: what a new acceptance or search needs above ``margin`` (``DualBarrierSettings
+    #: .backup_slack``)
+    slack: float = 0.0
+    #: (S) at a burn state: every static braking barrier at least this (-STATIC_TOL, and the
+    #: slack above it with the acceptance margin; a float32 value, as the C kernel's)
+    static_need: float = -STATIC_TOL
+
+    def robust(self) -> GateInputs:
+        """The same batch, checked with the acceptance margin ``margin + slack``."""
+        need = torch.tensor(-STATIC_TOL, dtype=torch.float32) + torch.tensor(
+            self.slack, dtype=torch.float32)
+        return replace(self, margin=self.margin + self.slack, static_need=float(need))
 
 
-def prepare(state: SafetyState, envs: Tensor, moving: Tensor, horizon: Tensor) -> GateInputs:
+def prepare(state: SafetyState, envs: Tensor, moving: Tensor, horizon: Tensor,
+            slack: float = 0.0) -> GateInputs:
     """The gate's inputs for the envs ``envs`` (indices) of ``state``; ``moving`` (N, M) from
     ``moving_slots``, ``horizon`` (N,) int64 (the state's, or the filter's default)."""
     n_all, d = state.position.shape
@@ -218,6 +250,7 @@ def prepare(state: SafetyState, envs: Tensor, moving: Tensor, horizon: Tensor) -
         margin=MARGIN_EPS + MARGIN_GROWTH * k.to(f64),
         accel_limit=float(state.accel_limit),
         dt=float(state.dt),
+        slack=float(slack),
     )
 
 
@@ -263,55 +296,82 @@ def _static_soft_min(g: GateInputs, p: Tensor, v: Tensor, rows: Tensor) -> Tenso
 @dataclass(frozen=True)
 class Verdict:
     """The checks of a set of maneuvers: ``ok`` (n, C) and ``first_violation`` (n, C), the
-    time of each one's first violation in steps from now (+inf where ``ok``)."""
+    time of each one's first violation in steps from now (+inf where ``ok``); ``threat``
+    (n, C), the moving obstacle of that violation (-1: a static one, or none), and
+    ``threat_at`` (n, C, D) the robot's position less that obstacle's then."""
 
     ok: Tensor
     first_violation: Tensor
+    threat: Tensor
+    threat_at: Tensor
 
 
 def check_maneuvers(g: GateInputs, p: Tensor, v: Tensor, t0: int, dirs: Tensor,
                     taus: Tensor) -> Verdict:
     """``Safe_c`` for the maneuvers ``(dirs[:, c], taus[:, c])`` (n, C, D) and (n, C) from the
-    states ``p, v`` (n, D) reached ``t0`` steps from now (0 or 1), within the horizon."""
+    states ``p, v`` (n, D) reached ``t0`` steps from now (0 or 1), within the horizon, with
+    the batch's ``margin``."""
     n, c = taus.shape
+    d = p.shape[1]
     ok = torch.zeros(n, c, dtype=torch.bool, device=p.device)
     first = torch.zeros(n, c, dtype=torch.float64, device=p.device)
+    threat = torch.full((n, c), -1, dtype=torch.long, device=p.device)
+    at = torch.zeros(n, c, d, dtype=torch.float64, device=p.device)
     if n == 0 or c == 0:
-        return Verdict(ok, first)
+        return Verdict(ok, first, threat, at)
     per_env = c * max(g.moving_mask.shape[1], 1) * (int(taus.max()) + 64)
     chunk = max(1, _CHUNK_ELEMENTS // per_env)
     for lo in range(0, n, chunk):
         hi = min(n, lo + chunk)
         rows = torch.arange(lo, hi, device=p.device)
-        ok[lo:hi], first[lo:hi] = _check_chunk(g, rows, p[lo:hi], v[lo:hi], t0, dirs[lo:hi],
-                                               taus[lo:hi])
-    return Verdict(ok, first)
+        ok[lo:hi], first[lo:hi], threat[lo:hi], at[lo:hi] = _check_chunk(
+            g, rows, p[lo:hi], v[lo:hi], t0, dirs[lo:hi], taus[lo:hi])
+    return Verdict(ok, first, threat, at)
 
 
-def _obstacles_at(g: GateInputs, rows: Tensor, step: int) -> tuple[Tensor, Tensor]:
-    """(n, W, D) the moving obstacles' predicted positions ``step`` steps from now, and the
-    cell per axis (it changes between two samples iff the obstacle reflected)."""
+def _obstacles_at(g: GateInputs, rows: Tensor, step: int) -> tuple[Tensor, Tensor, Tensor]:
+    """(n, W, D) the moving obstacles' predicted positions ``step`` steps from now, the cell
+    per axis (it changes between two samples iff the obstacle reflected) and the unfolded
+    coordinate (offset from the box's low face)."""
     y = g.moving_position[rows] + g.moving_velocity[rows] * (step * g.dt)
     pos, cell = fold(y, g.box_width[rows], g.inv_width[rows])
-    return pos + g.box_low[rows], cell
+    return pos + g.box_low[rows], cell, y
+
+
+def _bend(g: GateInputs, rows: Tensor, prev: tuple[Tensor, Tensor, Tensor],
+          now: tuple[Tensor, Tensor, Tensor]) -> Tensor:
+    """(n, W) how far an obstacle's path between two samples can stray from its chord
+    because it reflected in between: per reflecting axis ``2 a b / (a + b)``, ``a`` and ``b``
+    the distances travelled before and after the face (exactly the kink's distance from the
+    chord along that axis; 0 when the reflection is at either end, so it is continuous in the
+    obstacle's position), summed over the axes."""
+    _, cell0, y0 = prev
+    _, cell1, y1 = now
+    crossed = cell1 != cell0
+    face = g.box_width[rows] * torch.maximum(cell0, cell1)
+    a, b = (face - y0).abs(), (y1 - face).abs()
+    total = a + b
+    bend = torch.where(crossed & (total > 0), 2.0 * a * b / torch.where(
+        total > 0, total, torch.ones_like(total)), torch.zeros_like(total))
+    out = bend[..., 0]
+    for i in range(1, bend.shape[-1]):
+        out = out + bend[..., i]
+    return out
 
 
 def _chord_clear(g: GateInputs, rows: Tensor, r_prev: Tensor, r_now: Tensor,
-                 bounced: Tensor) -> Tensor:
-    """(n, c) whether the step between relative positions ``r_prev`` and ``r_now``
-    (n, c, W, D) clears every moving obstacle, between the samples too (check (M));
-    ``bounced`` (n, W): the obstacle reflected within the step."""
+                 bend: Tensor) -> Tensor:
+    """(n, c, W) whether the step between relative positions ``r_prev`` and ``r_now``
+    (n, c, W, D) clears each moving obstacle, between the samples too (check (M)); padding
+    slots clear; ``bend`` (n, W): how far the obstacle strays from its chord (``_bend``)."""
     d = int(r_now.shape[-1])
     a, dt = g.accel_limit, g.dt
-    vel = g.moving_velocity[rows]
-    speed = torch.sqrt((vel * vel).sum(-1))
-    dev = a * math.sqrt(d) * dt * dt / 8.0 + torch.where(bounced, speed * (0.5 * dt),
-                                                   torch.zeros_like(speed))
+    dev = a * math.sqrt(d) * dt * dt / 8.0 + bend
     reach = g.moving_radius[rows] + g.margin[rows].unsqueeze(1) + dev  # (n, W)
     need = (reach * reach).unsqueeze(1) + 0.25 * ((r_now - r_prev) ** 2).sum(-1)
     clear = ((r_prev * r_prev).sum(-1) >= need) & ((r_now * r_now).sum(-1) >= need)
-    ok: Tensor = (clear | ~g.moving_mask[rows].unsqueeze(1)).all(-1)
-    return ok
+    each: Tensor = clear | ~g.moving_mask[rows].unsqueeze(1)
+    return each
 
 
 def moving_hard_next(g: GateInputs, action: Tensor) -> Tensor:
@@ -320,7 +380,7 @@ def moving_hard_next(g: GateInputs, action: Tensor) -> Tensor:
     n = action.shape[0]
     rows = torch.arange(n, device=action.device)
     p1, _ = double_integrator_step(g.position, g.velocity, action, g.dt)
-    o1, _ = _obstacles_at(g, rows, 1)
+    o1 = _obstacles_at(g, rows, 1)[0]
     r = p1.to(torch.float64).unsqueeze(1) - o1
     hard = (r * r).sum(-1) - g.moving_radius**2
     hard = torch.where(g.moving_mask, hard, torch.full_like(hard, torch.inf))
@@ -334,15 +394,14 @@ def first_step_clear(g: GateInputs, action: Tensor) -> Tensor:
     n = action.shape[0]
     rows = torch.arange(n, device=action.device)
     p1, _ = double_integrator_step(g.position, g.velocity, action, g.dt)
-    o0, cell0 = _obstacles_at(g, rows, 0)
-    o1, cell1 = _obstacles_at(g, rows, 1)
-    r0 = (g.position.to(torch.float64).unsqueeze(1) - o0).unsqueeze(1)
-    r1 = (p1.to(torch.float64).unsqueeze(1) - o1).unsqueeze(1)
-    return _chord_clear(g, rows, r0, r1, (cell1 != cell0).any(-1)).squeeze(1)
+    at0, at1 = _obstacles_at(g, rows, 0), _obstacles_at(g, rows, 1)
+    r0 = (g.position.to(torch.float64).unsqueeze(1) - at0[0]).unsqueeze(1)
+    r1 = (p1.to(torch.float64).unsqueeze(1) - at1[0]).unsqueeze(1)
+    return _chord_clear(g, rows, r0, r1, _bend(g, rows, at0, at1)).all(-1).squeeze(1)
 
 
 def _check_chunk(g: GateInputs, rows: Tensor, p0: Tensor, v0: Tensor, t0: int, dirs: Tensor,
-                 taus: Tensor) -> tuple[Tensor, Tensor]:
+                 taus: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
     n, c = taus.shape
     d = p0.shape[1]
     a, dt = g.accel_limit, g.dt
@@ -351,20 +410,29 @@ def _check_chunk(g: GateInputs, rows: Tensor, p0: Tensor, v0: Tensor, t0: int, d
     env = rows.unsqueeze(1).expand(n, c)
     p = p0.unsqueeze(1).expand(n, c, d).contiguous()
     v = v0.unsqueeze(1).expand(n, c, d).contiguous()
-    # (S) at j = 0
-    first = torch.where(_static_soft_min(g, p, v, env) < -STATIC_TOL,
-                        torch.full((n, c), float(t0), dtype=f64, device=p0.device),
-                        torch.full((n, c), torch.inf, dtype=f64, device=p0.device))
+    threat = torch.full((n, c), -1, dtype=torch.long, device=p0.device)
+    at = torch.zeros(n, c, d, dtype=f64, device=p0.device)
+    # (S) from j = 1: the current state's static safety is the static layer's (certify
+    # checks it), which keeps a commitment from being lost to noise on a static obstacle
+    first = torch.full((n, c), torch.inf, dtype=f64, device=p0.device)
     accel = dirs * a
-    o_prev, cell_prev = _obstacles_at(g, rows, t0)
-    r_prev = p.unsqueeze(2).to(f64) - o_prev.unsqueeze(1)  # (n, c, W, D)
+    sample_prev = _obstacles_at(g, rows, t0)
+    r_prev = p.unsqueeze(2).to(f64) - sample_prev[0].unsqueeze(1)  # (n, c, W, D)
+
+    def rest_phase(which: Tensor, start: float) -> None:
+        nonlocal first, threat, at
+        t_rest, w_rest, at_rest = _rest_first_violation(g, rows, p, start, which)
+        earlier = which & (t_rest < first)
+        first = torch.where(earlier, t_rest, first)
+        threat = torch.where(earlier, w_rest, threat)
+        at = torch.where(earlier.unsqueeze(-1), at_rest, at)
+
     # at rest from the start (J = 0): straight to the rest phase, which is then checked as
     # the same polyline a longer maneuver reaching this state would have had checked
     moving = ~((taus == 0) & (v0 == 0).all(-1).unsqueeze(1))
     still = ~moving & torch.isinf(first)
     if bool(still.any()):
-        rest = _rest_first_violation(g, rows, p, float(t0), still)
-        first = torch.where(still, torch.minimum(first, rest), first)
+        rest_phase(still, float(t0))
     j = 0
     while True:
         j += 1
@@ -373,31 +441,38 @@ def _check_chunk(g: GateInputs, rows: Tensor, p0: Tensor, v0: Tensor, t0: int, d
             break
         u = torch.where((j <= taus).unsqueeze(-1), accel, braking_action(v, a, dt))
         p, v = double_integrator_step(p, v, u, dt)
-        o_now, cell_now = _obstacles_at(g, rows, t0 + j)
-        r_now = p.unsqueeze(2).to(f64) - o_now.unsqueeze(1)
-        fail = ~_chord_clear(g, rows, r_prev, r_now, (cell_now != cell_prev).any(-1))
+        sample_now = _obstacles_at(g, rows, t0 + j)
+        r_now = p.unsqueeze(2).to(f64) - sample_now[0].unsqueeze(1)
+        clear = _chord_clear(g, rows, r_prev, r_now, _bend(g, rows, sample_prev, sample_now))
+        chord_fail = ~clear.all(-1)
         burning = (j <= taus) & live  # (S) at the burn states
+        fail = chord_fail.clone()
         if bool(burning.any()):
             idx = burning.nonzero(as_tuple=True)
             soft_fail = torch.zeros_like(live)
-            soft_fail[idx] = _static_soft_min(g, p[idx], v[idx], env[idx]) < -STATIC_TOL
+            soft_fail[idx] = _static_soft_min(g, p[idx], v[idx], env[idx]) < g.static_need
             fail = fail | soft_fail
         fail = fail & live
         first = torch.where(fail, torch.full_like(first, float(t0 + j)), first)
+        by_chord = fail & chord_fail  # the first obstacle whose chord fails names the threat
+        which = (~clear).to(torch.int8).argmax(-1)
+        threat = torch.where(by_chord, which, threat)
+        at = torch.where(by_chord.unsqueeze(-1), torch.gather(
+            r_now, 2, which.view(n, c, 1, 1).expand(n, c, 1, d)).squeeze(2), at)
         stopped = live & ~fail & (v == 0).all(-1) & (j >= taus)
         if bool(stopped.any()):  # (R) from here to the horizon
-            rest = _rest_first_violation(g, rows, p, float(t0 + j), stopped)
-            first = torch.where(stopped, torch.minimum(first, rest), first)
+            rest_phase(stopped, float(t0 + j))
         moving = moving & ~stopped
-        r_prev, cell_prev = r_now, cell_now
-    return torch.isinf(first), first
+        r_prev, sample_prev = r_now, sample_now
+    return torch.isinf(first), first, threat, at
 
 
 def _rest_first_violation(g: GateInputs, rows: Tensor, p_rest: Tensor, start: float,
-                          which: Tensor) -> Tensor:
+                          which: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     """(n, c) the first time (steps from now) in ``[start, horizon]`` at which a moving
     obstacle's polyline comes within ``R + m`` of the rest point ``p_rest`` (n, c, D); +inf if
-    never (or where ``which`` is False)."""
+    never (or where ``which`` is False); with the obstacle (-1: none) and the rest point less
+    its position then."""
     n, c, d = p_rest.shape
     f64 = torch.float64
     dt = g.dt
@@ -439,7 +514,14 @@ def _rest_first_violation(g: GateInputs, rows: Tensor, p_rest: Tensor, start: fl
     real = seg.unsqueeze(1) & w_mask.view(n, 1, -1, 1) & which.view(n, c, 1, 1)
     hit = real & (hit_s <= length.unsqueeze(1))
     t_hit = torch.where(hit, lo_t.unsqueeze(1) + hit_s, torch.full_like(hit_s, torch.inf))
-    return t_hit.amin(-1).amin(-1) / dt
+    flat = t_hit.reshape(n, c, -1)  # (W, S+1) in obstacle order, segments in time order
+    best, where = flat.min(-1)
+    segments = t_hit.shape[-1]
+    threat = torch.where(torch.isinf(best), torch.full_like(where, -1), where // segments)
+    q_at = q.reshape(n, c, -1, d) - (seg_vel.unsqueeze(1).expand(n, c, -1, -1, d).reshape(
+        n, c, -1, d) * torch.where(torch.isinf(hit_s), 0.0, hit_s).reshape(n, c, -1, 1))
+    at = torch.gather(q_at, 2, where.view(n, c, 1, 1).expand(n, c, 1, d)).squeeze(2)
+    return best / dt, threat, at
 
 
 def _breakpoints(pos0: Tensor, vel: Tensor, width: Tensor, inv_width: Tensor, t_start: float,
@@ -466,6 +548,26 @@ def _breakpoints(pos0: Tensor, vel: Tensor, width: Tensor, inv_width: Tensor, t_
     valid = finite.unsqueeze(-1) & (times > t_start) & (times < end.view(n, 1, 1, 1))
     times = torch.where(valid, times, torch.full_like(times, torch.inf))
     return torch.sort(times.reshape(n, w, d * count), dim=-1).values
+
+
+@dataclass(frozen=True)
+class GateMemory:
+    """What the gate committed to at a call, for the next one (the torch path's): per env the
+    maneuver (library index, -1: none) and the state the executed action leads to."""
+
+    hint: Tensor  # (N,) int64
+    position: Tensor  # (N, D)
+    velocity: Tensor  # (N, D)
+    horizon: Tensor  # (N,) int64: the next call's horizon
+
+    def hint_for(self, state: SafetyState, horizon: Tensor) -> Tensor | None:
+        """(N,) the commitments that apply to ``state`` (-1 elsewhere): where it is exactly
+        the state the last call's action led to; None for a batch of another size."""
+        if self.hint.shape[0] != state.num_envs or self.position.shape != state.position.shape:
+            return None
+        same = ((state.position == self.position).all(1)
+                & (state.velocity == self.velocity).all(1) & (horizon == self.horizon))
+        return torch.where(same, self.hint, torch.full_like(self.hint, -1))
 
 
 @dataclass(frozen=True)
@@ -503,6 +605,9 @@ class GateResult:
     fallback: Tensor  # (n,) bool
     #: no maneuver certified the state: outside the class, best effort
     uncertified: Tensor  # (n,) bool
+    #: the maneuver committed to for the next step (index into the library, -1: none): the
+    #: one that certified the state the action leads to
+    commit: Tensor  # (n,) int64
 
 
 def search_order(g: GateInputs, lib: Library, u_static: Tensor) -> Tensor:
@@ -517,80 +622,152 @@ def search_order(g: GateInputs, lib: Library, u_static: Tensor) -> Tensor:
     return rank[:, lib.group] * (lib.dodge_steps + 1) + lib.taus
 
 
-def backup_gate(g: GateInputs, u_static: Tensor, lib: Library) -> GateResult:
+def first_safe(g: GateInputs, p: Tensor, v: Tensor, t0: int, lib: Library) -> Tensor:
+    """(n,) the first maneuver (library index) safe from ``p, v`` (``t0`` steps from now), or
+    -1: ``brake``; else, where brake fails later than now, the dodges, the longest first,
+    directions ranked by how far they lead from the obstacle brake ran into (at the time it
+    did); ties by index (as the C kernel's ``first_safe``, whose pruning skips only maneuvers
+    that fail)."""
+    n, d = p.shape
+    c = lib.taus.shape[0]
+    found = torch.full((n,), -1, dtype=torch.long, device=p.device)
+    brake = check_maneuvers(g, p, v, t0, lib.dirs[:1].expand(n, 1, d), lib.taus[:1].expand(n, 1))
+    found[brake.ok[:, 0]] = 0
+    rest = (~brake.ok[:, 0] & (brake.first_violation[:, 0] > t0)).nonzero().squeeze(1)
+    if rest.numel() == 0:
+        return found
+    base = directions(d, device=p.device)  # (K, D)
+    k = base.shape[0]
+    at = brake.threat_at[rest, 0].to(torch.float32)  # (r, D)
+    named = (brake.threat[rest, 0] >= 0).unsqueeze(-1)
+    terms = torch.where(named.unsqueeze(1), base.unsqueeze(0) * at.unsqueeze(1),
+                        torch.zeros(1, 1, 1, device=p.device))  # (r, K, D)
+    score = terms[..., 0]
+    for i in range(1, d):
+        score = score + terms[..., i]
+    score = score / torch.sqrt((base * base).sum(-1))
+    rank = torch.argsort(torch.argsort(-score, dim=1, stable=True), dim=1)  # (r, K)
+    ver = check_maneuvers(_rows(g, rest), p[rest], v[rest], t0, lib.dirs[1:].expand(
+        rest.numel(), c - 1, d), lib.taus[1:].expand(rest.numel(), c - 1))
+    taus, groups = lib.taus[1:], lib.group[1:] - 1  # (C - 1,)
+    key = (lib.dodge_steps - taus).unsqueeze(0) * k + torch.gather(
+        rank, 1, groups.unsqueeze(0).expand(rest.numel(), -1))
+    big = torch.iinfo(torch.long).max
+    pick = torch.where(ver.ok, key, torch.full_like(key, big)).argmin(1)
+    found[rest] = torch.where(ver.ok.any(1), pick + 1, found[rest])
+    return found
+
+
+def backup_gate(g: GateInputs, u_static: Tensor, lib: Library,
+                hint: Tensor | None = None) -> GateResult:
     """The filter's decision around moving obstacles (module doc), given the static layer's
-    action ``u_static`` (n, D), in the actuator box."""
+    action ``u_static`` (n, D), in the actuator box, and ``hint`` (n,), the maneuver the last
+    call committed to where this call continues it exactly (-1 elsewhere; None: none).
+
+    New acceptances and searches use the margin plus ``g.slack``; the committed maneuver is
+    re-verified with the margin alone (its clearance in truth does not change from step to
+    step, so an estimate that errs by less than half the slack cannot lose it)."""
     n, d = u_static.shape
     device = u_static.device
     a, dt = g.accel_limit, g.dt
     c = lib.taus.shape[0]
-    all_dirs, all_taus = lib.dirs.expand(n, c, d), lib.taus.expand(n, c)
-
+    robust = g.robust()
     p1, v1 = double_integrator_step(g.position, g.velocity, u_static, dt)
-    accept = first_step_clear(g, u_static)
-    if bool(accept.any()):
-        idx = accept.nonzero().squeeze(1)
-        accept[idx] = any_safe(_rows(g, idx), p1[idx], v1[idx], 1, lib)
+    commit = torch.full((n,), -1, dtype=torch.long, device=device)
+    clear = first_step_clear(robust, u_static)
+    if bool(clear.any()):
+        idx = clear.nonzero().squeeze(1)
+        commit[idx] = first_safe(_rows(robust, idx), p1[idx], v1[idx], 1, lib)
     action = u_static.clone()
-    changed = ~accept
+    changed = commit < 0
     fallback = torch.zeros(n, dtype=torch.bool, device=device)
     uncertified = torch.zeros_like(fallback)
     todo = changed.nonzero().squeeze(1)
     if todo.numel() == 0:
-        return GateResult(action, changed, fallback, uncertified)
+        return GateResult(action, changed, fallback, uncertified, commit)
 
-    sub = _rows(g, todo)
-    ver0 = check_maneuvers(sub, sub.position, sub.velocity, 0, all_dirs[todo], all_taus[todo])
-    key = search_order(sub, lib, u_static[todo])
-    found = ver0.ok.any(1)
+    sub, sub_robust = _rows(g, todo), _rows(robust, todo)
+    m = todo.numel()
     big = torch.iinfo(torch.long).max
-    pick_ok = torch.where(ver0.ok, key, torch.full_like(key, big)).argmin(1)
-    # best effort: the latest first violation, ties by the search order
-    latest = ver0.first_violation.amax(1, keepdim=True)
-    pick_best = torch.where(ver0.first_violation == latest, key,
-                            torch.full_like(key, big)).argmin(1)
-    pick = torch.where(found, pick_ok, pick_best)
+    pick = torch.zeros(m, dtype=torch.long, device=device)
+    found = torch.zeros(m, dtype=torch.bool, device=device)
+    # 1. the committed maneuver, re-verified with the margin alone
+    if hint is not None:
+        h = hint[todo]
+        has = (h >= 0).nonzero().squeeze(1)
+        if has.numel():
+            ver = check_maneuvers(_rows(sub, has), sub.position[has], sub.velocity[has], 0,
+                                  lib.dirs[h[has]].unsqueeze(1), lib.taus[h[has]].unsqueeze(1))
+            ok = ver.ok[:, 0]
+            found[has[ok]] = True
+            pick[has[ok]] = h[has[ok]]
+    # 2. the search with the acceptance margin, then with the margin alone
+    key = search_order(sub, lib, u_static[todo])
+    all_dirs, all_taus = lib.dirs.expand(m, c, d), lib.taus.expand(m, c)
+    latest_first = torch.zeros(m, c, dtype=torch.float64, device=device)
+    for checked in (sub_robust, sub):
+        left = (~found).nonzero().squeeze(1)
+        if left.numel() == 0:
+            break
+        ver = check_maneuvers(_rows(checked, left), checked.position[left],
+                              checked.velocity[left], 0, all_dirs[left], all_taus[left])
+        any_ok = ver.ok.any(1)
+        pick[left] = torch.where(any_ok, torch.where(ver.ok, key[left], torch.full_like(
+            key[left], big)).argmin(1), pick[left])
+        found[left] = any_ok
+        latest_first[left] = ver.first_violation
+    # best effort where none was found: the latest first violation (at the margin alone),
+    # ties by the search order
+    lost = ~found
+    if bool(lost.any()):
+        firsts = latest_first[lost]
+        latest = firsts.amax(1, keepdim=True)
+        pick[lost] = torch.where(firsts == latest, key[lost], torch.full_like(key[lost], big)
+                                 ).argmin(1)
     tau = lib.taus[pick]
     u_backup = torch.where((tau > 0).unsqueeze(1), lib.dirs[pick] * a,
                            braking_action(sub.velocity, a, dt))
     chosen = u_backup.clone()
-    blended = torch.zeros(todo.numel(), dtype=torch.bool, device=device)
+    blended = torch.zeros(m, dtype=torch.bool, device=device)
+    new_commit = torch.full((m,), -1, dtype=torch.long, device=device)
     # the nearest maneuvers to try from a blend's next state: brake, the backup's tail, itself
-    near_dirs = lib.dirs[pick].unsqueeze(1).expand(-1, 3, d)
     near_taus = torch.stack([torch.zeros_like(tau), (tau - 1).clamp_min(0), tau], 1)
+    near_index = torch.where(near_taus == 0, torch.zeros_like(near_taus),
+                             pick.unsqueeze(1) - tau.unsqueeze(1) + near_taus)
+    near_dirs = lib.dirs[pick].unsqueeze(1).expand(-1, 3, d)
     for lam in BLENDS:
         open_ = found & ~blended
         if not bool(open_.any()):
             break
         u = u_backup + lam * (u_static[todo] - u_backup)
-        ok = open_ & first_step_clear(sub, u)
+        ok = open_ & first_step_clear(sub_robust, u)
+        if bool(ok.any()):  # a new action: its next state must be static-certified
+            i = ok.nonzero().squeeze(1)
+            q1, w1 = double_integrator_step(sub.position[i], sub.velocity[i], u[i], dt)
+            ok[i] = _static_soft_min(sub, q1, w1, i) >= -STATIC_TOL
         if bool(ok.any()):
             i = ok.nonzero().squeeze(1)
             q1, w1 = double_integrator_step(sub.position[i], sub.velocity[i], u[i], dt)
-            ok[i] = check_maneuvers(_rows(sub, i), q1, w1, 1, near_dirs[i],
-                                    near_taus[i]).ok.any(1)
+            ver = check_maneuvers(_rows(sub_robust, i), q1, w1, 1, near_dirs[i], near_taus[i])
+            ok[i] = ver.ok.any(1)
+            first_ok = torch.where(ver.ok, torch.arange(3, device=device), 3).amin(1)
+            took = ver.ok.any(1)
+            new_commit[i[took]] = near_index[i[took], first_ok[took]]
         chosen = torch.where(ok.unsqueeze(1), u, chosen)
         blended |= ok
+    tail = torch.where(tau <= 1, torch.zeros_like(pick), pick - 1)  # the backup's tail
+    new_commit = torch.where(found & ~blended, tail, new_commit)
     action[todo] = chosen
     fallback[todo] = ~blended
     uncertified[todo] = ~found
-    return GateResult(action, changed, fallback, uncertified)
+    commit[todo] = new_commit
+    return GateResult(action, changed, fallback, uncertified, commit)
 
 
 def any_safe(g: GateInputs, p: Tensor, v: Tensor, t0: int, lib: Library) -> Tensor:
     """(n,) whether some maneuver of the library is safe from ``p, v`` (``t0`` steps from
-    now): ``brake`` first, the whole library only where it fails."""
-    n, d = p.shape
-    c = lib.taus.shape[0]
-    ok = check_maneuvers(g, p, v, t0, lib.dirs[:1].expand(n, 1, d),
-                         lib.taus[:1].expand(n, 1)).ok[:, 0]
-    rest = (~ok).nonzero().squeeze(1)
-    if rest.numel():
-        ver = check_maneuvers(_rows(g, rest), p[rest], v[rest], t0,
-                              lib.dirs.expand(rest.numel(), c, d),
-                              lib.taus.expand(rest.numel(), c))
-        ok[rest] = ver.ok.any(1)
-    return ok
+    now)."""
+    return first_safe(g, p, v, t0, lib) >= 0
 
 
 def certified(g: GateInputs, lib: Library) -> Tensor:

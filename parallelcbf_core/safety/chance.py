@@ -228,6 +228,13 @@ class ChanceConstrainedDualBarrierCBF(DualBarrierCBF):
         margin = margin.to(dtype=state.obstacle_radius.dtype, device=state.obstacle_radius.device)
         return torch.where(state.obstacle_mask, margin, torch.zeros_like(margin))
 
+    def backup_slack(self, state: SafetyState) -> float:
+        """The committed-backup slack plus ``2 kappa sigma``: a maneuver accepted against one
+        step's estimate is re-verified against later ones, each within ``kappa sigma`` of the
+        truth, so it is not lost to position noise (velocity noise grows with the lookahead
+        and is not covered: module doc)."""
+        return super().backup_slack(state) + 2.0 * self.kappa(state.dim) * self.sigma
+
     def tightened(self, state: SafetyState) -> SafetyState:
         """The state with every real obstacle's clearance radius inflated (``margins``)."""
         if bool((state.obstacle_radius < 0).any()):
@@ -264,7 +271,7 @@ class ChanceConstrainedDualBarrierCBF(DualBarrierCBF):
             envs = rows[gated]
             sub = take_rows(st, envs)
             sub = replace(sub, obstacle_mask=sub.obstacle_mask & moving[envs])
-            check = super().filter_action(None, brake[envs], sub)
+            check = self.filter_state(brake[envs], sub, remember=False)
             ok = ~check.fallback & (check.action == brake[envs]).all(1)
             moving_hard[gated] = check.barriers["h_hard"]
             keep = torch.ones_like(gated)

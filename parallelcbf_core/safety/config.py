@@ -47,6 +47,11 @@ class DualBarrierSettings(BaseModel):
         default=DODGE_STEPS, ge=1, le=MAX_DODGE_STEPS,
         description="longest dodge of the backup library (steps of full acceleration)",
     )
+    backup_slack: float = Field(
+        default=1e-3, ge=0, le=1, allow_inf_nan=False,
+        description="metres a new acceptance needs above a committed backup maneuver's margin: "
+                    "commitments survive estimate errors up to half this per step",
+    )
     moving_obstacles: Literal["backup", "relative"] = Field(
         default="backup",
         description="backup: the backup gate's guarantee; relative: the earlier filter (moving "

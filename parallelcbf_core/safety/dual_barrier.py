@@ -36,13 +36,14 @@ from typing import Any
 import torch
 from torch import Tensor
 
-from parallelcbf_core.dynamics import braking_action
+from parallelcbf_core.dynamics import braking_action, double_integrator_step
 from parallelcbf_core.safety import native as native_kernel
 from parallelcbf_core.safety.backup import (
     BLENDS,
     MARGIN_EPS,
     MARGIN_GROWTH,
     MAX_HORIZON,
+    GateMemory,
     Library,
     backup_gate,
     moving_hard_next,
@@ -200,6 +201,8 @@ class DualBarrierCBF(SafetyFilter):
             raise RuntimeError(f"native=True, but the C kernel is unavailable: {reason}")
         self.native = native
         self._libraries: dict[tuple[int, str], Library] = {}
+        #: the backup maneuvers committed to at the last call (``filter_state``)
+        self._memory: GateMemory | native_kernel.GateMemory | None = None
         self._osqp = OSQPBatchSolver() if cfg.backend == "osqp" else None
         compile_ = cfg.compile
         self._screen: Callable[..., Any] = _compiled(screen_nominal) if compile_ else screen_nominal
@@ -211,10 +214,29 @@ class DualBarrierCBF(SafetyFilter):
     def filter_action(
         self, observation: Tensor | None, nominal_action: Tensor, safety_state: SafetyState
     ) -> SafetyFilterResult:
+        return self.filter_state(nominal_action, safety_state, remember=True)
+
+    def forget(self) -> None:
+        """Drop the backup maneuvers committed to (``filter_state``)."""
+        self._memory = None
+
+    def backup_slack(self, state: SafetyState) -> float:
+        """What a new acceptance needs above the committed margin (``backup_slack``)."""
+        return float(self.settings.backup_slack)
+
+    def filter_state(self, nominal_action: Tensor, safety_state: SafetyState,
+                     remember: bool = True) -> SafetyFilterResult:
+        """``filter_action``. Around moving obstacles the filter remembers, per env, the backup
+        maneuver that certified its last action (``remember``; ``False``: neither read nor
+        written, for a call on some other batch). Where a call's state is exactly the one
+        that action led to (the same batch size, position and velocity bit for bit, the
+        horizon one step on), that maneuver is re-verified first, with the committed margin:
+        a commitment survives estimate errors up to half ``backup_slack`` per step. Anywhere
+        else the memory is ignored; it never makes the filter accept what it would refuse."""
         validate_structure(nominal_action, safety_state)
         st = safety_state
         if self._runs_native(st):
-            return self._filter_native_gated(nominal_action, st)
+            return self._filter_native_gated(nominal_action, st, remember)
         moving = moving_slots(st)
         if self.settings.moving_obstacles == "relative":  # the earlier filter, no gate
             return self._filter_static(nominal_action, st)
@@ -226,9 +248,9 @@ class DualBarrierCBF(SafetyFilter):
         result = self._filter_static(nominal_action, static_view(st, moving))
         if not bool(gated.any()):
             return result
-        return self._gate(nominal_action, st, moving, gated, result)
+        return self._gate(nominal_action, st, moving, gated, result, remember)
 
-    def _filter_native_gated(self, nominal_action: Tensor, st: SafetyState
+    def _filter_native_gated(self, nominal_action: Tensor, st: SafetyState, remember: bool
                              ) -> SafetyFilterResult:
         """The whole filter in the C kernels: the moving slots and the static view
         (``native.split``), the static filter, then the backup gate, which merges its answer
@@ -239,23 +261,33 @@ class DualBarrierCBF(SafetyFilter):
             out = self._native_static(nominal_action, st)  # nothing moves: the static filter
         else:
             out = self._native_static(nominal_action, replace(st, obstacle_mask=cut.static_mask))
-            if cut.gated_envs:
-                native_kernel.backup_gate(st, cut.moving, self.horizon, MAX_HORIZON,
-                                          self.dodge_steps, MARGIN_EPS, MARGIN_GROWTH, BLENDS,
-                                          nominal=nominal_action, result=out)
+            memory = self._memory if remember and isinstance(
+                self._memory, native_kernel.GateMemory) else None
+            _, _, new_memory = native_kernel.backup_gate(
+                st, cut.moving, self.horizon, MAX_HORIZON, self.dodge_steps, MARGIN_EPS,
+                MARGIN_GROWTH, BLENDS, nominal=nominal_action, result=out,
+                slack=self.backup_slack(st), memory=memory)
+            if remember:
+                self._memory = new_memory
         return SafetyFilterResult(action=out.action, nominal_action=nominal_action,
                                   intervened=out.intervened, fallback=out.fallback,
                                   barriers={"h_hard": out.h_hard, "h_soft": out.h_soft})
 
     def _gate(self, nominal_action: Tensor, st: SafetyState, moving: Tensor, gated: Tensor,
-              result: SafetyFilterResult) -> SafetyFilterResult:
+              result: SafetyFilterResult, remember: bool = False) -> SafetyFilterResult:
         """The backup gate (``safety.backup``) over the static layer's answer, in the envs
         with moving obstacles and horizon left."""
         horizon = resolve_horizon(st, self.horizon)
         nominal = nominal_action.to(st.position.dtype)
         h_hard, h_soft = result.barriers["h_hard"], result.barriers["h_soft"]
-        action, changed, gate_fallback, moving_hard = self._gate_torch(
-            st, moving, gated, horizon, result.action)
+        memory = self._memory if remember and isinstance(self._memory, GateMemory) else None
+        hint = memory.hint_for(st, horizon) if memory is not None else None
+        action, changed, gate_fallback, moving_hard, commit = self._gate_torch(
+            st, moving, gated, horizon, result.action, hint)
+        if remember:
+            p1, v1 = double_integrator_step(st.position, st.velocity, action, st.dt)
+            self._memory = GateMemory(commit, p1, v1,
+                                      horizon if st.horizon is None else horizon - 1)
         rows = changed.nonzero().squeeze(1)
         if rows.numel():
             h_hard, h_soft = h_hard.clone(), h_soft.clone()
@@ -276,24 +308,29 @@ class DualBarrierCBF(SafetyFilter):
                                             "h_soft": h_soft})
 
     def _gate_torch(self, st: SafetyState, moving: Tensor, gated: Tensor, horizon: Tensor,
-                    u_static: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor]:
+                    u_static: Tensor, hint: Tensor | None = None
+                    ) -> tuple[Tensor, Tensor, Tensor, Tensor, Tensor]:
         """``backup.backup_gate`` on the envs that have moving obstacles and horizon left,
-        scattered back to the batch: ``(action, changed, fallback, moving_hard)``."""
+        scattered back to the batch: ``(action, changed, fallback, moving_hard, commit)``;
+        ``hint`` (N,) the committed maneuvers to start from (-1: none)."""
         n = st.num_envs
         action = u_static.clone()
         changed = torch.zeros(n, dtype=torch.bool, device=u_static.device)
         fallback = torch.zeros_like(changed)
         moving_hard = torch.full((n,), torch.inf, dtype=u_static.dtype,
                                  device=u_static.device)
+        commit = torch.full((n,), -1, dtype=torch.long, device=u_static.device)
         envs = (gated & (horizon > 0)).nonzero().squeeze(1)
         if envs.numel():
-            g = prepare(st, envs, moving, horizon)
-            decision = backup_gate(g, u_static[envs], self._library(st))
+            g = prepare(st, envs, moving, horizon, self.backup_slack(st))
+            decision = backup_gate(g, u_static[envs], self._library(st),
+                                   None if hint is None else hint[envs])
             action[envs] = decision.action
             changed[envs] = decision.changed
             fallback[envs] = decision.fallback
             moving_hard[envs] = moving_hard_next(g, decision.action)
-        return action, changed, fallback, moving_hard
+            commit[envs] = decision.commit
+        return action, changed, fallback, moving_hard, commit
 
     def _library(self, st: SafetyState) -> Library:
         key = (st.dim, str(st.position.device))

@@ -170,7 +170,7 @@ def _declare(lib: ctypes.CDLL) -> None:
     gate.restype = i64
     gate.argtypes = [i64, i64, i32, i32, i32, *([ptr] * 8), ptr, ptr, i32, ptr, ptr, i32, ptr,
                      i32, i64, i64, ptr, f64, f64, i32, f64, f64, ptr, i32, i32,
-                     *([ptr] * 7)]
+                     *([ptr] * 7), f64, *([ptr] * 8)]
     scan = lib.backup_any_nonzero_f32
     scan.restype = i64
     scan.argtypes = [i64, ptr]
@@ -326,16 +326,28 @@ def split(state: SafetyState) -> Split:
     return Split(moving, static_mask, int(gated))
 
 
+class GateMemory(NamedTuple):
+    """What the gate commits to for the next call (``backup.GateMemory``): per env the
+    maneuver index (-1: none) and the state the executed action leads to."""
+
+    hint: Tensor  # (N,) int32
+    position: Tensor  # (N, D)
+    velocity: Tensor  # (N, D)
+    horizon: Tensor  # (N,) int64
+
+
 def backup_gate(state: SafetyState, moving: Tensor, default_horizon: int, max_horizon: int,
                 dodge_steps: int, margin_eps: float, margin_growth: float,
                 blends: tuple[float, ...], nominal: Tensor | None = None,
-                result: NativeResult | None = None) -> tuple[Tensor, Tensor]:
+                result: NativeResult | None = None, slack: float = 0.0,
+                memory: GateMemory | None = None) -> tuple[Tensor, Tensor, GateMemory | None]:
     """The backup gate kernel (``native/backup.c``, ``safety.backup.backup_gate`` per env) on a
     float32 CPU batch, ``moving`` (N, M) from ``split``. With ``result`` (the static layer's
     answer) and ``nominal``: the gate runs and overwrites ``result``'s tensors in place where
-    it ran, as ``DualBarrierCBF`` merges them; returns ``(changed, uncertified)``. Without:
-    returns ``(Cert(x, k), uncertified)`` per env. ``ValueError`` names a field that breaks
-    the contract (``validation.MOTION_ERRORS``)."""
+    it ran, as ``DualBarrierCBF`` merges them, starting from ``memory`` (the last call's
+    commitments, or None); returns ``(changed, uncertified, memory for the next call)``.
+    Without: returns ``(Cert(x, k), uncertified, None)`` per env. ``ValueError`` names a field
+    that breaks the contract (``validation.MOTION_ERRORS``)."""
     lib = _loaded()
     n, d = state.position.shape
     m = state.obstacle_position.shape[1]
@@ -375,6 +387,17 @@ def backup_gate(state: SafetyState, moving: Tensor, default_horizon: int, max_ho
         io = [result.action.data_ptr(), result.intervened.data_ptr(),
               result.fallback.data_ptr(), result.h_hard.data_ptr(), result.h_soft.data_ptr()]
         nominal = nominal.detach().to(device="cpu", dtype=torch.float32).contiguous()
+    remembered = memory is not None and memory.hint.shape[0] == n and gate
+    out_memory = GateMemory(torch.empty(n, dtype=torch.int32), torch.empty(n, d),
+                            torch.empty(n, d), torch.empty(n, dtype=torch.int64)) if gate else None
+    memory_ptrs: list[int | None] = [None] * 4
+    if remembered:
+        assert memory is not None
+        memory_ptrs = [memory.hint.data_ptr(), memory.position.data_ptr(),
+                       memory.velocity.data_ptr(), memory.horizon.data_ptr()]
+    out_ptrs: list[int | None] = [None] * 4
+    if out_memory is not None:
+        out_ptrs = [t.data_ptr() for t in out_memory]
     args = (m, d, *(t.data_ptr() for t in fields), mask.data_ptr(), moving_u8.data_ptr(),
             None if planar is None else planar.data_ptr(), low.data_ptr(), high.data_ptr(),
             arena_stride, None if box_low is None else box_low.data_ptr(),
@@ -383,7 +406,7 @@ def backup_gate(state: SafetyState, moving: Tensor, default_horizon: int, max_ho
             max_horizon, None if nominal is None else nominal.data_ptr(),
             float(state.accel_limit), float(state.dt), dodge_steps, margin_eps, margin_growth,
             blend.data_ptr(), len(blends), 0 if gate else 1, *io, changed.data_ptr(),
-            uncertified.data_ptr())
+            uncertified.data_ptr(), slack, *memory_ptrs, *out_ptrs)
     threads = max(1, min(torch.get_num_threads(), n // 64))
 
     def run(start: int, end: int, team: int = 1) -> int:
@@ -405,7 +428,7 @@ def backup_gate(state: SafetyState, moving: Tensor, default_horizon: int, max_ho
     if status & 8:
         raise ValueError(f"safety_state.horizon must be in [0, {max_horizon}]")
     raise_motion_errors(status)
-    return changed, uncertified
+    return changed, uncertified, out_memory
 
 
 def _loaded() -> ctypes.CDLL:

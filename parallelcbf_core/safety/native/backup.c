@@ -27,6 +27,7 @@
 typedef struct {
     float a, dt, half_dt2, half_over_a, half_dt;
     double a64, dt64, dev_robot, eps, growth;
+    double slack;      /* backup_slack: acceptance margin above the committed one */
     double burn_speed; /* a sqrt(D) dt: the most a step of burn adds to the speed */
     double half_burn;  /* a sqrt(D) dt^2 / 2: the most the action moves the robot in a step */
     int dodge_steps, nblends;
@@ -38,10 +39,15 @@ typedef struct {
 typedef struct {
     int d, w, ms;
     int64_t k;     /* horizon: steps to keep safe */
-    double margin; /* eps + growth k */
+    double margin;     /* the margin the checks use now: margin_low or margin_acc */
+    double margin_low; /* eps + growth k: a committed maneuver is re-verified with it */
+    double margin_acc; /* margin_low + slack: what a new acceptance or search needs */
+    float static_need; /* (S) at a burn state: h_soft >= this (-STATIC_TOL, + slack with the
+                          acceptance margin) */
     /* moving obstacles (float64): offset into the box, velocity, box, clearance radius */
     double y0[B_MAX_SLOTS][3], vel[B_MAX_SLOTS][3], low[B_MAX_SLOTS][3], width[B_MAX_SLOTS][3];
     double inv_width[B_MAX_SLOTS][3], radius[B_MAX_SLOTS], speed[B_MAX_SLOTS];
+    double speed_l1[B_MAX_SLOTS]; /* sum of |v_i|: bounds the bend of a reflection in a step */
     int finite[B_MAX_SLOTS][3];
     /* static obstacles (float32) and walls */
     float so[B_MAX_SLOTS][3], sov[B_MAX_SLOTS][3], sr[B_MAX_SLOTS];
@@ -115,7 +121,7 @@ static void static_screen(const GateConsts *c, const Env *e, const float *p, dou
     const int d = e->d;
     const double step = vmax * c->dt64 + c->half_burn;
     const double b = vmax * vmax * (0.5 / c->a64) + vmax * (0.5 * c->dt64);
-    const double slack = 1e-4 + 1e-3;
+    const double slack = 1e-4 + 1e-3 + (double)e->static_need + (double)B_STATIC_TOL;
     for (int j = 0; j < e->ms; j++) {
         double gap = 0.0;
         for (int i = 0; i < d; i++) {
@@ -153,17 +159,16 @@ static int static_ok_screened(const GateConsts *c, const Env *e, const float *p,
             float q = r + off;
             gap_sq = gap_sq + q * q;
         }
-        if (sqrtf(gap_sq) - e->sr[k] - 1e-3f < -B_STATIC_TOL) return 0;
+        if (sqrtf(gap_sq) - e->sr[k] - 1e-3f < e->static_need) return 0;
     }
     for (int i = 0; i < d; i++) {
         if (j > S->high[i]) {
             float up = bk_max_f(v[i], 0.0f);
-            if ((e->hi[i] - p[i]) - bk_braking_distance(up, c) - 1e-3f < -B_STATIC_TOL)
-                return 0;
+            if ((e->hi[i] - p[i]) - bk_braking_distance(up, c) - 1e-3f < e->static_need) return 0;
         }
         if (j > S->low[i]) {
             float down = bk_max_f(-v[i], 0.0f);
-            if ((p[i] - e->lo[i]) - bk_braking_distance(down, c) - 1e-3f < -B_STATIC_TOL)
+            if ((p[i] - e->lo[i]) - bk_braking_distance(down, c) - 1e-3f < e->static_need)
                 return 0;
         }
     }
@@ -199,6 +204,12 @@ static void static_next_barriers(const GateConsts *c, const Env *e, const float 
     *soft_out = static_soft_min(c, e, p1, v1);
 }
 
+/* The checks from here on with the acceptance margin (1) or the committed one (0). */
+static inline void use_margin(Env *e, int acceptance, const GateConsts *c) {
+    e->margin = acceptance ? e->margin_acc : e->margin_low;
+    e->static_need = -B_STATIC_TOL + (acceptance ? (float)c->slack : 0.0f);
+}
+
 /* Obstacle w's predicted absolute position and cell per axis, `step` steps from now. */
 static inline void predict(const GateConsts *c, const Env *e, int w, int64_t step, double *pos,
                            double *cell) {
@@ -230,26 +241,34 @@ static inline void sample(const GateConsts *c, Env *e, int w, int64_t step, doub
 
 /* (M) for obstacle w over one step: the robot from p_prev to p_now while the obstacle goes
  * from sample s - 1 to sample s. */
-static inline __attribute__((always_inline)) int chord_clear_one(const GateConsts *c, Env *e, int w, int64_t s,
-                                  const float *p_prev, const float *p_now) {
+static inline __attribute__((always_inline)) int chord_clear_one(const GateConsts *c, Env *e,
+                                                                  int w, int64_t s,
+                                                                  const float *p_prev,
+                                                                  const float *p_now) {
     double sp[3], sc[3], np_[3], nc[3];
     const double *op, *cp, *on, *cn;
     sample(c, e, w, s - 1, sp, sc, &op, &cp);
     sample(c, e, w, s, np_, nc, &on, &cn);
-    int bounced = 0;
-    double rp[3], rn[3], chord = 0.0, pp = 0.0, nn = 0.0;
+    double rp[3], rn[3], chord = 0.0, pp = 0.0, nn = 0.0, bend = 0.0;
     for (int i = 0; i < e->d; i++) {
-        bounced |= cn[i] != cp[i];
         rp[i] = (double)p_prev[i] - op[i];
         rn[i] = (double)p_now[i] - on[i];
     }
+    for (int i = 0; i < e->d; i++)
+        if (cn[i] != cp[i]) { /* reflected within the step: the path bends off its chord */
+            const double y0 = e->y0[w][i] + e->vel[w][i] * ((double)(s - 1) * c->dt64);
+            const double y1 = e->y0[w][i] + e->vel[w][i] * ((double)s * c->dt64);
+            const double face = e->width[w][i] * (cn[i] > cp[i] ? cn[i] : cp[i]);
+            const double a = fabs(face - y0), b = fabs(y1 - face);
+            bend = bend + (a + b > 0.0 ? 2.0 * a * b / (a + b) : 0.0);
+        }
     for (int i = 0; i < e->d; i++) {
         double diff = rn[i] - rp[i];
         chord = chord + diff * diff;
     }
     for (int i = 0; i < e->d; i++) pp = pp + rp[i] * rp[i];
     for (int i = 0; i < e->d; i++) nn = nn + rn[i] * rn[i];
-    double dev = c->dev_robot + (bounced ? e->speed[w] * (0.5 * c->dt64) : 0.0);
+    double dev = c->dev_robot + bend;
     double reach = e->radius[w] + e->margin + dev;
     double need = reach * reach + 0.25 * chord;
     return pp >= need && nn >= need;
@@ -389,7 +408,6 @@ static double check_maneuver(const GateConsts *c, Env *e, const float *p0, const
         v[i] = v0[i];
     }
     if (threat != NULL) threat->w = -1;
-    if (static_soft_min(c, e, p, v) < -B_STATIC_TOL) return (double)t0;
     int rest = tau == 0;
     for (int i = 0; i < d; i++) rest &= v[i] == 0.0f;
     if (rest) return rest_first_violation(c, e, p, (double)t0, threat);
@@ -404,7 +422,8 @@ static double check_maneuver(const GateConsts *c, Env *e, const float *p0, const
         if (tau > 0) static_screen(c, e, p, speed, &screen);
         for (int w = 0; w < e->w; w++) {
             close[w] = (speed + e->speed[w]) * c->dt64 + c->half_burn;
-            reach[w] = e->radius[w] + e->margin + c->dev_robot + e->speed[w] * (0.5 * c->dt64);
+            reach[w] =
+                e->radius[w] + e->margin + c->dev_robot + e->speed_l1[w] * (0.5 * c->dt64);
             clear[w] = screen_from(c, e, w, t0, p, close[w], reach[w]);
         }
     }
@@ -478,27 +497,33 @@ static void directions(int d, float (*dirs)[3]) { /* as backup.directions */
     }
 }
 
-/* Whether some maneuver is safe from (p, v), t0 steps from now. The answer does not depend on
- * the order the maneuvers are tried in, so it is chosen to find one soon: brake first, then the
- * directions that lead away from the obstacle brake ran into (at the time it did), the longest
- * dodges first (breadth first: 1.9 tries per env that needs one, on `dynamic` states, against
- * 5.1 depth first). */
-static int any_safe(const GateConsts *c, Env *E, const float *p, const float *v, int t0,
-                    int ndirs, float (*dirs)[3]) {
+/* Maneuver indices, as backup.Library: 0 brake, 1 + g T + (tau - 1) the dodge (dirs[g], tau). */
+static inline int maneuver_index(const GateConsts *c, int g, int tau) {
+    return tau == 0 ? 0 : 1 + g * c->dodge_steps + (tau - 1);
+}
+
+/* The first maneuver safe from (p, v), t0 steps from now, in the order below (its index), or -1
+ * where none is. Brake first, then the directions that lead away from the obstacle brake ran
+ * into (at the time it did: Threat), the longest dodges first (breadth first: 1.9 tries per
+ * env that needs one, on `dynamic` states, against 5.1 depth first); a burn that fails at step
+ * j rules out every longer dodge in its direction (they fail there too). backup.first_safe
+ * finds the same maneuver. */
+static int first_safe(const GateConsts *c, Env *E, const float *p, const float *v, int t0,
+                      int ndirs, float (*dirs)[3]) {
     const float zero[3] = {0.0f, 0.0f, 0.0f};
     const int d = E->d;
     Threat threat;
     const double brake = check_maneuver(c, E, p, v, t0, zero, 0, &threat);
-    if (isinf(brake)) return 1;
-    if (brake <= (double)t0) return 0; /* (S) fails here, or an obstacle is within reach now:
-                                          every maneuver fails at its start */
+    if (isinf(brake)) return 0;
+    if (brake <= (double)t0) return -1; /* (S) fails here, or an obstacle is within reach now:
+                                           every maneuver fails at its start */
     float score[B_MAX_DIRS];
     int order[B_MAX_DIRS];
     for (int k = 0; k < ndirs; k++) {
         float s = 0.0f, len = 0.0f;
         for (int i = 0; i < d; i++) {
-            s += threat.w >= 0 ? dirs[k][i] * (float)threat.at[i] : 0.0f;
-            len += dirs[k][i] * dirs[k][i];
+            s = s + (threat.w >= 0 ? dirs[k][i] * (float)threat.at[i] : 0.0f);
+            len = len + dirs[k][i] * dirs[k][i];
         }
         score[k] = s / sqrtf(len);
         int pos = k;
@@ -508,19 +533,22 @@ static int any_safe(const GateConsts *c, Env *E, const float *p, const float *v,
         }
         order[pos] = k;
     }
-    /* the longest dodges first, in each direction in order; a burn that fails at step j rules
-     * out every longer dodge in that direction */
     int limit[B_MAX_DIRS];
     for (int r = 0; r < ndirs; r++) limit[r] = c->dodge_steps + 1;
     for (int tau = c->dodge_steps; tau >= 1; tau--)
         for (int r = 0; r < ndirs; r++) {
             if (tau >= limit[r]) continue;
             double first = check_maneuver(c, E, p, v, t0, dirs[order[r]], tau, NULL);
-            if (isinf(first)) return 1;
+            if (isinf(first)) return maneuver_index(c, order[r], tau);
             const int step = (int)(first - (double)t0);
             if (step <= tau) limit[r] = step;
         }
-    return 0;
+    return -1;
+}
+
+static int any_safe(const GateConsts *c, Env *E, const float *p, const float *v, int t0,
+                    int ndirs, float (*dirs)[3]) {
+    return first_safe(c, E, p, v, t0, ndirs, dirs) >= 0;
 }
 
 typedef struct {
@@ -538,6 +566,15 @@ typedef struct {
     float *action_io, *hard_io, *soft_io;
     uint8_t *intervened_io, *fallback_io;
     uint8_t *changed_out, *uncertified_out;
+    /* the memory: the maneuver committed to at the last call (-1: none), and the state its
+     * action led to; where this call's state is exactly that one, the commitment is tried
+     * first. NULL: no memory. Written: this call's commitment and expected next state. */
+    const int32_t *hint_in;
+    const float *expect_p, *expect_v;
+    const int64_t *expect_k;
+    int32_t *hint_out;
+    float *next_p_out, *next_v_out;
+    int64_t *next_k_out;
 } GateBatch;
 
 static inline int64_t horizon_of(const GateBatch *x, int64_t env) {
@@ -559,7 +596,9 @@ static int load_env(const GateConsts *c, const GateBatch *x, int m, int d, int64
         *errors |= 8;
         e->k = 0;
     }
-    e->margin = c->eps + c->growth * (double)e->k;
+    e->margin_low = c->eps + c->growth * (double)e->k;
+    e->margin_acc = e->margin_low + c->slack;
+    use_margin(e, 1, c);
     const float *lo = x->arena_low + env * x->arena_stride, *hi = x->arena_high + env * x->arena_stride;
     for (int i = 0; i < d; i++) {
         e->lo[i] = lo[i];
@@ -607,6 +646,9 @@ static int load_env(const GateConsts *c, const GateBatch *x, int m, int d, int64
                 e->y0[w][i] = (double)o[i] - e->low[w][i];
             }
             e->speed[w] = sqrt(speed_sq);
+            double l1 = 0.0;
+            for (int i = 0; i < d; i++) l1 = l1 + fabs(e->vel[w][i]);
+            e->speed_l1[w] = l1;
             e->radius[w] = (double)x->obstacle_radius[slot];
         } else {
             int s = e->ms++;
@@ -621,6 +663,29 @@ static int load_env(const GateConsts *c, const GateBatch *x, int m, int d, int64
     return e->w;
 }
 
+/* The committed maneuver of the last call where this call's state is exactly the state that
+ * call's action led to (position and velocity bit for bit, the horizon one step on); else -1. */
+static inline int32_t remembered_d(const GateBatch *x, int64_t env, int d, int64_t k,
+                                   const float *p, const float *v) {
+    if (x->hint_in == NULL || x->hint_in[env] < 0 || x->expect_k[env] != k) return -1;
+    for (int i = 0; i < d; i++)
+        if (!(x->expect_p[env * d + i] == p[i]) || !(x->expect_v[env * d + i] == v[i])) return -1;
+    return x->hint_in[env];
+}
+
+/* This call's commitment (-1: none) and the state its executed action leads to. */
+static inline void remember_d(const GateBatch *x, int64_t env, int d, int32_t commit, int64_t k,
+                              int rolling, const float *p, const float *v, const float *u,
+                              const GateConsts *c) {
+    if (x->hint_out == NULL) return;
+    x->hint_out[env] = commit;
+    for (int i = 0; i < d; i++) {
+        x->next_p_out[env * d + i] = p[i] + v[i] * c->dt + u[i] * c->half_dt2;
+        x->next_v_out[env * d + i] = v[i] + u[i] * c->dt;
+    }
+    x->next_k_out[env] = rolling ? k : k - 1;
+}
+
 /* The gate for one env (backup.backup_gate), merged into the static layer's answer as
  * DualBarrierCBF._gate does. */
 static void gate_env(const GateConsts *c, const GateBatch *x, int m, int d, int64_t n,
@@ -631,6 +696,7 @@ static void gate_env(const GateConsts *c, const GateBatch *x, int m, int d, int6
     for (int i = 0; i < d; i++) us[i] = out[i];
     x->changed_out[env] = 0;
     x->uncertified_out[env] = 0;
+    if (x->hint_out != NULL) x->hint_out[env] = -1;
     int errors = 0;
     const int w = load_env(c, x, m, d, n, env, E, &errors);
     if (errors) {
@@ -638,14 +704,17 @@ static void gate_env(const GateConsts *c, const GateBatch *x, int m, int d, int6
         return;
     }
     if (w == 0 || E->k <= 0) return;
-    float p1[3], v1[3];
+    float p1[3] = {0.0f, 0.0f, 0.0f}, v1[3] = {0.0f, 0.0f, 0.0f};
     for (int i = 0; i < d; i++) {
         p1[i] = p0[i] + v0[i] * c->dt + us[i] * c->half_dt2;
         v1[i] = v0[i] + us[i] * c->dt;
     }
     float chosen[3] = {0.0f, 0.0f, 0.0f};
     for (int i = 0; i < d; i++) chosen[i] = us[i];
-    if (!(first_step_clear(c, E, p0, v0, us) && any_safe(c, E, p1, v1, 1, ndirs, dirs))) {
+    int commit = -1;
+    use_margin(E, 1, c);
+    if (first_step_clear(c, E, p0, v0, us)) commit = first_safe(c, E, p1, v1, 1, ndirs, dirs);
+    if (commit < 0) {
         x->changed_out[env] = 1;
         /* the search order: first actions nearer the static action first (stable) */
         float firsts[B_MAX_DIRS + 1][3], dist[B_MAX_DIRS + 1];
@@ -670,26 +739,44 @@ static void gate_env(const GateConsts *c, const GateBatch *x, int m, int d, int6
         }
         const float zero[3] = {0.0f, 0.0f, 0.0f};
         int found = 0, pick_g = 0, pick_tau = 0, best_g = 0, best_tau = 0;
+        /* 1. the committed maneuver, re-verified with the lower margin, where this call
+         *    continues the last one exactly */
+        const int32_t hint = remembered_d(x, env, d, E->k, p0, v0);
+        if (hint >= 0) {
+            const int g = hint == 0 ? 0 : 1 + (hint - 1) / c->dodge_steps;
+            const int tau = hint == 0 ? 0 : 1 + (hint - 1) % c->dodge_steps;
+            use_margin(E, 0, c);
+            if (isinf(check_maneuver(c, E, p0, v0, 0, g == 0 ? zero : dirs[g - 1], tau, NULL))) {
+                found = 1;
+                pick_g = g;
+                pick_tau = tau;
+            }
+        }
+        /* 2. the search, with the acceptance margin, then with the lower one */
         double latest = -INFINITY;
-        for (int r = 0; r <= ndirs && !found; r++) {
-            const int g = order[r];
-            const int taus = g == 0 ? 0 : c->dodge_steps;
-            for (int tau = g == 0 ? 0 : 1; tau <= taus; tau++) {
-                double first =
-                    check_maneuver(c, E, p0, v0, 0, g == 0 ? zero : dirs[g - 1], tau, NULL);
-                if (isinf(first)) {
-                    found = 1;
-                    pick_g = g;
-                    pick_tau = tau;
-                    break;
-                }
-                if (first > latest) {
-                    latest = first;
-                    best_g = g;
-                    best_tau = tau;
+        for (int pass = 0; pass < 2 && !found; pass++) {
+            use_margin(E, pass == 0, c);
+            for (int r = 0; r <= ndirs && !found; r++) {
+                const int g = order[r];
+                const int taus = g == 0 ? 0 : c->dodge_steps;
+                for (int tau = g == 0 ? 0 : 1; tau <= taus; tau++) {
+                    double first =
+                        check_maneuver(c, E, p0, v0, 0, g == 0 ? zero : dirs[g - 1], tau, NULL);
+                    if (isinf(first)) {
+                        found = 1;
+                        pick_g = g;
+                        pick_tau = tau;
+                        break;
+                    }
+                    if (pass == 1 && first > latest) {
+                        latest = first;
+                        best_g = g;
+                        best_tau = tau;
+                    }
                 }
             }
         }
+        use_margin(E, 1, c);
         if (!found) {
             pick_g = best_g;
             pick_tau = best_tau;
@@ -708,12 +795,20 @@ static void gate_env(const GateConsts *c, const GateBatch *x, int m, int d, int6
                 q1[i] = p0[i] + v0[i] * c->dt + u[i] * c->half_dt2;
                 w1[i] = v0[i] + u[i] * c->dt;
             }
+            /* a new action: its next state must be static-certified (the static layer's
+             * answer, u_s, and the backup's own first action are by their own arguments) */
+            if (static_soft_min(c, E, q1, w1) < -B_STATIC_TOL) continue;
             const int near[3] = {0, pick_tau > 1 ? pick_tau - 1 : 0, pick_tau};
             for (int t = 0; t < 3 && !blended; t++)
-                if (isinf(check_maneuver(c, E, q1, w1, 1, dir, near[t], NULL))) blended = 1;
+                if (isinf(check_maneuver(c, E, q1, w1, 1, dir, near[t], NULL))) {
+                    blended = 1;
+                    commit = near[t] == 0 ? 0 : maneuver_index(c, pick_g - 1, near[t]);
+                }
             if (blended)
                 for (int i = 0; i < d; i++) chosen[i] = u[i];
         }
+        if (found && !blended) /* the backup's first action: its tail is the commitment */
+            commit = pick_tau <= 1 ? 0 : maneuver_index(c, pick_g - 1, pick_tau - 1);
         x->fallback_io[env] = !blended;
         for (int i = 0; i < d; i++) out[i] = chosen[i];
         static_next_barriers(c, E, p0, v0, chosen, x->hard_io + env, x->soft_io + env);
@@ -723,6 +818,7 @@ static void gate_env(const GateConsts *c, const GateBatch *x, int m, int d, int6
         for (int i = 0; i < d; i++) differs |= !(chosen[i] == nominal[i]);
         x->intervened_io[env] = (uint8_t)differs;
     }
+    remember_d(x, env, d, commit, E->k, x->horizon == NULL, p0, v0, chosen, c);
     /* the moving obstacles' hard barrier at the next state of the executed action */
     float pn[3];
     for (int i = 0; i < d; i++) pn[i] = p0[i] + v0[i] * c->dt + chosen[i] * c->half_dt2;
@@ -748,6 +844,7 @@ static void certify_env(const GateConsts *c, const GateBatch *x, int m, int d, i
     int errors = 0;
     load_env(c, x, m, d, n, env, E, &errors);
     *error_bits |= errors;
+    use_margin(E, 0, c); /* the certified set: what a committed maneuver keeps */
     x->changed_out[env] = (uint8_t)(static_soft_min(c, E, p0, v0) >= -B_STATIC_TOL &&
                                     (E->w == 0 || E->k <= 0 ||
                                      any_safe(c, E, p0, v0, 0, ndirs, dirs)));
@@ -810,7 +907,10 @@ int64_t backup_gate_f32(int64_t start, int64_t end, int threads, int m, int d,
                         double margin_eps, double margin_growth, const double *blends,
                         int nblends, int mode, float *action_io, uint8_t *intervened_io,
                         uint8_t *fallback_io, float *hard_io, float *soft_io,
-                        uint8_t *changed_out, uint8_t *uncertified_out) {
+                        uint8_t *changed_out, uint8_t *uncertified_out, double slack,
+                        const int32_t *hint_in, const float *expect_p, const float *expect_v,
+                        const int64_t *expect_k, int32_t *hint_out, float *next_p_out,
+                        float *next_v_out, int64_t *next_k_out) {
     if ((d != 2 && d != 3) || m < 0 || m > B_MAX_SLOTS || nblends > B_MAX_BLENDS ||
         dodge_steps < 0)
         return -1;
@@ -827,6 +927,7 @@ int64_t backup_gate_f32(int64_t start, int64_t end, int threads, int m, int d,
     c.half_burn = accel_limit * sqrt((double)d) * dt * dt / 2.0;
     c.eps = margin_eps;
     c.growth = margin_growth;
+    c.slack = slack;
     c.dodge_steps = dodge_steps;
     c.nblends = nblends;
     for (int b = 0; b < nblends; b++) c.blends[b] = (float)blends[b];
@@ -836,7 +937,9 @@ int64_t backup_gate_f32(int64_t start, int64_t end, int threads, int m, int d,
                          box_high,     box_mode,        horizon,           horizon_bytes,
                          default_horizon, max_horizon,  nominal,           action_io,
                          hard_io,      soft_io,         intervened_io,     fallback_io,
-                         changed_out,  uncertified_out};
+                         changed_out,  uncertified_out, hint_in,           expect_p,
+                         expect_v,     expect_k,        hint_out,          next_p_out,
+                         next_v_out,   next_k_out};
     float dirs[B_MAX_DIRS][3];
     directions(d, dirs);
     const int ndirs = d == 2 ? 8 : 26;

@@ -154,6 +154,21 @@ def rollout_states(n: int, steps: int, policy: str, seed: int,
         "obstacle_mask", "obstacle_low", "obstacle_high", "horizon")})
 
 
+def uav_rollout_states(n: int, steps: int, policy: str, seed: int) -> SafetyState:
+    """The states the UAV's dynamic scene reaches under ``policy`` after ``steps`` steps."""
+    from parallelcbf_core.envs.mujoco_uav import MuJoCoUAVVecEnv
+
+    env = MuJoCoUAVVecEnv(n, scene="dynamic", seed=seed)
+    wrapped = SafetyWrapper(env, DualBarrierCBF())
+    gen = torch.Generator().manual_seed(seed + 1)
+    obs, _ = wrapped.reset(seed=seed)
+    for _ in range(steps):
+        obs, *_ = wrapped.step(POLICIES[policy](obs, env.safety_state(), gen))
+    state = env.safety_state()
+    return SafetyState(**{f: v.clone() if isinstance(v, torch.Tensor) else v
+                          for f, v in state.__dict__.items()})
+
+
 @settings(max_examples=40 * SCALE)
 @given(
     seed=st.integers(0, 2**31 - 1),
@@ -223,6 +238,8 @@ def test_the_kernel_answers_as_the_torch_gate_bit_for_bit(dim: int) -> None:
     states = [random_moving_states(size, 6, dim=dim, generator=gen, max_obstacle_speed=1.0)]
     if dim == 2:
         states.append(rows(rollout_states(512, 60, "adversarial", 17), torch.arange(0, 512, 6)))
+    else:
+        states.append(uav_rollout_states(48, 60, "intercept", 17))
     kinds = ("obstacle", "predicted", "random", "non_finite") if dim == 2 else (
         "obstacle", "held", "non_finite")
     cbf = DualBarrierCBF(native=False)
@@ -231,30 +248,44 @@ def test_the_kernel_answers_as_the_torch_gate_bit_for_bit(dim: int) -> None:
         cut = native.split(state)
         moving = B.moving_slots(state)
         assert torch.equal(cut.moving, moving)
-        gated = moving.any(1)
-        horizon = B.resolve_horizon(state, cbf.horizon)
         certified = B.certify(state)
         assert torch.equal(certified, B.certify(state, native=False))
         for kind in kinds:
             u = nominal(kind, state, gen)
             u_static = torch.clamp(torch.nan_to_num(u, nan=0.0, posinf=0.0, neginf=0.0), -1, 1)
-            result = native.NativeResult(
-                action=u_static.clone(), intervened=torch.zeros(state.num_envs, dtype=torch.bool),
-                fallback=torch.zeros(state.num_envs, dtype=torch.bool),
-                h_hard=torch.full((state.num_envs,), torch.inf),
-                h_soft=torch.full((state.num_envs,), torch.inf), invalid_envs=0)
-            changed, _ = native.backup_gate(state, cut.moving, cbf.horizon, B.MAX_HORIZON,
-                                            cbf.dodge_steps, B.MARGIN_EPS, B.MARGIN_GROWTH,
-                                            B.BLENDS, nominal=u, result=result)
-            action, t_changed, t_fallback, t_hard = cbf._gate_torch(state, moving, gated,
-                                                                    horizon, u_static)
-            assert torch.equal(changed, t_changed), kind
-            assert torch.equal(result.action, action), kind
-            assert torch.equal(result.fallback[changed], t_fallback[changed]), kind
-            kept = gated & ~changed  # elsewhere the static barriers are recomputed too
-            assert torch.equal(result.h_hard[kept], t_hard[kept]), kind
-            assert bool((result.h_hard[changed] <= t_hard[changed]).all()), kind
-            changed_any += int(changed.sum())
+            # two calls each: the second continues the first with its commitments (memory)
+            native_memory, torch_memory, current = None, None, state
+            for call in range(2):
+                n = current.num_envs
+                result = native.NativeResult(
+                    action=u_static.clone(), intervened=torch.zeros(n, dtype=torch.bool),
+                    fallback=torch.zeros(n, dtype=torch.bool), h_hard=torch.full((n,), torch.inf),
+                    h_soft=torch.full((n,), torch.inf), invalid_envs=0)
+                moving = B.moving_slots(current)
+                changed, _, native_memory = native.backup_gate(
+                    current, moving, cbf.horizon, B.MAX_HORIZON, cbf.dodge_steps, B.MARGIN_EPS,
+                    B.MARGIN_GROWTH, B.BLENDS, nominal=u, result=result,
+                    slack=cbf.backup_slack(current), memory=native_memory)
+                horizon = B.resolve_horizon(current, cbf.horizon)
+                hint = torch_memory.hint_for(current, horizon) if torch_memory else None
+                action, t_changed, t_fallback, t_hard, commit = cbf._gate_torch(
+                    current, moving, moving.any(1), horizon, u_static, hint)
+                assert native_memory is not None
+                assert torch.equal(changed, t_changed), (kind, call)
+                assert torch.equal(result.action, action), (kind, call)
+                assert torch.equal(result.fallback[changed], t_fallback[changed]), (kind, call)
+                assert torch.equal(native_memory.hint.long(), commit), (kind, call)
+                kept = moving.any(1) & ~changed  # elsewhere the static barriers are recomputed
+                assert torch.equal(result.h_hard[kept], t_hard[kept]), (kind, call)
+                assert bool((result.h_hard[changed] <= t_hard[changed]).all()), (kind, call)
+                changed_any += int(changed.sum())
+                p1, v1 = double_integrator_step(current.position, current.velocity, action,
+                                                current.dt)
+                torch_memory = B.GateMemory(commit, p1, v1, horizon - 1)
+                live = native_memory.hint >= 0  # the kernel writes the rest only where gated
+                assert torch.equal(native_memory.position[live], p1[live])
+                assert torch.equal(native_memory.velocity[live], v1[live])
+                current = step_truth(current, action)
     assert changed_any > 0  # the comparison covered the gate's own decisions too
 
 
@@ -420,3 +451,41 @@ def test_a_forked_child_gates_too() -> None:
     finally:
         torch.set_num_threads(saved)
     assert os.waitstatus_to_exitcode(done[1]) == 0
+
+
+def _noisy_collisions(safety_filter: DualBarrierCBF, sigma: float, policy: str = "adversarial",
+                      n: int = 1024, steps: int = 250) -> int:
+    """Collisions in ``dynamic`` episodes whose obstacle positions are perceived with Gaussian
+    noise of ``sigma`` metres (velocities exact): the filter sees the noisy state, the truth
+    decides collisions."""
+    env = Toy2DAvoidanceVecEnv(n, scene="dynamic", seed=5, perception_noise=sigma,
+                               perception_noise_velocity=0.0)
+    wrapped = SafetyWrapper(env, safety_filter)
+    obs, _ = wrapped.reset(seed=5)
+    gen = torch.Generator().manual_seed(6)
+    collisions = 0
+    for _ in range(steps):
+        obs, *_, info = wrapped.step(POLICIES[policy](obs, env.safety_state(), gen))
+        collisions += int((info["termination_reason"] == 2).sum())
+    return collisions
+
+
+def test_commitments_survive_estimate_errors_below_half_the_slack() -> None:
+    """The filter commits to the backup maneuver that certified its action and re-verifies it
+    with the committed margin: an estimate of the obstacles that errs by less than half
+    ``backup_slack`` per step cannot lose it. Position noise of 0.1 mm, a robot driven at the
+    nearest obstacle: 0 collisions with the default 1 mm slack; without slack the same noise
+    breaks the certificate at its boundary and robots are hit."""
+    assert _noisy_collisions(DualBarrierCBF(), 1e-4) == 0
+    assert _noisy_collisions(DualBarrierCBF(backup_slack=0.0), 1e-4) > 0
+
+
+def test_the_chance_constrained_filter_keeps_its_commitments_under_position_noise() -> None:
+    """2 cm position noise: the chance-constrained filter (slack 2 kappa sigma above the
+    committed margin) has no collision, where the deterministic filter is hit in most
+    episodes."""
+    from parallelcbf_core.safety import ChanceConstrainedDualBarrierCBF
+
+    chance = ChanceConstrainedDualBarrierCBF(delta=0.01, sigma=0.02, sigma_velocity=0.0)
+    assert _noisy_collisions(chance, 0.02) == 0
+    assert _noisy_collisions(DualBarrierCBF(), 0.02, n=256, steps=100) > 100
