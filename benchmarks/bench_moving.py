@@ -23,8 +23,8 @@ Run: ``python benchmarks/bench_moving.py [--quick]``; writes ``benchmarks/result
 from __future__ import annotations
 
 import argparse
-import ctypes
 import functools
+import importlib.util
 import subprocess
 import sys
 import tempfile
@@ -54,11 +54,11 @@ from common import (
 from parallelcbf_core.algorithms.nominal import random_actions, toward_nearest_obstacle
 from parallelcbf_core.envs import Toy2DAvoidanceVecEnv
 from parallelcbf_core.evaluation import POLICIES
-from parallelcbf_core.safety import DualBarrierCBF, SafetyWrapper, native
+from parallelcbf_core.safety import DualBarrierCBF, SafetyWrapper
 from parallelcbf_core.safety.qp import FEAS_TOL
 from parallelcbf_core.safety.sampling import random_certified_states
 from parallelcbf_core.safety.validation import validate_structure
-from parallelcbf_core.types import SafetyState
+from parallelcbf_core.types import SafetyFilterResult, SafetyState
 
 RESULT_NAME = "moving"
 #: The commit before the backup gate: its static kernel is the baseline.
@@ -97,47 +97,44 @@ def nominals(state: SafetyState) -> dict[str, torch.Tensor]:
 
 
 class BaselineKernel:
-    """The static C kernel of ``BASELINE_REV``, built from git and called as that commit's
-    ``DualBarrierCBF.filter_action`` did on CPU float32: ``validate_structure``, then the
-    kernel (its Python thread split is not reproduced: it ran on OpenMP here too)."""
+    """``BASELINE_REV``'s filter on CPU float32, as its ``DualBarrierCBF.filter_action`` ran
+    it: ``validate_structure``, then that commit's own kernel loader (``native/__init__.py``,
+    loaded from git under another module name, with its C source beside it: its argument
+    handling, thread split and compiled kernel), then its result. The loader builds into its
+    own cache entry (keyed by its source)."""
 
     def __init__(self, rev: str):
-        source = subprocess.run(
-            ["git", "show", f"{rev}:parallelcbf_core/safety/native/dual_barrier.c"],
-            cwd=BENCH_DIR, capture_output=True, check=True).stdout
         self._dir = tempfile.TemporaryDirectory(prefix="parallelcbf-baseline-")
-        src = Path(self._dir.name) / "dual_barrier.c"
-        src.write_bytes(source)
-        lib_path = Path(self._dir.name) / "baseline.so"
-        flags = [*native.CFLAGS, *native._cpu_flags(), *native.OPENMP_FLAGS]
-        subprocess.run([native._compiler() or "cc", *flags, str(src), "-o", str(lib_path),
-                        "-lm"], check=True, capture_output=True)
-        self.lib = ctypes.CDLL(str(lib_path))
-        i64, i32, f64, ptr = ctypes.c_int64, ctypes.c_int, ctypes.c_double, ctypes.c_void_p
-        fn = self.lib.dual_barrier_filter_f32
-        fn.restype = i64
-        fn.argtypes = [i64, i64, i32, i32, i32, *([ptr] * 8), i32, ptr, f64, f64, f64, i32,
-                       f64, *([ptr] * 5)]
+        package = Path(self._dir.name) / "baseline_native"
+        package.mkdir()
+        for name in ("__init__.py", "dual_barrier.c"):
+            blob = subprocess.run(
+                ["git", "show", f"{rev}:parallelcbf_core/safety/native/{name}"],
+                cwd=BENCH_DIR, capture_output=True, check=True).stdout
+            (package / name).write_bytes(blob)
+        spec = importlib.util.spec_from_file_location(
+            "parallelcbf_baseline_native", package / "__init__.py")
+        assert spec is not None and spec.loader is not None
+        self.native = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(self.native)
+        if not self.native.available():
+            raise RuntimeError(f"the baseline kernel: {self.native.unavailable_reason()}")
 
     def filter_action(self, observation: object, nominal: torch.Tensor,
-                      st: SafetyState) -> torch.Tensor:
+                      st: SafetyState) -> SafetyFilterResult:
         validate_structure(nominal, st)
-        n, d = st.position.shape
-        m = st.obstacle_position.shape[1]
-        inputs = [t.contiguous() for t in (st.position, st.velocity, st.obstacle_position,
-                                           st.obstacle_velocity, st.obstacle_radius,
-                                           st.obstacle_mask, st.arena_low, st.arena_high,
-                                           nominal.to(torch.float32))]
-        outputs = [torch.empty(n, d), torch.empty(n, dtype=torch.bool),
-                   torch.empty(n, dtype=torch.bool), torch.empty(n), torch.empty(n)]
-        threads = max(1, min(torch.get_num_threads(), n // (native.PARALLEL_MIN_ENVS // 2)))
-        if n < native.PARALLEL_MIN_ENVS:
-            threads = 1
-        self.lib.dual_barrier_filter_f32(
-            0, n, threads, m, d, *(t.data_ptr() for t in inputs[:8]), 0,
-            inputs[8].data_ptr(), st.accel_limit, st.dt, 0.25, 2, FEAS_TOL[torch.float32],
-            *(t.data_ptr() for t in outputs))
-        return outputs[0]
+        if not (st.position.device.type == "cpu" and st.position.dtype == torch.float32
+                and self.native.supports(st.obstacle_position.shape[1], st.position.shape[1])
+                and self.native.available()):  # that commit's _runs_native
+            raise ValueError("the baseline runs CPU float32 batches only")
+        u = nominal.detach().to(device="cpu", dtype=torch.float32)
+        out = self.native.dual_barrier_filter(
+            st.position, st.velocity, st.obstacle_position, st.obstacle_velocity,
+            st.obstacle_radius, st.obstacle_mask, st.arena_low, st.arena_high, u,
+            st.accel_limit, st.dt, 0.25, 2, FEAS_TOL[torch.float32])
+        return SafetyFilterResult(action=out.action, nominal_action=nominal,
+                                  intervened=out.intervened, fallback=out.fallback,
+                                  barriers={"h_hard": out.h_hard, "h_soft": out.h_soft})
 
 
 def timed(calls: dict[str, Callable[[], object]], n: int) -> dict[str, dict[str, Any]]:
@@ -179,7 +176,7 @@ def measure_static(n: int, threads: int, baseline: BaselineKernel) -> list[dict[
         u = random_actions(state, gen)
         ours = DualBarrierCBF()
         same = torch.equal(ours.filter_action(None, u, state).action,
-                           baseline.filter_action(None, u, state))
+                           baseline.filter_action(None, u, state).action)
         calls = {"current": functools.partial(ours.filter_action, None, u, state),
                  "baseline": functools.partial(baseline.filter_action, None, u, state)}
         figures = timed(calls, n)

@@ -1,8 +1,9 @@
-"""Run every benchmark (filter, env, ledger, audit, campaign, training, rollout-state filter);
-``--quick`` for a smoke test.
+"""Run every benchmark (filter, moving obstacles, chance-constrained filter, env, ledger, audit,
+campaign, training, rollout-state filter); ``--quick`` for a smoke test.
 
 Run: ``python benchmarks/run_all.py [--quick]`` (or ``make bench``); results land in
-``benchmarks/results/{filter,env,ledger,audit,campaign,training,rollout_filter}.json``.
+``benchmarks/results/{filter,moving,chance,env,mujoco_env,ledger,audit,campaign,training,
+rollout_filter}.json``.
 """
 
 from __future__ import annotations
@@ -18,9 +19,11 @@ if __package__ in (None, ""):
 
 import bench_audit
 import bench_campaign
+import bench_chance
 import bench_env
 import bench_filter
 import bench_ledger
+import bench_moving
 import bench_mujoco_env
 import bench_rollout_filter
 import bench_training
@@ -35,6 +38,8 @@ def main(argv: Sequence[str] | None = None) -> int:
     summary: list[tuple[str, str, object]] = []
     benches = (
         ("filter", bench_filter),
+        ("moving", bench_moving),
+        ("chance", bench_chance),
         ("env", bench_env),
         ("mujoco_env", bench_mujoco_env),
         ("ledger", bench_ledger),

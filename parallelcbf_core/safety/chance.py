@@ -68,14 +68,15 @@ probability at most ``delta``. This covers the actions the gate checked: its acc
 blended or certified-backup actions, and the static backup; precisely, ``P(the condition
 fails and the step was certified) <= delta`` (certification depends on the noise, so this is
 not a bound conditional on it). Not covered: steps where no maneuver certified the perceived
-state (the gate's best effort, ``fallback``), and the recursive feasibility of the backup
-certificate. It is checked against one step's estimate, whose long-horizon prediction errs
-by ``sigma_velocity t`` after ``t`` seconds, and the next step's estimate differs from it by
-about ``sigma sqrt(2)``: far more than the margin the certificate keeps for the change of
-prediction between steps (``backup.MARGIN_GROWTH``, 1e-6 m per step, sized for float32
-rounding), so under noise the certified set is no longer invariant, and a robot kept at its
-boundary falls out of it. Both are measured, not claimed (``benchmarks/bench_chance.py``,
-``docs/chance_constrained.md``).
+state (the gate's best effort, ``fallback``). The recursive feasibility of the backup
+certificate is kept by its commitments (``safety.backup``, "Commitments and estimate
+errors"): the maneuver committed to at one step is re-verified at the next with the margin
+alone, new acceptances need the margin plus the slack, and this filter's slack is the base
+``backup_slack`` plus ``2 kappa sigma``, so a commitment is lost to position noise only where
+one of two estimates errs by more than ``kappa sigma`` (probability at most ``2 delta``).
+Not covered: velocity noise, which moves the prediction ``t`` seconds ahead by
+``sigma_velocity t``, more than any fixed slack over a long horizon. Measured, not claimed
+(``benchmarks/bench_chance.py``, ``docs/chance_constrained.md``).
 
 *The Gaussian quantile*. ``dist(., S)`` of a convex set S (the braking box is one) is convex,
 so ``h_i >= ĥ_i - n·e_i`` with ``n`` the unit gradient at the perceived centre: for a

@@ -175,6 +175,9 @@ class DualBarrierCBF(SafetyFilter):
       ``horizon`` (then applied afresh at every call: a rolling horizon, which is a lookahead
       rather than a guarantee).
     * ``dodge_steps``: the longest dodge of the backup library.
+    * ``backup_slack``: metres a new acceptance needs above the margin a committed backup
+      maneuver is re-verified with (``filter_state``): commitments survive estimate errors up
+      to half this per step.
     * ``moving_obstacles``: ``"backup"`` (the gate) or ``"relative"``: the filter as it was
       before the gate, moving obstacles as relative-velocity barriers with braking as the
       backup, which carries no guarantee for them; kept as the baseline the gate is measured

@@ -265,9 +265,12 @@ def dual_barrier_filter(
     fallback = torch.empty(n, dtype=torch.bool)
     h_hard = torch.empty(n, dtype=torch.float32)
     h_soft = torch.empty(n, dtype=torch.float32)
-    planar = None if obstacle_planar is None else obstacle_planar.contiguous()
-    pointers = [*(t.data_ptr() for t in inputs[:6]), None if planar is None else planar.data_ptr(),
-                *(t.data_ptr() for t in inputs[6:8])]
+    pointers: list[int | None] = [t.data_ptr() for t in inputs[:8]]
+    if obstacle_planar is not None:
+        planar = obstacle_planar.contiguous()  # kept alive beside the call
+        pointers.insert(6, planar.data_ptr())
+    else:
+        pointers.insert(6, None)
     outputs = [t.data_ptr() for t in (action, intervened, fallback, h_hard, h_soft)]
 
     args = (m, d, *pointers, arena_stride, inputs[8].data_ptr(), accel_limit, dt, gamma,
@@ -316,9 +319,9 @@ def split(state: SafetyState) -> Split:
     n, d = state.position.shape
     m = state.obstacle_position.shape[1]
     ov = state.obstacle_velocity.contiguous()
-    mask = state.obstacle_mask.contiguous()
     if not lib.backup_any_nonzero_f32(ov.numel(), ov.data_ptr()):  # nothing moves
         return Split(_NOTHING, state.obstacle_mask, 0)
+    mask = state.obstacle_mask.contiguous()
     moving = torch.empty(n, m, dtype=torch.bool)
     static_mask = torch.empty(n, m, dtype=torch.bool)
     gated = lib.backup_split_f32(n, m, d, ov.data_ptr(), mask.data_ptr(), moving.data_ptr(),

@@ -792,7 +792,7 @@ static inline INLINE void correct_env(const Consts *cp, const int d, const int m
     for (int j = 0; j < m; j++) {
         real[j] = real[half + j] = mask[j] != 0;
         pad[j] = mask[j] ? 0.0f : INFINITY;
-        zmul[j] = (x->planar != NULL && x->planar[e * m + j]) ? 0.0f : 1.0f;
+        zmul[j] = (d == 3 && x->planar != NULL && x->planar[e * m + j]) ? 0.0f : 1.0f;
     }
     for (int k = m; k < half; k++) real[k] = real[half + k] = 1; /* the walls */
     for (int k = 0; k < rows; k++) {
