@@ -44,7 +44,7 @@ from common import code_version, format_table, load1, set_threads, si, write_res
 from parallelcbf_core.envs import Toy2DAvoidanceVecEnv
 from parallelcbf_core.safety import ChanceConstrainedDualBarrierCBF, DualBarrierCBF
 from parallelcbf_core.safety.base import SafetyFilter
-from parallelcbf_core.safety.monte_carlo import TOL, chance_rollout
+from parallelcbf_core.safety.monte_carlo import TOL, chance_rollout, clopper_pearson_upper
 
 SIGMA = 0.02
 #: a barrier-step is near-active within this much of its boundary (module doc of monte_carlo)
@@ -184,11 +184,16 @@ def targets(cases: list[dict[str, Any]]) -> list[dict[str, Any]]:
             continue
         value = max(c["static_violation_upper"] if c["static_near"] else 0.0,
                     c["moving_certified_violation_upper"] if c["moving_near"] else 0.0)
+        # a sample too small for even 0 violations to bound the rate below delta (--quick)
+        small = any(near > 0 and clopper_pearson_upper(0, near) > c["delta"]
+                    for near in (c["static_near"], c["moving_near"]))
+        status = "pass" if value <= c["delta"] else "fail"
+        if small and status == "fail":
+            status = "not measured (too few near-active steps)"
         out.append({
             "description": (f"{c['family']} {c['scene']}: norm delta={c['delta']:g}, 99 % upper "
                             f"bound of the covered per-step violation rate <= delta"),
-            "value": value, "threshold": c["delta"],
-            "status": "pass" if value <= c["delta"] else "fail",
+            "value": value, "threshold": c["delta"], "status": status,
         })
     return out
 

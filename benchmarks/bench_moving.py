@@ -197,15 +197,24 @@ def check_targets(cases: list[dict[str, Any]]) -> list[dict[str, Any]]:
     checked.append({"name": "dynamic_throughput_at_65536_2_threads",
                     "description": ">= 2 M actions/s at N = 65,536 on 2 threads, dynamic states",
                     "threshold": TARGET_DYNAMIC, "value": value,
-                    "passed": None if value is None else value >= TARGET_DYNAMIC})
+                    "passed": None if value is None else value >= TARGET_DYNAMIC,
+                    "status": _status(value, TARGET_DYNAMIC)})
     ratios = [c["ratio_vs_baseline"] for c in cases if "ratio_vs_baseline" in c]
     worst = min(ratios) if ratios else None
     checked.append({"name": "static_no_slower",
                     "description": f"static paths >= {STATIC_TOLERANCE} x the baseline "
                                    f"({BASELINE_REV}) at every N and thread count",
                     "threshold": STATIC_TOLERANCE, "value": worst,
-                    "passed": None if worst is None else worst >= STATIC_TOLERANCE})
+                    "passed": None if worst is None else worst >= STATIC_TOLERANCE,
+                    "status": _status(worst, STATIC_TOLERANCE)})
     return checked
+
+
+def _status(value: float | None, threshold: float) -> str:
+    """The target's status as the other benchmarks write it."""
+    if value is None:
+        return "not measured"
+    return "pass" if value >= threshold else "fail"
 
 
 def print_cases(cases: list[dict[str, Any]]) -> None:

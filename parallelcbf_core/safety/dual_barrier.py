@@ -235,7 +235,9 @@ class DualBarrierCBF(SafetyFilter):
         that action led to (the same batch size, position and velocity bit for bit, the
         horizon one step on), that maneuver is re-verified first, with the committed margin:
         a commitment survives estimate errors up to half ``backup_slack`` per step. Anywhere
-        else the memory is ignored; it never makes the filter accept what it would refuse."""
+        else the memory is ignored; it never makes the filter accept what it would refuse.
+        A filter shared by two environments whose calls alternate keeps neither's
+        commitments: under perception noise give each its own filter."""
         validate_structure(nominal_action, safety_state)
         st = safety_state
         if self._runs_native(st):
