@@ -15,7 +15,9 @@ from __future__ import annotations
 
 import math
 import os
+import re
 from collections.abc import Mapping
+from itertools import pairwise
 from pathlib import Path
 from typing import Any, Literal
 
@@ -28,12 +30,31 @@ from parallelcbf_core.ops.safety_spec import SafetySpec, describe_error
 
 Op = Literal["<=", ">=", "<", ">", "=="]
 ENVIRONMENTS = ("toy2d", "mujoco_uav")
+#: Upper bounds of the spec's counts and sizes: far above any campaign this project runs, low
+#: enough that a typo cannot hang the planner or ask for more memory than a machine has.
+MAX_SEED = 2**62  # seeds and offsets: their sums stay inside torch's 64-bit seeds
+MAX_ATTEMPTS = 10**8
+MAX_SHARD_ATTEMPTS = 10**6
+MAX_ENVS = 2**20
+MAX_STEPS = 10**6
+MAX_EPOCHS = 10**5
+MAX_ITERATIONS = 10**6
+MAX_BATCH = 2**24
+MAX_EPISODES = 10**7
+MAX_WIDTH = 2**16
+MAX_LAYERS = 64
+#: the policy network's parameter count (estimated from the spec before anything is built)
+MAX_PARAMETERS = 10**8
 #: gate stages, in pipeline order
 STAGES = ("collection", "audit", "bc", "dagger", "critic", "ppo", "stage0")
 
 
 class SpecError(ValueError):
-    """A campaign spec that cannot be used: unreadable, malformed or invalid (names the field)."""
+    """A campaign spec that cannot be used: unreadable, malformed or invalid (names the field).
+    The message is one line (whitespace, newlines from YAML's messages included, collapsed)."""
+
+    def __init__(self, message: str) -> None:
+        super().__init__(" ".join(str(message).split()))
 
 
 class SpecMismatchError(SpecError):
@@ -41,16 +62,19 @@ class SpecMismatchError(SpecError):
 
 
 class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
 
 
 class Curriculum(_Section):
     """How many collection attempts the campaign makes, and how they split over scenes."""
 
-    total_attempts: int = Field(gt=0, description="episodes attempted by the scripted teacher")
+    total_attempts: int = Field(
+        gt=0, le=MAX_ATTEMPTS, description="episodes attempted by the scripted teacher"
+    )
     attempts: dict[str, float] = Field(description="fraction of attempts per scene bucket")
     shard_attempts: int = Field(
-        default=1000, gt=0, description="attempts per collection task (one Parquet shard)"
+        default=1000, gt=0, le=MAX_SHARD_ATTEMPTS,
+        description="attempts per collection task (one Parquet shard)"
     )
 
     @model_validator(mode="after")
@@ -96,7 +120,9 @@ class YieldPrediction(_Section):
 class AuditThresholds(_Section):
     """What ``DatasetAudit`` accepts. Each field belongs to exactly one named check."""
 
-    max_nonfinite: int = Field(default=0, ge=0, description="NaN/inf values allowed")
+    max_nonfinite: int = Field(
+        default=0, ge=0, le=MAX_EPISODES, description="NaN/inf values allowed"
+    )
     action_limit: float = Field(default=1.0, gt=0, description="actuator box |a_i| <= limit")
     action_tolerance: float = Field(default=1e-5, ge=0, description="slack on the box")
     scene_tolerance: float = Field(
@@ -109,8 +135,12 @@ class AuditThresholds(_Section):
     max_abs_action_mean: float = Field(
         default=0.5, ge=0, description="every action dimension's |mean| must stay below this"
     )
-    min_episode_length: int = Field(default=2, ge=1, description="shortest plausible episode")
-    max_episode_length: int = Field(default=200, ge=1, description="longest possible episode")
+    min_episode_length: int = Field(
+        default=2, ge=1, le=MAX_STEPS, description="shortest plausible episode"
+    )
+    max_episode_length: int = Field(
+        default=200, ge=1, le=MAX_STEPS, description="longest possible episode"
+    )
     length_outlier_z: float = Field(
         default=6.0, gt=0, description="episodes whose length z-score exceeds this are outliers"
     )
@@ -124,13 +154,15 @@ class PolicySpec(_Section):
 
     backbone: Literal["mlp", "gru", "transformer"] = Field(default="mlp", description="backbone")
     hidden_sizes: list[int] = Field(default=[128, 128], description="MLP trunk widths")
-    hidden_size: int = Field(default=128, gt=0, description="GRU hidden size")
-    gru_layers: int = Field(default=1, gt=0, description="GRU layers")
-    transformer_layers: int = Field(default=2, gt=0, description="Transformer layers")
-    d_model: int = Field(default=64, gt=0, description="Transformer width")
-    num_heads: int = Field(default=4, gt=0, description="Transformer attention heads")
+    hidden_size: int = Field(default=128, gt=0, le=MAX_WIDTH, description="GRU hidden size")
+    gru_layers: int = Field(default=1, gt=0, le=MAX_LAYERS, description="GRU layers")
+    transformer_layers: int = Field(
+        default=2, gt=0, le=MAX_LAYERS, description="Transformer layers"
+    )
+    d_model: int = Field(default=64, gt=0, le=MAX_WIDTH, description="Transformer width")
+    num_heads: int = Field(default=4, gt=0, le=MAX_WIDTH, description="Transformer attention heads")
     context: int = Field(
-        default=16, gt=0, description="Transformer attention window; GRU BPTT window"
+        default=16, gt=0, le=MAX_STEPS, description="Transformer attention window; GRU BPTT window"
     )
     init_log_std: float = Field(default=-1.0, description="initial log std of the Gaussian")
 
@@ -138,10 +170,27 @@ class PolicySpec(_Section):
     def _check(self) -> PolicySpec:
         if any(h <= 0 for h in self.hidden_sizes) or not self.hidden_sizes:
             raise ValueError("hidden_sizes must be a non-empty list of positive widths")
+        if len(self.hidden_sizes) > MAX_LAYERS or max(self.hidden_sizes) > MAX_WIDTH:
+            raise ValueError(f"hidden_sizes: at most {MAX_LAYERS} layers of at most "
+                             f"{MAX_WIDTH} units")
+        if self.parameter_estimate() > MAX_PARAMETERS:
+            raise ValueError(f"the {self.backbone} network would have about "
+                             f"{self.parameter_estimate():.3g} parameters, more than "
+                             f"{MAX_PARAMETERS:.0e}: shrink its widths or layers")
         if self.d_model % self.num_heads:
             raise ValueError(f"d_model {self.d_model} must be divisible by num_heads "
                              f"{self.num_heads}")
         return self
+
+    def parameter_estimate(self) -> int:
+        """The weight count of the backbone's hidden layers (the input and output layers,
+        a few dozen units wide, add little): what the spec asks memory for."""
+        if self.backbone == "mlp":
+            widths = self.hidden_sizes
+            return sum(a * b for a, b in pairwise(widths)) + sum(widths)
+        if self.backbone == "gru":
+            return 6 * self.hidden_size * self.hidden_size * self.gru_layers
+        return 12 * self.d_model * self.d_model * self.transformer_layers
 
     def network_config(self) -> dict[str, Any]:
         """The ``PolicyConfig`` fields this spec sets (obs/action dims come from the env)."""
@@ -171,7 +220,8 @@ class BCCriteria(_Section):
 
     max_val_loss: float = Field(gt=0, description="gate: best validation loss at most this")
     plateau_window: int = Field(
-        default=5, ge=1, description="epochs without improvement before a plateau halts"
+        default=5, ge=1, le=MAX_EPOCHS,
+        description="epochs without improvement before a plateau halts"
     )
     plateau_min_delta: float = Field(
         default=1e-4, ge=0, description="smallest val-loss drop that counts as improvement"
@@ -179,12 +229,14 @@ class BCCriteria(_Section):
     max_train_val_ratio: float = Field(
         default=1.5, gt=1, description="halt when val_loss / train_loss exceeds this (overfit)"
     )
-    epochs: int = Field(default=20, gt=0, description="training epochs")
-    batch_size: int = Field(default=256, gt=0, description="windows per minibatch")
+    epochs: int = Field(default=20, gt=0, le=MAX_EPOCHS, description="training epochs")
+    batch_size: int = Field(default=256, gt=0, le=MAX_BATCH, description="windows per minibatch")
     learning_rate: float = Field(default=3e-4, gt=0, description="Adam learning rate")
     weight_decay: float = Field(default=0.0, ge=0, description="Adam weight decay")
     val_fraction: float = Field(default=0.1, gt=0, lt=1, description="episodes held out")
-    window_budget: int = Field(default=65536, gt=0, description="shuffle buffer, in windows")
+    window_budget: int = Field(
+        default=65536, gt=0, le=MAX_BATCH, description="shuffle buffer, in windows"
+    )
     grad_clip: float = Field(default=1.0, gt=0, description="gradient-norm clip")
 
 
@@ -192,12 +244,16 @@ class DAggerCriteria(_Section):
     """DAgger rounds: the learner drives, the teacher relabels; gated on closed-loop success."""
 
     min_success_rate: float = Field(ge=0, le=1, description="gate: learner success rate")
-    rounds: int = Field(default=2, ge=0, description="rounds (0 disables DAgger)")
-    num_envs: int = Field(default=256, gt=0, description="learner episodes per round")
+    rounds: int = Field(
+        default=2, ge=0, le=MAX_ITERATIONS, description="rounds (0 disables DAgger)"
+    )
+    num_envs: int = Field(default=256, gt=0, le=MAX_ENVS, description="learner episodes per round")
     scenes: dict[str, float] = Field(
         default={"open": 0.3, "single": 0.4, "multi": 0.3}, description="scene weights"
     )
-    epochs_per_round: int = Field(default=5, gt=0, description="BC epochs after each round")
+    epochs_per_round: int = Field(
+        default=5, gt=0, le=MAX_EPOCHS, description="BC epochs after each round"
+    )
     beta: float = Field(default=0.0, ge=0, le=1, description="probability the teacher drives")
     max_train_val_ratio: float = Field(
         default=3.0, gt=1,
@@ -215,11 +271,13 @@ class CriticCriteria(_Section):
     """Critic warmup on rollouts of the frozen BC policy; gated on explained variance."""
 
     min_explained_variance: float = Field(le=1, description="gate: explained variance")
-    num_envs: int = Field(default=256, gt=0, description="rollout envs")
-    rollout_steps: int = Field(default=200, gt=0, description="steps per rollout")
-    iterations: int = Field(default=2, gt=0, description="rollout-and-fit rounds")
-    epochs: int = Field(default=10, gt=0, description="fitting epochs per round")
-    batch_size: int = Field(default=1024, gt=0, description="minibatch size")
+    num_envs: int = Field(default=256, gt=0, le=MAX_ENVS, description="rollout envs")
+    rollout_steps: int = Field(default=200, gt=0, le=MAX_STEPS, description="steps per rollout")
+    iterations: int = Field(
+        default=2, gt=0, le=MAX_ITERATIONS, description="rollout-and-fit rounds"
+    )
+    epochs: int = Field(default=10, gt=0, le=MAX_EPOCHS, description="fitting epochs per round")
+    batch_size: int = Field(default=1024, gt=0, le=MAX_BATCH, description="minibatch size")
     learning_rate: float = Field(default=1e-3, gt=0, description="Adam learning rate")
     gamma: float = Field(default=0.99, gt=0, le=1, description="discount")
     gae_lambda: float = Field(default=0.95, ge=0, le=1, description="GAE lambda")
@@ -237,13 +295,15 @@ class PPOCriteria(_Section):
 
     max_approx_kl: float = Field(gt=0, description="halt when approx KL exceeds this")
     max_clip_fraction: float = Field(gt=0, le=1, description="halt when clip fraction exceeds")
-    max_collisions: int = Field(default=0, ge=0, description="collisions allowed (must stay 0)")
+    max_collisions: int = Field(
+        default=0, ge=0, le=MAX_EPISODES, description="collisions allowed (must stay 0)"
+    )
     min_success_rate: float = Field(ge=0, le=1, description="gate: final success rate")
-    iterations: int = Field(default=10, gt=0, description="PPO iterations")
-    num_envs: int = Field(default=256, gt=0, description="rollout envs")
-    rollout_steps: int = Field(default=64, gt=0, description="steps per rollout")
-    update_epochs: int = Field(default=4, gt=0, description="epochs per iteration")
-    num_minibatches: int = Field(default=4, gt=0, description="minibatches per epoch")
+    iterations: int = Field(default=10, gt=0, le=MAX_ITERATIONS, description="PPO iterations")
+    num_envs: int = Field(default=256, gt=0, le=MAX_ENVS, description="rollout envs")
+    rollout_steps: int = Field(default=64, gt=0, le=MAX_STEPS, description="steps per rollout")
+    update_epochs: int = Field(default=4, gt=0, le=MAX_EPOCHS, description="epochs per iteration")
+    num_minibatches: int = Field(default=4, gt=0, le=MAX_BATCH, description="minibatches per epoch")
     learning_rate: float = Field(default=1e-4, gt=0, description="Adam learning rate")
     gamma: float = Field(default=0.99, gt=0, le=1, description="discount")
     gae_lambda: float = Field(default=0.95, ge=0, le=1, description="GAE lambda")
@@ -270,14 +330,17 @@ class Stage0Criteria(_Section):
         default={"multi": 100, "dynamic": 100}, description="evaluated and reported, not gated"
     )
     seed_offset: int = Field(
-        default=1_000_003, ge=0, description="evaluation seed = campaign seed + this"
+        default=1_000_003, ge=0, le=MAX_SEED,
+        description="evaluation seed = campaign seed + this"
     )
     min_success_rate: float = Field(ge=0, le=1, description="gate: success over all episodes")
     max_collisions: int = Field(
-        default=0, ge=0, description="gate: collisions allowed, over gated and reported episodes"
+        default=0, ge=0, le=MAX_EPISODES,
+        description="gate: collisions allowed, over gated and reported episodes"
     )
     max_out_of_arena: int = Field(
-        default=0, ge=0, description="gate: exits allowed, over gated and reported episodes"
+        default=0, ge=0, le=MAX_EPISODES,
+        description="gate: exits allowed, over gated and reported episodes"
     )
 
     @model_validator(mode="after")
@@ -287,8 +350,8 @@ class Stage0Criteria(_Section):
             unknown = sorted(set(table) - set(SCENES))
             if unknown:
                 raise ValueError(f"{what}: unknown scene(s) {unknown}; expected some of {SCENES}")
-            if any(n < 0 for n in table.values()):
-                raise ValueError(f"{what}: episode counts must be non-negative")
+            if any(n < 0 or n > MAX_EPISODES for n in table.values()):
+                raise ValueError(f"{what}: episode counts must be in [0, {MAX_EPISODES}]")
         if sum(self.episodes.values()) == 0:
             raise ValueError("episodes must be non-negative and not all zero")
         return self
@@ -375,6 +438,34 @@ def check_criterion(criterion: Criterion, metrics: Mapping[str, float]) -> Crite
     )
 
 
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` that refuses a mapping with a repeated key (PyYAML keeps the last
+    one silently: a spec that says two things would commit one of them)."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+        seen: set[Any] = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            if key in seen:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"duplicate key {key!r}", key_node.start_mark)
+            seen.add(key)
+        return super().construct_mapping(node, deep=deep)
+
+
+# YAML 1.2's floats: PyYAML (YAML 1.1) reads ``1e-05`` (how JSON writes small floats, so the
+# committed artifacts hold it) and ``1e12`` as strings, which a strict float field refuses
+_UniqueKeyLoader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(r"""^(?:[-+]?(?:[0-9][0-9_]*)\.[0-9_]*(?:[eE][-+]?[0-9]+)?
+                  |[-+]?(?:[0-9][0-9_]*)(?:[eE][-+]?[0-9]+)
+                  |\.[0-9_]+(?:[eE][-+]?[0-9]+)?
+                  |[-+]?\.(?:inf|Inf|INF)
+                  |\.(?:nan|NaN|NAN))$""", re.VERBOSE),
+    list("-+0123456789."),
+)
+
+
 def _describe(error: Any) -> tuple[str, str]:
     """``(dotted field, message)`` of one validation error."""
     loc = tuple(error["loc"])
@@ -390,7 +481,7 @@ class PreRegistration(_Section):
     predicted, and every pass criterion."""
 
     name: str = Field(min_length=1, pattern=r"^[a-z0-9][a-z0-9-]*$", description="campaign id")
-    seed: int = Field(ge=0, description="root seed; every task's seed derives from it")
+    seed: int = Field(ge=0, le=MAX_SEED, description="root seed; every task's seed derives from it")
     environment: Literal["toy2d", "mujoco_uav"] = "toy2d"
     description: str = ""
     #: the safety filter every stage runs with (``safety_spec.build_filter``)
@@ -440,7 +531,7 @@ class PreRegistration(_Section):
         except (IsADirectoryError, PermissionError, UnicodeDecodeError) as err:
             raise SpecError(f"{source}: cannot read the campaign spec: {err}") from None
         try:
-            data = yaml.safe_load(text)
+            data = yaml.load(text, Loader=_UniqueKeyLoader)  # a SafeLoader
         except yaml.YAMLError as err:
             where = getattr(err, "problem_mark", None)
             at = f" at line {where.line + 1}, column {where.column + 1}" if where else ""

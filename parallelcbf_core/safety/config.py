@@ -20,7 +20,7 @@ Backend = Literal["torch", "osqp"]
 class DualBarrierSettings(BaseModel):
     """Every setting of ``DualBarrierCBF``."""
 
-    model_config = ConfigDict(extra="forbid", frozen=True)
+    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     gamma: float = Field(
         default=0.25, gt=0, le=1,

@@ -8,9 +8,14 @@ from pathlib import Path
 
 import pytest
 import yaml
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from parallelcbf_core.data.integrity import sha256_file
 from parallelcbf_core.ops.prereg import (
+    MAX_ATTEMPTS,
+    MAX_PARAMETERS,
+    MAX_SEED,
     STAGES,
     PreRegistration,
     SpecError,
@@ -179,6 +184,28 @@ def test_top_level_must_be_a_mapping(tmp_path: Path) -> None:
         (lambda d: d["stage0"].update(episodes={"open": 0}), "not all zero"),
         (lambda d: d.pop("ppo"), "ppo: Field required"),
         (lambda d: d["bc"].update(max_train_val_ratio="high"), "bc.max_train_val_ratio"),
+        # out-of-range and ill-typed values (a spec cannot hang the planner or ask for memory
+        # no machine has): one line naming the field
+        (lambda d: d["curriculum"].update(total_attempts=True),
+         "curriculum.total_attempts: Input should be a valid integer"),
+        (lambda d: d["curriculum"].update(total_attempts=1e12),
+         "curriculum.total_attempts: Input should be a valid integer"),
+        (lambda d: d["curriculum"].update(total_attempts=10**12),
+         "curriculum.total_attempts: Input should be less than or equal to 100000000"),
+        (lambda d: d["curriculum"].update(shard_attempts=10**8), "curriculum.shard_attempts"),
+        (lambda d: d.update(seed=2**70), "seed: Input should be less than or equal"),
+        (lambda d: d["stage0"].update(seed_offset=2**63), "stage0.seed_offset"),
+        (lambda d: d["bc"].update(learning_rate=math.nan),
+         "bc.learning_rate: Input should be a finite number"),
+        (lambda d: d["bc"].update(max_val_loss=math.inf),
+         "bc.max_val_loss: Input should be a finite number"),
+        (lambda d: d["ppo"].update(num_envs=2**30), "ppo.num_envs: Input should be less"),
+        (lambda d: d["ppo"].update(iterations=3.0), "ppo.iterations: Input should be a valid int"),
+        (lambda d: d.update(policy={"hidden_sizes": [10**9]}), "policy: .*hidden_sizes"),
+        (lambda d: d.update(policy={"hidden_sizes": [60000, 60000]}), "parameters"),
+        (lambda d: d.update(policy={"backbone": "transformer", "d_model": 8192}), "parameters"),
+        (lambda d: d["stage0"]["episodes"].update(open=10**9), "episode counts must be in"),
+        (lambda d: d["safety"].update(backup_slack=math.inf), "safety.backup_slack"),
     ],
 )
 def test_invalid_values_are_named(tmp_path: Path, edit, message: str) -> None:  # type: ignore[no-untyped-def]
@@ -186,3 +213,89 @@ def test_invalid_values_are_named(tmp_path: Path, edit, message: str) -> None:  
     edit(data)
     with pytest.raises(SpecError, match=message):
         PreRegistration.from_yaml(_write(tmp_path, data))
+
+
+def test_a_repeated_key_is_refused_with_its_line(tmp_path: Path) -> None:
+    """PyYAML keeps the last of two equal keys silently; a spec that says two things is
+    refused instead."""
+    text = (CAMPAIGNS / "smoke.yaml").read_text()
+    path = tmp_path / "twice.yaml"
+    path.write_text(text + "\nseed: 7\n")
+    with pytest.raises(SpecError, match=r"not valid YAML at line \d+.*duplicate key 'seed'"):
+        PreRegistration.from_yaml(path)
+
+
+def test_a_committed_artifact_with_exponent_floats_loads_back(tmp_path: Path) -> None:
+    """JSON writes 1e-05 without a dot, which YAML 1.1 reads as a string: the loader reads
+    YAML 1.2 floats, so a strict float field takes the committed artifact back."""
+    data = _smoke_dict()
+    data["audit"]["action_tolerance"] = 1e-05
+    spec = PreRegistration.from_mapping(data)
+    path = tmp_path / "prereg.json"
+    sha = spec.commit_to_artifact(path)
+    assert "1e-05" in path.read_text()
+    assert PreRegistration.verify(path, sha) == spec
+
+
+_VALUES = st.one_of(
+    st.none(), st.booleans(), st.integers(min_value=-(2**80), max_value=2**80),
+    st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=8),
+    st.lists(st.integers(min_value=-(2**40), max_value=2**40), max_size=4),
+    st.dictionaries(st.text(max_size=6), st.floats(allow_nan=True), max_size=3),
+)
+
+
+def _paths(data: object, prefix: tuple[object, ...] = ()) -> list[tuple[object, ...]]:
+    if isinstance(data, dict):
+        out: list[tuple[object, ...]] = []
+        for key, value in data.items():
+            out.append((*prefix, key))
+            out.extend(_paths(value, (*prefix, key)))
+        return out
+    return []
+
+
+_SMOKE_PATHS = _paths(yaml.safe_load((CAMPAIGNS / "smoke.yaml").read_text()))
+
+
+@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(path=st.sampled_from(_SMOKE_PATHS), value=_VALUES, extra=st.sampled_from(_SMOKE_PATHS),
+       extra_value=_VALUES)
+def test_the_loader_fuzzed_over_field_values(path: tuple[object, ...], value: object,
+                                             extra: tuple[object, ...],
+                                             extra_value: object) -> None:
+    """Any value in any field (two at a time), through YAML: a spec or one SpecError, never
+    a traceback, and an accepted spec stays inside every bound."""
+    data = _smoke_dict()
+    for where, new in ((path, value), (extra, extra_value)):
+        node = data
+        for key in where[:-1]:
+            node = node.get(key) if isinstance(node, dict) else None
+        if isinstance(node, dict):  # not replaced by the first edit
+            node[where[-1]] = new
+    try:
+        text = yaml.safe_dump(data)
+    except yaml.YAMLError:
+        return
+    try:
+        spec = PreRegistration.from_mapping(yaml.load(text, Loader=yaml.SafeLoader))
+    except SpecError as err:
+        assert "\n" not in str(err)
+        return
+    assert 0 <= spec.seed <= MAX_SEED
+    assert spec.curriculum.total_attempts <= MAX_ATTEMPTS
+    assert spec.policy.parameter_estimate() <= MAX_PARAMETERS
+    assert all(math.isfinite(v) for v in spec.curriculum.attempts.values())
+
+
+@settings(max_examples=300, deadline=None)
+@given(text=st.text(max_size=200))
+def test_the_loader_fuzzed_over_yaml_documents(tmp_path_factory: pytest.TempPathFactory,
+                                              text: str) -> None:
+    """Any text as a spec file: a spec or one SpecError, never a traceback."""
+    path = tmp_path_factory.mktemp("fuzz") / "spec.yaml"
+    path.write_text(text, encoding="utf-8")
+    try:
+        PreRegistration.from_yaml(path)
+    except SpecError as err:
+        assert "\n" not in str(err)
