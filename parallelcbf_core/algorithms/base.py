@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import io
 import os
+import pickle
 from abc import ABC, abstractmethod
 from typing import Any, ClassVar, Self
 
@@ -87,11 +88,23 @@ def load(path: str | os.PathLike[str]) -> Algorithm:
         saved = torch.load(path, map_location="cpu", weights_only=True)
     except FileNotFoundError:
         raise FileNotFoundError(f"no saved algorithm at {path}") from None
+    except IsADirectoryError:
+        raise ValueError(f"{path} is a directory, not a saved algorithm") from None
+    except (RuntimeError, EOFError, ValueError, OSError, pickle.UnpicklingError) as err:
+        reason = " ".join(str(err).split())[:200] or type(err).__name__
+        raise ValueError(f"{path} is not a readable saved algorithm (empty, truncated or "
+                         f"corrupt): {reason}") from None
     if not isinstance(saved, dict) or "algorithm" not in saved:
         raise ValueError(f"{path} is not a saved parallelcbf algorithm")
     name = saved["algorithm"]
-    if name not in _REGISTRY:
+    if not isinstance(name, str) or name not in _REGISTRY:
         raise ValueError(f"{path}: unknown algorithm {name!r}; known: {sorted(_REGISTRY)}")
-    algorithm = _REGISTRY[name].from_config(saved["config"])
-    algorithm.load_state_dict(saved["state_dict"])
+    config, state = saved.get("config"), saved.get("state_dict")
+    if not isinstance(config, dict) or not isinstance(state, dict):
+        raise ValueError(f"{path}: a saved algorithm needs a config and a state_dict mapping")
+    try:  # the config is validated (sizes bounded) before any weight is allocated
+        algorithm = _REGISTRY[name].from_config(config)
+    except (TypeError, ValueError) as err:
+        raise ValueError(f"{path}: invalid {name} config: {err}") from None
+    algorithm.load_state_dict(state)
     return algorithm

@@ -42,6 +42,7 @@ import torch
 from torch import Tensor, nn
 
 from parallelcbf_core.algorithms.base import Algorithm
+from parallelcbf_core.limits import MAX_PARAMETERS, parameter_estimate
 
 BACKBONES = ("mlp", "gru", "transformer")
 
@@ -100,6 +101,12 @@ class PolicyConfig:
             raise ValueError(
                 f"d_model ({self.d_model}) must be divisible by num_heads ({self.num_heads})"
             )
+        weights = parameter_estimate(self.backbone, self.hidden_sizes, self.hidden_size,
+                                     self.num_layers, self.d_model,
+                                     self.obs_dim + self.action_dim)
+        if weights > MAX_PARAMETERS:
+            raise ValueError(f"a {self.backbone} policy of about {weights:.3g} weights is more "
+                             f"than {MAX_PARAMETERS:.0e}: shrink its widths or layers")
 
     def to_dict(self) -> dict[str, Any]:
         """Plain data (lists, not tuples) for ``Algorithm.config``."""

@@ -17,7 +17,6 @@ import math
 import os
 import re
 from collections.abc import Mapping
-from itertools import pairwise
 from pathlib import Path
 from typing import Any, Literal
 
@@ -26,6 +25,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 
 from parallelcbf_core.data.integrity import atomic_write_text, canonical_json, sha256_bytes
 from parallelcbf_core.envs.scenes import SCENES
+from parallelcbf_core.limits import MAX_PARAMETERS, parameter_estimate
 from parallelcbf_core.ops.safety_spec import SafetySpec, describe_error
 
 Op = Literal["<=", ">=", "<", ">", "=="]
@@ -43,8 +43,6 @@ MAX_BATCH = 2**24
 MAX_EPISODES = 10**7
 MAX_WIDTH = 2**16
 MAX_LAYERS = 64
-#: the policy network's parameter count (estimated from the spec before anything is built)
-MAX_PARAMETERS = 10**8
 #: gate stages, in pipeline order
 STAGES = ("collection", "audit", "bc", "dagger", "critic", "ppo", "stage0")
 
@@ -183,14 +181,11 @@ class PolicySpec(_Section):
         return self
 
     def parameter_estimate(self) -> int:
-        """The weight count of the backbone's hidden layers (the input and output layers,
-        a few dozen units wide, add little): what the spec asks memory for."""
-        if self.backbone == "mlp":
-            widths = self.hidden_sizes
-            return sum(a * b for a, b in pairwise(widths)) + sum(widths)
-        if self.backbone == "gru":
-            return 6 * self.hidden_size * self.hidden_size * self.gru_layers
-        return 12 * self.d_model * self.d_model * self.transformer_layers
+        """The weight count of the backbone's hidden layers (``policies.parameter_estimate``;
+        the input and output layers, a few dozen units wide, add little)."""
+        layers = self.gru_layers if self.backbone == "gru" else self.transformer_layers
+        return parameter_estimate(self.backbone, self.hidden_sizes, self.hidden_size, layers,
+                                  self.d_model)
 
     def network_config(self) -> dict[str, Any]:
         """The ``PolicyConfig`` fields this spec sets (obs/action dims come from the env)."""

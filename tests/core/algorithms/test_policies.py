@@ -333,3 +333,65 @@ def test_bad_inputs_are_named(backbone: str) -> None:
         network.forward_sequence(
             torch.zeros(2, 3, OBS), torch.zeros(2, 3, dtype=torch.bool), network.initial_state(5)
         )
+
+
+def test_a_config_too_large_is_refused_before_anything_is_allocated() -> None:
+    """hidden_sizes [1e9] asked for 168 GB: the weight count is bounded before any layer is
+    built (the same bound as the campaign spec's)."""
+    from parallelcbf_core.limits import MAX_PARAMETERS
+
+    with pytest.raises(ValueError, match=r"weights is more than 1e\+08"):
+        PolicyConfig(obs_dim=4, action_dim=2, hidden_sizes=(10**9,))
+    with pytest.raises(ValueError, match="weights"):
+        PolicyConfig(obs_dim=4, action_dim=2, backbone="gru", hidden_size=2**14, num_layers=8)
+    assert PolicyConfig(obs_dim=42, action_dim=2).hidden_sizes == (128, 128)
+    assert MAX_PARAMETERS == 10**8
+
+
+def _saved(tmp_path: Path, payload: object) -> Path:
+    path = tmp_path / "policy.pt"
+    torch.save(payload, path)
+    return path
+
+
+@pytest.mark.parametrize(
+    ("write", "message"),
+    [
+        (lambda p: p.write_bytes(b""), "not a readable saved algorithm"),
+        (lambda p: p.write_bytes(b"not a torch archive at all"), "not a readable saved algorithm"),
+        (lambda p: p.mkdir(), "is a directory"),
+    ],
+)
+def test_unreadable_files_fail_in_one_line(tmp_path: Path, write: Any, message: str) -> None:
+    path = tmp_path / "policy.pt"
+    write(path)
+    with pytest.raises(ValueError, match=message) as info:
+        load(path)
+    assert "\n" not in str(info.value) and str(path) in str(info.value)
+
+
+def test_a_truncated_file_fails_in_one_line(tmp_path: Path) -> None:
+    policy = PolicyAlgorithm(**SMALL)
+    policy.save(tmp_path / "whole.pt")
+    data = (tmp_path / "whole.pt").read_bytes()
+    (tmp_path / "cut.pt").write_bytes(data[: len(data) // 2])
+    with pytest.raises(ValueError, match="empty, truncated or corrupt") as info:
+        load(tmp_path / "cut.pt")
+    assert "\n" not in str(info.value)
+
+
+@pytest.mark.parametrize(
+    ("payload", "message"),
+    [
+        ({"algorithm": "policy", "config": {"obs_dim": 4, "action_dim": 2,
+                                            "hidden_sizes": [10**9]}, "state_dict": {}},
+         "invalid policy config: .*weights"),
+        ({"algorithm": "policy", "config": {"obs_dim": 4, "action_dim": 2, "colour": 1},
+          "state_dict": {}}, "invalid policy config"),
+        ({"algorithm": "policy", "config": [1, 2], "state_dict": {}}, "needs a config"),
+        ({"algorithm": ["policy"], "config": {}, "state_dict": {}}, "unknown algorithm"),
+    ],
+)
+def test_bad_saved_configs_are_named(tmp_path: Path, payload: object, message: str) -> None:
+    with pytest.raises(ValueError, match=message):
+        load(_saved(tmp_path, payload))

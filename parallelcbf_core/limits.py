@@ -1,0 +1,25 @@
+"""Bounds on sizes that a campaign spec and a saved file share (one definition for both)."""
+
+from __future__ import annotations
+
+import itertools
+
+#: The most weights a policy network may have (about 400 MB in float32 for the actor and the
+#: critic each): a config asking for more is refused before anything is allocated, whether it
+#: comes from a campaign spec (``ops.prereg.PolicySpec``) or from a saved file
+#: (``algorithms.policies.PolicyConfig``).
+MAX_PARAMETERS = 10**8
+
+
+def parameter_estimate(backbone: str, hidden_sizes: tuple[int, ...] | list[int],
+                       hidden_size: int, num_layers: int, d_model: int,
+                       io_width: int = 0) -> int:
+    """The weight count of one network's hidden layers, ``io_width`` (the input plus output
+    sizes) added to the first and last: what a config asks memory for."""
+    if backbone == "mlp":
+        widths = [int(h) for h in hidden_sizes]
+        inner = sum(a * b for a, b in itertools.pairwise(widths)) + sum(widths)
+        return inner + io_width * (widths[0] + widths[-1] if widths else 1)
+    if backbone == "gru":
+        return 6 * hidden_size * (hidden_size + io_width) * num_layers
+    return 12 * d_model * d_model * num_layers + io_width * d_model
