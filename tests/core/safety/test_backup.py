@@ -22,6 +22,7 @@ from dataclasses import replace
 
 import pytest
 import torch
+from forking import assert_a_forked_child_answers_alike
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -33,6 +34,7 @@ from parallelcbf_core.algorithms.nominal import (
 )
 from parallelcbf_core.dynamics import double_integrator_step, reflect_obstacles
 from parallelcbf_core.envs import SceneConfig, Toy2DAvoidanceVecEnv
+from parallelcbf_core.envs.mujoco_uav import MuJoCoUAVVecEnv
 from parallelcbf_core.evaluation import POLICIES
 from parallelcbf_core.safety import DualBarrierCBF, SafetyWrapper, native
 from parallelcbf_core.safety import backup as B
@@ -139,26 +141,10 @@ def check_invariant(state: SafetyState, kinds: list[str], gen: torch.Generator,
     assert bool(result.intervened[non_finite].all())
 
 
-def rollout_states(n: int, steps: int, policy: str, seed: int,
-                   config: SceneConfig | None = None) -> SafetyState:
-    """The states a dynamic-scene rollout under ``policy`` reaches after ``steps`` steps."""
-    env = Toy2DAvoidanceVecEnv(n, scene="dynamic", seed=seed, config=config)
-    wrapped = SafetyWrapper(env, DualBarrierCBF())
-    gen = torch.Generator().manual_seed(seed + 1)
-    obs, _ = wrapped.reset(seed=seed)
-    for _ in range(steps):
-        obs, *_ = wrapped.step(POLICIES[policy](obs, env.safety_state(), gen))
-    state = env.safety_state()
-    return replace(state, **{f: getattr(state, f).clone() for f in (
-        "position", "velocity", "obstacle_position", "obstacle_velocity", "obstacle_radius",
-        "obstacle_mask", "obstacle_low", "obstacle_high", "horizon")})
-
-
-def uav_rollout_states(n: int, steps: int, policy: str, seed: int) -> SafetyState:
-    """The states the UAV's dynamic scene reaches under ``policy`` after ``steps`` steps."""
-    from parallelcbf_core.envs.mujoco_uav import MuJoCoUAVVecEnv
-
-    env = MuJoCoUAVVecEnv(n, scene="dynamic", seed=seed)
+def _states_reached(env: Toy2DAvoidanceVecEnv | MuJoCoUAVVecEnv, steps: int, policy: str,
+                    seed: int) -> SafetyState:
+    """A copy of the safety state ``env`` reaches after ``steps`` filtered steps of
+    ``policy``."""
     wrapped = SafetyWrapper(env, DualBarrierCBF())
     gen = torch.Generator().manual_seed(seed + 1)
     obs, _ = wrapped.reset(seed=seed)
@@ -167,6 +153,18 @@ def uav_rollout_states(n: int, steps: int, policy: str, seed: int) -> SafetyStat
     state = env.safety_state()
     return SafetyState(**{f: v.clone() if isinstance(v, torch.Tensor) else v
                           for f, v in state.__dict__.items()})
+
+
+def rollout_states(n: int, steps: int, policy: str, seed: int,
+                   config: SceneConfig | None = None) -> SafetyState:
+    """The states a dynamic-scene rollout under ``policy`` reaches after ``steps`` steps."""
+    env = Toy2DAvoidanceVecEnv(n, scene="dynamic", seed=seed, config=config)
+    return _states_reached(env, steps, policy, seed)
+
+
+def uav_rollout_states(n: int, steps: int, policy: str, seed: int) -> SafetyState:
+    """The states the UAV's dynamic scene reaches under ``policy`` after ``steps`` steps."""
+    return _states_reached(MuJoCoUAVVecEnv(n, scene="dynamic", seed=seed), steps, policy, seed)
 
 
 @settings(max_examples=40 * SCALE)
@@ -424,33 +422,9 @@ def test_without_a_horizon_the_filter_looks_its_own_horizon_ahead() -> None:
 def test_a_forked_child_gates_too() -> None:
     """The whole gated filter runs in C kernels, with no torch op on the batch: a forked
     child (whose torch OpenMP team is gone) answers, and answers the same."""
-    import signal
-    import time
-
     state = rollout_states(8192, 30, "adversarial", 4)
-    u = toward_predicted_obstacle(state)
-    cbf = DualBarrierCBF(native=True)
-    saved = torch.get_num_threads()
-    torch.set_num_threads(2)
-    try:
-        expected = cbf.filter_action(None, u, state).action
-        pid = os.fork()
-        if pid == 0:
-            same = False
-            try:
-                same = torch.equal(cbf.filter_action(None, u, state).action, expected)
-            finally:
-                os._exit(0 if same else 1)
-        deadline = time.monotonic() + 60
-        while (done := os.waitpid(pid, os.WNOHANG))[0] == 0 and time.monotonic() < deadline:
-            time.sleep(0.05)
-        if done[0] == 0:
-            os.kill(pid, signal.SIGKILL)
-            os.waitpid(pid, 0)
-            pytest.fail("the forked child's filter call hung")
-    finally:
-        torch.set_num_threads(saved)
-    assert os.waitstatus_to_exitcode(done[1]) == 0
+    assert_a_forked_child_answers_alike(DualBarrierCBF(native=True), toward_predicted_obstacle(
+        state), state)
 
 
 def _noisy_collisions(safety_filter: DualBarrierCBF, sigma: float, policy: str = "adversarial",

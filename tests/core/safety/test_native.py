@@ -9,10 +9,8 @@ property-tested on both paths in ``test_invariant.py``.
 from __future__ import annotations
 
 import os
-import signal
 import subprocess
 import sys
-import time
 from collections.abc import Iterator
 from contextlib import contextmanager
 from dataclasses import replace
@@ -20,6 +18,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from forking import assert_a_forked_child_answers_alike
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from qp_instances import feasible_instances, nearly_parallel_vertex
@@ -378,24 +377,7 @@ def test_a_forked_child_filters_in_parallel_too() -> None:
     gen = torch.Generator().manual_seed(2)
     state = random_certified_states(2 * native.PARALLEL_MIN_ENVS, 2, generator=gen)
     u = random_actions(state, gen)
-    cbf = DualBarrierCBF(native=True)
-    with torch_threads(2):
-        expected = cbf.filter_action(None, u, state).action  # the parent's pool exists now
-        pid = os.fork()
-        if pid == 0:  # the child: exit 0 only if the filter answers, and answers the same
-            same = False
-            try:
-                same = torch.equal(cbf.filter_action(None, u, state).action, expected)
-            finally:
-                os._exit(0 if same else 1)
-        deadline = time.monotonic() + 60
-        while (done := os.waitpid(pid, os.WNOHANG))[0] == 0 and time.monotonic() < deadline:
-            time.sleep(0.05)
-        if done[0] == 0:  # a pool without threads never answers
-            os.kill(pid, signal.SIGKILL)
-            os.waitpid(pid, 0)
-            pytest.fail("the forked child's filter call hung")
-    assert os.waitstatus_to_exitcode(done[1]) == 0
+    assert_a_forked_child_answers_alike(DualBarrierCBF(native=True), u, state)
 
 
 @needs_kernel
