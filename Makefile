@@ -28,7 +28,7 @@ lint: $(STAMP)
 	$(VENV)/bin/ruff check .
 
 typecheck: $(STAMP)
-	$(VENV)/bin/mypy --strict parallelcbf_core ledger
+	$(VENV)/bin/mypy --strict parallelcbf_core ledger tasks flows
 
 test: lint typecheck
 	$(VENV)/bin/pytest -q

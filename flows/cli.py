@@ -16,7 +16,7 @@ from flows.report_cli import report
 from flows.run_cli import run_app
 from parallelcbf_core.envs.scenes import SCENES
 from parallelcbf_core.evaluation import POLICIES, filtered_rollout
-from parallelcbf_core.ops.prereg import PreRegistration, SpecMismatchError
+from parallelcbf_core.ops.prereg import PreRegistration, SpecError, SpecMismatchError
 from parallelcbf_core.ops.safety_spec import build_filter, filter_settings
 
 app = typer.Typer(
@@ -79,15 +79,53 @@ def prereg_verify(
     runs_dir: Path = RUNS_DIR_OPTION,
 ) -> None:
     """Check that SPEC's content still hashes to SHA256: exit 0 if it does, 1 if the spec was
-    edited after commit, 2 if it cannot be read or is invalid."""
-    del runs_dir  # accepted like every command's; the check needs only the spec and the hash
+    edited after commit (naming every changed field when RUNS_DIR holds the committed
+    artifact), 2 if it cannot be read or is invalid."""
     with cli_errors():
         try:
             spec_model = PreRegistration.verify(spec, sha256)
-        except SpecMismatchError as err:
-            err_console.print(f"[red]mismatch[/red]: {err}")
+        except SpecMismatchError as mismatch:
+            message = str(mismatch)
+            committed = sorted((runs_dir / "prereg").glob(f"*-{sha256.strip().lower()}.json"))
+            if committed:
+                try:
+                    PreRegistration.verify_against(spec, committed[0])
+                except SpecMismatchError as named:
+                    message = str(named)
+            err_console.print(f"[red]mismatch[/red]: {message}")
             raise typer.Exit(EXIT_HALTED) from None
     print(f"ok: {spec} ({spec_model.name!r}) matches {sha256.strip().lower()}")
+
+
+@prereg_app.command("migrate")
+def prereg_migrate(
+    spec: Annotated[Path, typer.Argument(help="Campaign spec (YAML) in the layout before #21.")],
+    output: Annotated[Path | None, typer.Option(
+        "--output", "-o", help="Where to write the migrated spec (default: print it).")] = None,
+) -> None:
+    """Rewrite SPEC from the layout before one-configuration (#21) in the current one, every
+    value unchanged: stage settings to `stages`, thresholds and `audit` to `gates`, the
+    environment's name to `environment.name`. Comments are not carried over."""
+    import yaml
+
+    from parallelcbf_core.ops.prereg import migrate_layout, old_layout
+
+    with cli_errors():
+        try:
+            data = yaml.safe_load(spec.read_text(encoding="utf-8"))
+        except (OSError, yaml.YAMLError) as err:
+            raise SpecError(f"{spec}: cannot read the campaign spec: {err}") from None
+        if not isinstance(data, dict):
+            raise SpecError(f"{spec}: expected a mapping at the top level")
+        if not old_layout(data):
+            err_console.print(f"{spec} is already in the current layout")
+        text = yaml.safe_dump(migrate_layout(data), sort_keys=False, width=96)
+        PreRegistration.from_mapping(yaml.safe_load(text), source=str(spec))  # it validates
+        if output is None:
+            print(text, end="")
+        else:
+            output.write_text(text, encoding="utf-8")
+            err_console.print(f"wrote {output}")
 
 
 @app.command()

@@ -21,7 +21,6 @@ from prefect.runtime import flow_run
 from ledger import Ledger
 from parallelcbf_core.data.integrity import sha256_file
 from parallelcbf_core.ops.audit import DatasetAudit
-from parallelcbf_core.ops.safety_spec import safety_record
 from tasks import progress
 from tasks.artifacts import RunProgressArtifact, publish_markdown, publish_table
 from tasks.collect import ShardPlan, collect_shard, dataset_dir, plan_shards
@@ -79,9 +78,8 @@ def collect_flow(
     check_runs_dir(runs_dir)
     committed = commit_spec(campaign, runs_dir)
     run_id = str(flow_run.get_id() or "local")
-    parameters = {"campaign": campaign, "runs_dir": runs_dir, "teacher_path": teacher_path,
-                  "safety": safety_record(committed.spec.safety)}  # the filter that ran
-    with recording_run(Ledger.in_runs_dir(runs_dir), run_id, "collect", committed.spec.name,
+    parameters = {"campaign": campaign, "runs_dir": runs_dir, "teacher_path": teacher_path}
+    with recording_run(Ledger.in_runs_dir(runs_dir), run_id, "collect", committed.spec,
                        committed.sha256, parameters):
         summary = _collect(committed, runs_dir, run_id, teacher_path, logger)
     return summary
@@ -153,7 +151,7 @@ def _collect(
         plot_yields(rows, plots_dir / "yields.png", spec.predicted_yield.tolerance_pp),
         plot_barriers(shard_paths, plots_dir / "barriers.png"),
         plot_trajectories(shard_paths, plots_dir / "trajectories.png",
-                          environment=spec.environment),
+                          environment=spec.environment.name),
     ]
     record_plots(runs_dir, run_id, "collect", plots, [done[p.path]["sha256"] for p in plans])
     publish_plots(runs_dir, plots, f"Collection plots of {spec.name}")

@@ -140,7 +140,7 @@ def _run(flow_name: str, campaign: Path, runs_dir: Path, runner: str, workers: i
     _quiet_prefect_defaults()
     from flows.runners import make_task_runner
     from ledger import Ledger
-    from parallelcbf_core.ops.prereg import PreRegistration
+    from parallelcbf_core.ops.prereg import PreRegistration, SpecMismatchError
     from tasks import progress as progress_hooks
     from tasks.gate import GateHalted
     from tasks.runs import check_runs_dir
@@ -183,7 +183,7 @@ def _run(flow_name: str, campaign: Path, runs_dir: Path, runner: str, workers: i
             err_console.print(f"[red]halted[/red]: {halted}")
             err_console.print(f"forensics and verdicts are in the ledger: {runs_dir}")
             raise typer.Exit(EXIT_HALTED) from None
-        except InputIntegrityError as refused:
+        except (InputIntegrityError, SpecMismatchError) as refused:
             bars.stop()
             err_console.print(f"[red]refused[/red]: {refused}")
             raise typer.Exit(EXIT_HALTED) from None

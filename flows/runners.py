@@ -37,7 +37,7 @@ def make_task_runner(
             torch.set_num_threads(1)
         return ThreadPoolTaskRunner(max_workers=workers)
     if name == "dask":
-        from prefect_dask import DaskTaskRunner
+        from prefect_dask.task_runners import DaskTaskRunner
 
         if dask_address:
             return DaskTaskRunner(address=dask_address)

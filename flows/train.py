@@ -17,7 +17,7 @@ from prefect import flow, get_run_logger
 from prefect.runtime import flow_run
 
 from ledger import Ledger
-from parallelcbf_core.ops.safety_spec import safety_record
+from parallelcbf_core.ops.prereg import PreRegistration, SpecMismatchError
 from tasks import progress
 from tasks.artifacts import RunProgressArtifact
 from tasks.gate import GateContext, gate
@@ -32,6 +32,23 @@ from tasks.train import (
     ppo_stage,
     stage0_stage,
 )
+
+
+def refuse_changed_spec(ledger: Ledger, spec: PreRegistration, campaign: str) -> None:
+    """``SpecMismatchError`` naming every changed field when ``spec`` is a campaign that was
+    committed and collected under other settings (the spec was edited after collection)."""
+    rows = ledger.query(
+        "SELECT p.path, p.sha256 FROM artifacts AS p WHERE p.kind = 'prereg' "
+        "AND p.metadata->>'$.campaign' = ? AND EXISTS (SELECT 1 FROM artifacts AS s "
+        "WHERE s.kind = 'shard' AND s.metadata->>'$.prereg_sha256' = p.sha256) "
+        "ORDER BY p.seq DESC LIMIT 1", [spec.name]).to_pylist()
+    if rows:
+        committed = PreRegistration.verify(ledger.resolve_path(rows[0]["path"]), rows[0]["sha256"])
+        raise SpecMismatchError(
+            f"{campaign}: campaign {spec.name!r} was collected under the spec committed as "
+            f"{rows[0]['sha256'][:12]}, and its settings changed since: "
+            f"{'; '.join(spec.changes(committed))}; restore them, or give the changed campaign "
+            "a new name and collect it")
 
 
 def audited_shards(ledger: Ledger, prereg_sha256: str) -> list[str]:
@@ -73,6 +90,7 @@ def train_flow(campaign: str, runs_dir: str = "runs") -> dict[str, Any]:
     ledger = Ledger.in_runs_dir(runs_dir)
     shards = audited_shards(ledger, sha)
     if not shards:
+        refuse_changed_spec(ledger, spec, campaign)
         raise ValueError(f"campaign {spec.name!r} ({sha[:12]}) has no collected shards in "
                          f"{runs_dir}: run the collect flow first")
     shard_hashes = [r["sha256"] for r in ledger.query(
@@ -98,12 +116,11 @@ def train_flow(campaign: str, runs_dir: str = "runs") -> dict[str, Any]:
         _gate(stage, results[stage], ctx, stage)
         return str(results[stage]["policy_path"])
 
-    with_dagger = spec.dagger is not None and spec.dagger.rounds > 0
+    with_dagger = spec.stages.dagger is not None and spec.stages.dagger.rounds > 0
     stages = ["bc", *(["dagger"] if with_dagger else []), "critic", "ppo", "stage0"]
     tracker = RunProgressArtifact("train-progress", f"Training stages of {spec.name}", stages)
-    parameters = {"campaign": campaign, "runs_dir": runs_dir,
-                  "safety": safety_record(spec.safety)}  # the filter every stage ran with
-    with recording_run(ledger, run_id, "train", spec.name, sha, parameters), \
+    parameters = {"campaign": campaign, "runs_dir": runs_dir}
+    with recording_run(ledger, run_id, "train", spec, sha, parameters), \
             progress.listening(tracker):
         policy = run("bc", bc_stage, shards)
         plot("bc", plot_bc)

@@ -73,6 +73,8 @@ _SCHEMAS: dict[str, tuple[Field, ...]] = {
         ("prereg_sha256", is_sha256, _SHA, False),
         ("parameters", lambda v: isinstance(v, dict), "an object", True),
         ("code_version", _text, _TEXT, False),
+        ("environment", lambda v: isinstance(v, dict), "an object", False),
+        ("safety", lambda v: isinstance(v, dict), "an object", False),
     ),
     "run_finished": (
         ("run_id", _text, _TEXT, True),

@@ -42,7 +42,8 @@ VIEWS: dict[str, str] = {
                    payload->>'$.campaign' AS campaign,
                    payload->>'$.prereg_sha256' AS prereg_sha256,
                    created_at AS started_at, payload->'$.parameters' AS parameters,
-                   payload->>'$.code_version' AS code_version, seq
+                   payload->>'$.code_version' AS code_version,
+                   payload->'$.environment' AS environment, payload->'$.safety' AS safety, seq
             FROM ledger_entries WHERE kind = 'run_started'
         ), finished AS (
             SELECT payload->>'$.run_id' AS run_id,
@@ -52,7 +53,7 @@ VIEWS: dict[str, str] = {
         )
         SELECT s.run_id, s.flow, s.campaign, s.prereg_sha256,
                coalesce(f.status, 'running') AS status, s.started_at, f.finished_at,
-               s.parameters, s.code_version
+               s.parameters, s.code_version, s.environment, s.safety
         FROM started AS s LEFT JOIN finished AS f ON s.run_id = f.run_id
         ORDER BY s.seq
     """,

@@ -319,18 +319,26 @@ class LedgerWriter:
         prereg_sha256: str | None,
         parameters: Mapping[str, Any],
         code_version: str | None,
+        *,
+        environment: Mapping[str, Any] | None = None,
+        safety: Mapping[str, Any] | None = None,
     ) -> None:
-        self.append(
-            "run_started",
-            {
-                "run_id": run_id,
-                "flow": flow,
-                "campaign": campaign,
-                "prereg_sha256": prereg_sha256,
-                "parameters": dict(parameters),
-                "code_version": code_version,
-            },
-        )
+        """Record a run's start; ``environment`` and ``safety`` are the committed spec's
+        sections the run executes with (``ledger query``: which filter and scene settings
+        produced what)."""
+        payload: dict[str, Any] = {
+            "run_id": run_id,
+            "flow": flow,
+            "campaign": campaign,
+            "prereg_sha256": prereg_sha256,
+            "parameters": dict(parameters),
+            "code_version": code_version,
+        }
+        if environment is not None:
+            payload["environment"] = dict(environment)
+        if safety is not None:
+            payload["safety"] = dict(safety)
+        self.append("run_started", payload)
 
     def record_run_finished(self, run_id: str, status: str) -> None:
         self.append("run_finished", {"run_id": run_id, "status": status})

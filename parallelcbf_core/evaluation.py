@@ -15,6 +15,7 @@ from dataclasses import asdict, dataclass
 from typing import Any
 
 import torch
+from pydantic import Field, model_validator
 from torch import Tensor
 
 from parallelcbf_core.algorithms.base import Algorithm
@@ -32,7 +33,8 @@ from parallelcbf_core.envs.toy2d import Scene, Toy2DAvoidanceVecEnv
 from parallelcbf_core.safety.base import SafetyFilter
 from parallelcbf_core.safety.dual_barrier import DualBarrierCBF
 from parallelcbf_core.safety.wrapper import VectorSafetyWrapper
-from parallelcbf_core.seeding import seeded_rng
+from parallelcbf_core.seeding import derive_seed, seeded_rng
+from parallelcbf_core.settings import MAX_EPISODES, Settings
 from parallelcbf_core.types import SafetyState, TerminationReason
 
 Policy = Callable[[Tensor, SafetyState, torch.Generator], Tensor]
@@ -154,8 +156,31 @@ class EpisodeOutcomes:
 
 
 def evaluation_seed(seed: int, scene: str) -> int:
-    """The env seed of ``scene``'s episodes: ``seed + SCENES.index(scene)``."""
-    return seed + SCENES.index(scene)
+    """The env seed of ``scene``'s episodes: ``derive_seed(seed, scene)``."""
+    return derive_seed(seed, scene)
+
+
+class Stage0Config(Settings):
+    """The settings of Stage-0, the final evaluation (a campaign spec's ``stages.stage0``): the
+    trained policy, deterministic, filter in the loop, on seeds no training stage used
+    (``derive_seed(spec.seed, "stage0", "gated" | "reported")``)."""
+
+    episodes: dict[str, int] = Field(description="gated evaluation episodes per scene")
+    report_episodes: dict[str, int] = Field(
+        default={"multi": 100, "dynamic": 100}, description="evaluated and reported, not gated")
+
+    @model_validator(mode="after")
+    def _check(self) -> Stage0Config:
+        for what, table in (("episodes", self.episodes),
+                            ("report_episodes", self.report_episodes)):
+            unknown = sorted(set(table) - set(SCENES))
+            if unknown:
+                raise ValueError(f"{what}: unknown scene(s) {unknown}; expected some of {SCENES}")
+            if any(n < 0 or n > MAX_EPISODES for n in table.values()):
+                raise ValueError(f"{what}: episode counts must be in [0, {MAX_EPISODES}]")
+        if sum(self.episodes.values()) == 0:
+            raise ValueError("episodes must be non-negative and not all zero")
+        return self
 
 
 def evaluate_policy(
@@ -175,9 +200,9 @@ def evaluate_policy(
     filtered by ``SafetyWrapper`` (``safety_filter``, default ``DualBarrierCBF()``; Stage-0
     passes its spec's, ``ops.safety_spec.build_filter(spec.safety)``).
 
-    The env of ``scene`` is seeded with ``evaluation_seed(seed, scene)`` (``seed`` plus the
-    scene's index in ``SCENES``): pick a ``seed`` no training stage used, so that Stage-0 runs
-    on fresh episodes. Torch's global RNG is seeded the same way for the duration (and restored
+    The env of ``scene`` is seeded with ``evaluation_seed(seed, scene)``
+    (``derive_seed(seed, scene)``): pick a ``seed`` no training stage used, so that Stage-0
+    runs on fresh episodes. Torch's global RNG is seeded the same way for the duration (and restored
     afterwards), so a stochastic policy (``deterministic=False``) is reproducible too: the same
     arguments give the same outcomes.
 

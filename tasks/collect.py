@@ -9,7 +9,6 @@ threads). So any runner
 
 from __future__ import annotations
 
-import hashlib
 import os
 import time
 from dataclasses import asdict, dataclass
@@ -25,6 +24,8 @@ from parallelcbf_core.envs.factory import environment
 from parallelcbf_core.envs.scenes import SCENES
 from parallelcbf_core.ops.prereg import PreRegistration
 from parallelcbf_core.ops.safety_spec import build_filter, safety_record, safety_section
+from parallelcbf_core.seeding import derive_seed
+from parallelcbf_core.settings import plain
 from tasks import progress
 
 
@@ -41,17 +42,17 @@ class ShardPlan:
     path: str
     #: the spec's ``safety`` section as plain JSON (``safety_record``): the filter in the loop
     safety: dict[str, Any]
-    #: the simulator (``toy2d`` or ``mujoco_uav``), from the spec
-    environment: str = "toy2d"
+    #: the spec's ``environment`` section as plain JSON: the simulator and its settings
+    environment: dict[str, Any]
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
 
 
 def shard_seed(campaign_seed: int, bucket: str, index: int) -> int:
-    """A 63-bit seed per shard, independent of how many shards or workers there are."""
-    digest = hashlib.sha256(f"parallelcbf:{campaign_seed}:{bucket}:{index}".encode()).digest()
-    return int.from_bytes(digest[:8], "big") >> 1
+    """A 63-bit seed per shard, independent of how many shards or workers there are:
+    ``derive_seed(campaign_seed, bucket, index)``."""
+    return derive_seed(campaign_seed, bucket, index)
 
 
 def dataset_dir(spec: PreRegistration, prereg_sha256: str) -> Path:
@@ -79,7 +80,7 @@ def plan_shards(spec: PreRegistration, prereg_sha256: str) -> list[ShardPlan]:
                     first_episode_id=first_id,
                     path=str(shard_path(root, bucket, f"shard-{index:05d}")),
                     safety=safety_record(spec.safety),
-                    environment=spec.environment,
+                    environment=plain(spec.environment),
                 )
             )
             first_id += n
@@ -97,15 +98,16 @@ def collect_shard_fn(
 ) -> dict[str, Any]:
     """Collect one shard's attempts and write it; returns the metadata the flow records."""
     shard = ShardPlan(**plan)
+    env = environment(shard.environment)
     started = time.perf_counter()
     result = collect_episodes(
         shard.bucket,
         shard.attempts,
         seed=shard.seed,
         first_episode_id=shard.first_episode_id,
-        teacher=_teacher(teacher_path, shard.environment),
+        teacher=_teacher(teacher_path, env.name),
         safety_filter=build_filter(safety_section(shard.safety)),
-        make_env=environment(shard.environment).make,
+        make_env=env.make,
         progress=lambda n: progress.episodes(shard.bucket, n),
     )
     info = write_shard(result.table, Path(runs_dir) / shard.path, scene=shard.bucket)
@@ -125,7 +127,6 @@ def collect_shard_fn(
 
 
 collect_shard = task(
-    collect_shard_fn,
     name="collect-shard",
     task_run_name="collect-{plan[bucket]}-{plan[index]}",
-)
+)(collect_shard_fn)

@@ -150,4 +150,4 @@ def _is_number(value: Any) -> bool:
     return isinstance(value, (int, float)) and not isinstance(value, bool)
 
 
-gate = task(gate_fn, name="gate", task_run_name="gate-{name}")
+gate = task(name="gate", task_run_name="gate-{name}")(gate_fn)

@@ -9,6 +9,7 @@ from pathlib import Path
 from ledger import Ledger
 from parallelcbf_core.ops.prereg import PreRegistration
 from parallelcbf_core.ops.safety_spec import safety_record
+from parallelcbf_core.settings import plain
 
 
 @dataclass(frozen=True)
@@ -29,8 +30,9 @@ def commit_spec(
     spec_path: str | os.PathLike[str], runs_dir: str | os.PathLike[str]
 ) -> CommittedSpec:
     """Validate the spec at ``spec_path``, write its canonical JSON into ``runs_dir`` and record
-    it in the ledger as a ``prereg`` artifact (its metadata carries the ``safety`` section, so
-    SQL reaches the filter settings from any artifact whose lineage leads to the spec).
+    it in the ledger as a ``prereg`` artifact (its metadata carries the ``environment`` and
+    ``safety`` sections, so SQL reaches the env and filter settings from any artifact whose
+    lineage leads to the spec).
     Committing the same content again is a no-op that returns the same hash (and records
     nothing twice)."""
     spec = PreRegistration.from_yaml(spec_path)
@@ -49,6 +51,7 @@ def commit_spec(
         writer.record_artifact(
             target, "prereg", sha256=sha, stage="prereg",
             metadata={"campaign": spec.name, "source": str(spec_path),
+                      "environment": plain(spec.environment),
                       "safety": safety_record(spec.safety)},
         )
     return CommittedSpec(spec, sha, target)

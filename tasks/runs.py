@@ -10,6 +10,8 @@ from pathlib import Path
 from typing import Any
 
 from ledger import Ledger
+from parallelcbf_core.ops.prereg import PreRegistration
+from parallelcbf_core.settings import plain
 
 
 class RunsDirError(ValueError):
@@ -64,18 +66,20 @@ def parent_run_id() -> str | None:
 
 
 @contextmanager
-def recording_run(ledger: Ledger, run_id: str, flow: str, campaign: str, prereg_sha256: str,
-                  parameters: Mapping[str, Any]) -> Iterator[None]:
-    """Record the run's start (with its code version and parent run), and however the block
+def recording_run(ledger: Ledger, run_id: str, flow: str, spec: PreRegistration,
+                  prereg_sha256: str, parameters: Mapping[str, Any]) -> Iterator[None]:
+    """Record the run's start (with its code version, parent run, and the committed spec's
+    ``environment`` and ``safety`` sections: what the run executes with), and however the block
     ends its status (completed; halted by a gate; failed), then publish the ledger head and
     the run's summary to the dashboard."""
     from tasks.gate import GateHalted
     from tasks.summary import publish_ledger_head, publish_run_summary
 
     with ledger.writer() as writer:
-        writer.record_run_started(run_id, flow, campaign, prereg_sha256,
+        writer.record_run_started(run_id, flow, spec.name, prereg_sha256,
                                   {**parameters, "parent_run_id": parent_run_id()},
-                                  code_version())
+                                  code_version(), environment=plain(spec.environment),
+                                  safety=plain(spec.safety))
     status = "failed"
     try:
         yield

@@ -68,18 +68,18 @@ def summary_markdown(ledger: Ledger, run_id: str) -> str:
     return _render(ledger, load_run(ledger, run_id))
 
 
-def _safety(parameters: Any) -> str:
-    """The spec's safety section the run recorded (``parameters.safety``), in one line."""
-    if isinstance(parameters, str):
+def _section(recorded: Any, tag: str) -> str:
+    """A spec section the run recorded (the runs view's ``safety`` or ``environment``), in one
+    line: ``tag``'s value, then every other setting."""
+    if isinstance(recorded, str):
         try:
-            parameters = json.loads(parameters)
+            recorded = json.loads(recorded)
         except ValueError:
-            parameters = None
-    safety = parameters.get("safety") if isinstance(parameters, Mapping) else None
-    if not isinstance(safety, Mapping) or "filter" not in safety:
+            recorded = None
+    if not isinstance(recorded, Mapping) or tag not in recorded:
         return "— (not recorded)"
-    settings = ", ".join(f"{k}={v}" for k, v in sorted(safety.items()) if k != "filter")
-    return f"`{safety['filter']}` ({settings})"
+    settings = ", ".join(f"{k}={v}" for k, v in sorted(recorded.items()) if k != tag)
+    return f"`{recorded[tag]}` ({settings})"
 
 
 def _render(ledger: Ledger, record: RunRecord) -> str:
@@ -95,7 +95,8 @@ def _render(ledger: Ledger, record: RunRecord) -> str:
     parts += [
         f"- run: `{run_id}`",
         f"- spec (pre-registration) SHA-256: `{run['prereg_sha256']}`",
-        f"- safety filter: {_safety(run.get('parameters'))}",
+        f"- safety filter: {_section(run.get('safety'), 'filter')}",
+        f"- environment: {_section(run.get('environment'), 'name')}",
         f"- started {run['started_at']}, finished {run.get('finished_at') or '—'}",
         f"- code version: `{run.get('code_version') or '—'}`\n",
         "## Yields\n",

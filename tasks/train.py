@@ -24,11 +24,11 @@ from prefect import task
 
 from ledger import Ledger
 from parallelcbf_core.algorithms import ScriptedTeacher
-from parallelcbf_core.algorithms.bc import BCConfig, BehaviorCloning
-from parallelcbf_core.algorithms.critic import CriticConfig, warmup_critic
-from parallelcbf_core.algorithms.dagger import DAgger, DAggerConfig
+from parallelcbf_core.algorithms.bc import BehaviorCloning
+from parallelcbf_core.algorithms.critic import warmup_critic
+from parallelcbf_core.algorithms.dagger import DAgger
 from parallelcbf_core.algorithms.policies import PolicyAlgorithm
-from parallelcbf_core.algorithms.ppo import KLAnchoredPPO, PPOConfig
+from parallelcbf_core.algorithms.ppo import KLAnchoredPPO
 from parallelcbf_core.data.integrity import atomic_write_json, sha256_file
 from parallelcbf_core.envs.factory import environment
 from parallelcbf_core.evaluation import evaluate_policy
@@ -36,6 +36,7 @@ from parallelcbf_core.ops.forensics import FailureForensics
 from parallelcbf_core.ops.prereg import PreRegistration
 from parallelcbf_core.ops.safety_spec import build_filter
 from parallelcbf_core.ops.watchdog import DefaultWatchdogRegistry
+from parallelcbf_core.seeding import derive_seed
 from tasks import progress
 from tasks.artifacts import publish_table
 
@@ -103,10 +104,11 @@ def verify_inputs(ledger: Ledger, paths: Iterable[str | os.PathLike[str]]) -> di
 
 def make_policy(spec: PreRegistration) -> PolicyAlgorithm:
     """The spec's policy network for its environment's observation and action spaces,
-    initialised from the campaign seed (so a rerun of the pipeline trains the same policy)."""
+    initialised from ``derive_seed(spec.seed, "policy")`` (so a rerun of the pipeline trains
+    the same policy)."""
     env = environment(spec.environment)
     with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(spec.seed)
+        torch.manual_seed(derive_seed(spec.seed, "policy"))
         return PolicyAlgorithm(obs_dim=env.obs_dim, action_dim=env.dim,
                                accel_limit=env.accel_limit, **spec.policy.network_config())
 
@@ -157,13 +159,11 @@ def bc_stage_fn(ctx: StageContext, shard_paths: Sequence[str]) -> dict[str, Any]
     monitors = DefaultWatchdogRegistry.from_preregistration(
         spec, "bc", committed_sha256=ctx.prereg_sha256, during_training=True
     )
-    s = spec.bc
-    config = BCConfig(epochs=s.epochs, batch_size=s.batch_size, learning_rate=s.learning_rate,
-                      weight_decay=s.weight_decay, val_fraction=s.val_fraction,
-                      window_budget=s.window_budget, grad_clip=s.grad_clip, seed=spec.seed)
+    config = spec.stages.bc
     bc = BehaviorCloning(policy, config, ctx.stage_dir("bc") / "checkpoints",
                          watchdogs=monitors, forensics=ctx.forensics("bc"),
-                         progress=_units("bc", s.epochs)).learn(shard_paths)
+                         progress=_units("bc", config.epochs),
+                         seed=derive_seed(spec.seed, "bc")).learn(shard_paths)
     path, sha = _record_policy(ctx, policy, "bc", [*hashes.values(), ctx.prereg_sha256],
                                {"backbone": spec.policy.backbone, **bc.metrics()})
     return {"stage": "bc", "metrics": bc.metrics(), "history": _plain(bc.history),
@@ -178,14 +178,10 @@ def dagger_stage_fn(
     spec = ctx.spec()
     hashes = verify_inputs(ctx.ledger(), [policy_path, *shard_paths])
     policy = _load_policy(policy_path)
-    d, s = spec.dagger, spec.bc
-    assert d is not None
-    bc_config = BCConfig(epochs=d.epochs_per_round, batch_size=s.batch_size,
-                         learning_rate=s.learning_rate, weight_decay=s.weight_decay,
-                         val_fraction=s.val_fraction, window_budget=s.window_budget,
-                         grad_clip=s.grad_clip, seed=spec.seed)
-    config = DAggerConfig(rounds=d.rounds, num_envs=d.num_envs, scenes=dict(d.scenes),
-                          epochs_per_round=d.epochs_per_round, seed=spec.seed, beta=d.beta)
+    d = spec.stages.dagger
+    if d is None:
+        raise ValueError(f"campaign {spec.name!r} has no stages.dagger section")
+    env = environment(spec.environment)
     ledger = ctx.ledger()
     recorded: list[str] = []
     shard_landed = _units("dagger", d.rounds * sum(w > 0 for w in d.scenes.values()))
@@ -202,13 +198,14 @@ def dagger_stage_fn(
         shard_landed()
 
     dagger = DAgger(
-        policy, ScriptedTeacher.for_environment(spec.environment), config, bc_config,
+        policy, ScriptedTeacher.for_environment(env.name), d, spec.stages.bc,
         ctx.stage_dir("dagger") / "work",
         watchdogs_factory=lambda: DefaultWatchdogRegistry.from_preregistration(
             spec, "dagger", committed_sha256=ctx.prereg_sha256, during_training=True),
         forensics=ctx.forensics("dagger"), on_shard=record_shard,
-        make_env=environment(spec.environment).make,
+        make_env=env.make,
         safety_filter=build_filter(spec.safety),  # the rollouts' filter and the labels'
+        seed=derive_seed(spec.seed, "dagger"),
     ).learn(shard_paths)
     parents = [*hashes.values(), *recorded]  # the BC policy, its shards, the DAgger shards
     path, sha = _record_policy(ctx, policy, "dagger", parents, dagger.metrics())
@@ -221,14 +218,11 @@ def critic_stage_fn(ctx: StageContext, policy_path: str) -> dict[str, Any]:
     spec = ctx.spec()
     hashes = verify_inputs(ctx.ledger(), [policy_path])
     policy = _load_policy(policy_path)
-    c = spec.critic
-    config = CriticConfig(num_envs=c.num_envs, rollout_steps=c.rollout_steps,
-                          iterations=c.iterations, epochs=c.epochs, batch_size=c.batch_size,
-                          learning_rate=c.learning_rate, gamma=c.gamma, gae_lambda=c.gae_lambda,
-                          scenes=dict(c.scenes), seed=spec.seed)
+    config = spec.stages.critic
     result = warmup_critic(policy, config, make_env=environment(spec.environment).make,
-                           progress=_units("critic", c.iterations),
-                           safety_filter=build_filter(spec.safety))
+                           progress=_units("critic", config.iterations),
+                           safety_filter=build_filter(spec.safety),
+                           seed=derive_seed(spec.seed, "critic"))
     metrics = result.metrics()
     path, sha = _record_policy(ctx, policy, "critic", [hashes[policy_path]], metrics)
     return {"stage": "critic", "metrics": metrics, "history": [],
@@ -245,22 +239,16 @@ def ppo_stage_fn(ctx: StageContext, policy_path: str) -> dict[str, Any]:
     hashes = verify_inputs(ctx.ledger(), [policy_path])
     policy = _load_policy(policy_path)
     anchor = copy.deepcopy(policy)
-    p = spec.ppo
-    config = PPOConfig(iterations=p.iterations, num_envs=p.num_envs,
-                       rollout_steps=p.rollout_steps, update_epochs=p.update_epochs,
-                       num_minibatches=p.num_minibatches, learning_rate=p.learning_rate,
-                       gamma=p.gamma, gae_lambda=p.gae_lambda, clip_coef=p.clip_coef,
-                       vf_coef=p.vf_coef, ent_coef=p.ent_coef, max_grad_norm=p.max_grad_norm,
-                       beta_start=p.beta_start, beta_end=p.beta_end, scenes=dict(p.scenes),
-                       seed=spec.seed)
+    config = spec.stages.ppo
     monitors = DefaultWatchdogRegistry.from_preregistration(
         spec, "ppo", committed_sha256=ctx.prereg_sha256, during_training=True
     )
     make_env = ppo_env_factory or environment(spec.environment).make
     ppo = KLAnchoredPPO(policy, anchor, config, ctx.stage_dir("ppo") / "checkpoints",
                         watchdogs=monitors, forensics=ctx.forensics("ppo"),
-                        progress=_units("ppo", p.iterations), make_env=make_env,
-                        safety_filter=build_filter(spec.safety)).learn()
+                        progress=_units("ppo", config.iterations), make_env=make_env,
+                        safety_filter=build_filter(spec.safety),
+                        seed=derive_seed(spec.seed, "ppo")).learn()
     metrics = {**ppo.metrics(), "ppo/monitor_halts": float(len(monitors.events))}
     path, sha = _record_policy(ctx, policy, "ppo", [hashes[policy_path]], metrics)
     return {"stage": "ppo", "metrics": metrics, "history": _plain(ppo.history),
@@ -273,16 +261,18 @@ def stage0_stage_fn(ctx: StageContext, policy_path: str) -> dict[str, Any]:
     spec = ctx.spec()
     hashes = verify_inputs(ctx.ledger(), [policy_path])
     policy = _load_policy(policy_path)
-    seed = spec.seed + spec.stage0.seed_offset
+    seed = derive_seed(spec.seed, "stage0")
+    settings = spec.stages.stage0
     make_env = environment(spec.environment).make
-    with_report = sum(spec.stage0.report_episodes.values()) > 0
+    with_report = sum(settings.report_episodes.values()) > 0
     evaluated = _units("stage0", 2 if with_report else 1)  # the gated scenes, the reported
     shield = build_filter(spec.safety)
-    gated = evaluate_policy(policy, spec.stage0.episodes, seed=seed, safety_filter=shield,
-                            make_env=make_env)
+    gated = evaluate_policy(policy, settings.episodes, seed=derive_seed(seed, "gated"),
+                            safety_filter=shield, make_env=make_env)
     evaluated()
-    reported = evaluate_policy(policy, spec.stage0.report_episodes, seed=seed + 7_919,
-                               safety_filter=shield, make_env=make_env) if with_report else {}
+    reported = evaluate_policy(policy, settings.report_episodes,
+                               seed=derive_seed(seed, "reported"), safety_filter=shield,
+                               make_env=make_env) if with_report else {}
     if with_report:
         evaluated()
     rows = [{"gated": True, **asdict(o)} for o in gated.values()]
@@ -320,8 +310,8 @@ def stage0_stage_fn(ctx: StageContext, policy_path: str) -> dict[str, Any]:
             "policy_sha256": hashes[policy_path], "report_path": str(report_path)}
 
 
-bc_stage = task(bc_stage_fn, name="bc")
-dagger_stage = task(dagger_stage_fn, name="dagger")
-critic_stage = task(critic_stage_fn, name="critic-warmup")
-ppo_stage = task(ppo_stage_fn, name="ppo")
-stage0_stage = task(stage0_stage_fn, name="stage0-evaluation")
+bc_stage = task(name="bc")(bc_stage_fn)
+dagger_stage = task(name="dagger")(dagger_stage_fn)
+critic_stage = task(name="critic-warmup")(critic_stage_fn)
+ppo_stage = task(name="ppo")(ppo_stage_fn)
+stage0_stage = task(name="stage0-evaluation")(stage0_stage_fn)

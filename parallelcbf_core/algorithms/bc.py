@@ -26,60 +26,47 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import torch
+from pydantic import Field
 from torch import Tensor
 
 from parallelcbf_core.algorithms.policies import PolicyAlgorithm
 from parallelcbf_core.data.loader import ShardWindowLoader, WindowBatch
 from parallelcbf_core.ops.checkpoint import AtomicCheckpoint
 from parallelcbf_core.ops.forensics import FailureForensics
-from parallelcbf_core.ops.watchdog import DefaultWatchdogRegistry
+from parallelcbf_core.seeding import derive_seed
+from parallelcbf_core.settings import MAX_BATCH, MAX_EPOCHS, Settings
+
+if TYPE_CHECKING:
+    from parallelcbf_core.ops.watchdog import DefaultWatchdogRegistry
 
 STAGE = "bc"
-_MASK64 = (1 << 64) - 1
 
 
-@dataclass
-class BCConfig:
-    """Hyper-parameters of behaviour cloning."""
+class BCConfig(Settings):
+    """The settings of behaviour cloning (a campaign spec's ``stages.bc``; DAgger's retraining
+    takes them too, with ``epochs`` replaced by its ``epochs_per_round``)."""
 
-    #: passes over the training split (a resumed run stops at the same total)
-    epochs: int = 20
-    #: windows per batch (steps per batch for the MLP, whose windows are single steps)
-    batch_size: int = 256
-    #: Adam learning rate (constant)
-    learning_rate: float = 3e-4
-    #: Adam weight decay (L2 on the actor's parameters)
-    weight_decay: float = 0.0
-    #: fraction of the episodes held out for validation, split by a hash of (episode id, seed)
-    val_fraction: float = 0.1
-    #: the most windows the loader's shuffle buffer holds (bounds the memory)
-    window_budget: int = 65536
-    #: the largest global gradient norm of the actor's parameters (<= 0: no clipping)
-    grad_clip: float = 1.0
-    #: seeds the split, the per-epoch shuffles and torch's CPU generator (with the epoch)
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        for name in ("epochs", "batch_size", "window_budget"):
-            value = getattr(self, name)
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"BCConfig.{name} must be an int >= 1, got {value!r}")
-        if not (math.isfinite(self.learning_rate) and self.learning_rate > 0):
-            raise ValueError(f"BCConfig.learning_rate must be > 0, got {self.learning_rate}")
-        if not (math.isfinite(self.weight_decay) and self.weight_decay >= 0):
-            raise ValueError(f"BCConfig.weight_decay must be >= 0, got {self.weight_decay}")
-        if not 0.0 < self.val_fraction < 1.0:
-            raise ValueError(
-                f"BCConfig.val_fraction must be in (0, 1) (BC needs a validation split), "
-                f"got {self.val_fraction}"
-            )
-        if not math.isfinite(self.grad_clip):
-            raise ValueError(f"BCConfig.grad_clip must be finite, got {self.grad_clip}")
+    epochs: int = Field(default=20, gt=0, le=MAX_EPOCHS,
+                        description="passes over the training split (a resumed run stops at the "
+                                    "same total)")
+    batch_size: int = Field(default=256, gt=0, le=MAX_BATCH,
+                            description="windows per batch (steps for the MLP, whose windows "
+                                        "are single steps)")
+    learning_rate: float = Field(default=3e-4, gt=0, description="Adam learning rate (constant)")
+    weight_decay: float = Field(default=0.0, ge=0,
+                                description="Adam weight decay (L2 on the actor's parameters)")
+    val_fraction: float = Field(default=0.1, gt=0, lt=1,
+                                description="fraction of the episodes held out for validation, "
+                                            "split by a hash of (episode id, seed)")
+    window_budget: int = Field(default=65536, gt=0, le=MAX_BATCH,
+                               description="the most windows the loader's shuffle buffer holds")
+    grad_clip: float = Field(default=1.0,
+                             description="largest global gradient norm of the actor's "
+                                         "parameters (<= 0: no clipping)")
 
 
 def masked_mse(prediction: Tensor, target: Tensor, mask: Tensor) -> Tensor:
@@ -89,21 +76,21 @@ def masked_mse(prediction: Tensor, target: Tensor, mask: Tensor) -> Tensor:
     return squared.sum() / count.clamp(min=1)
 
 
-def _epoch_seed(seed: int, epoch: int) -> int:
-    return (seed * 1_000_003 + epoch) & _MASK64
-
 
 class BehaviorCloning:
     """Behaviour cloning of a ``PolicyAlgorithm`` on collected shards (see the module doc).
 
     Args:
         policy: the policy to train (its network is trained in place).
-        config: the hyper-parameters.
+        config: the settings.
         checkpoint_dir: where the epoch checkpoints go; an existing ``last`` is resumed.
         watchdogs: the BC monitors (``DefaultWatchdogRegistry.from_preregistration(prereg, "bc",
             during_training=True)``), updated once per epoch.
         forensics: records every epoch's metrics (stage ``"bc"``).
         progress: called with every epoch's metrics.
+        seed: seeds the split (``seed``) and each epoch's shuffle and torch's CPU generator
+            (``derive_seed(seed, "epoch", k)``); the pipeline passes
+            ``derive_seed(spec.seed, "bc")``.
     """
 
     def __init__(
@@ -114,9 +101,11 @@ class BehaviorCloning:
         watchdogs: DefaultWatchdogRegistry | None = None,
         forensics: FailureForensics | None = None,
         progress: Callable[[dict[str, float]], None] | None = None,
+        seed: int = 0,
     ) -> None:
         self.policy = policy
         self.config = config
+        self.seed = seed
         self.watchdogs = watchdogs
         self.forensics = forensics
         self.progress = progress
@@ -156,7 +145,7 @@ class BehaviorCloning:
                 batch_size=cfg.batch_size,
                 split=split,
                 val_fraction=cfg.val_fraction,
-                seed=cfg.seed,
+                seed=self.seed,
                 accepted_only=True,
                 window_budget=cfg.window_budget,
                 shuffle=split == "train",
@@ -203,7 +192,7 @@ class BehaviorCloning:
 
     def _run_epoch(self, epoch: int, train: ShardWindowLoader, val: ShardWindowLoader) -> None:
         with torch.random.fork_rng(devices=[]):
-            torch.manual_seed(_epoch_seed(self.config.seed, epoch))
+            torch.manual_seed(derive_seed(self.seed, "epoch", epoch))
             train_loss, steps, seconds = self._train_epoch(epoch, train)
             val_loss = self._evaluate(val)
         ratio = val_loss / train_loss if train_loss > 0 else math.inf
@@ -287,9 +276,8 @@ class BehaviorCloning:
 
     def _resumable_config(self) -> dict[str, Any]:
         """What a resumed run must share with the run that wrote the checkpoint."""
-        config = asdict(self.config)
-        config.pop("epochs")  # a resumed run may train for longer
-        return {"bc": config, "policy": self.policy.config()}
+        config = self.config.model_dump(mode="json", exclude={"epochs"})  # may train longer
+        return {"bc": config, "seed": self.seed, "policy": self.policy.config()}
 
     def _checkpoint_state(self, epoch: int) -> dict[str, Any]:
         return {

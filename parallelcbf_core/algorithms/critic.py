@@ -33,6 +33,7 @@ from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import torch
+from pydantic import Field, model_validator
 from torch import Tensor
 
 from parallelcbf_core.algorithms.policies import PolicyAlgorithm, PolicyNetwork, select_state
@@ -44,64 +45,65 @@ from parallelcbf_core.algorithms.rollout import (
     filtered_env,
     finished_mask,
     gae,
-    iteration_seed,
     recompute,
     reset_rollout_inputs,
     toy2d_env,
 )
+from parallelcbf_core.envs.scenes import SCENES
 from parallelcbf_core.safety import SafetyFilter
+from parallelcbf_core.seeding import derive_seed
+from parallelcbf_core.settings import (
+    MAX_BATCH,
+    MAX_ENVS,
+    MAX_EPOCHS,
+    MAX_ITERATIONS,
+    MAX_STEPS,
+    Settings,
+    check_scene_weights,
+)
 
 
-@dataclass
-class CriticConfig:
-    """Hyperparameters of the critic warmup."""
+class CriticConfig(Settings):
+    """The settings of the critic warmup (a campaign spec's ``stages.critic``)."""
 
-    #: envs stepped side by side per rollout (N)
-    num_envs: int = 256
-    #: steps per env per rollout (T); every rollout starts fresh episodes
-    rollout_steps: int = 200
-    #: rollout + fit rounds (later rounds bootstrap with the critic fitted before them)
-    iterations: int = 2
-    #: passes over each rollout's training envs
-    epochs: int = 10
-    #: steps per minibatch; recurrent backbones take whole env sequences,
-    #: max(1, batch_size // rollout_steps) of them
-    batch_size: int = 1024
-    #: Adam learning rate
-    learning_rate: float = 1e-3
-    #: discount factor
-    gamma: float = 0.99
-    #: GAE lambda of the value targets (1 = Monte Carlo, bootstrapped at truncations)
-    gae_lambda: float = 0.95
-    #: scene weights of the rollout envs (a curriculum dict, or one scene name)
-    scenes: dict[str, float] = field(default_factory=lambda: {"open": 0.5, "single": 0.5})
-    #: seed of env resets, action noise, the hold-out split and the minibatch order
-    seed: int = 0
-    #: fraction of each rollout's envs never fitted, on which explained variance is measured
-    holdout_fraction: float = 0.2
-    #: roll out the policy's mean instead of sampling (PPO samples: keep False to fit the
-    #: value of the policy PPO will run)
-    deterministic: bool = False
+    num_envs: int = Field(default=256, gt=0, le=MAX_ENVS,
+                          description="envs stepped side by side per rollout (N)")
+    rollout_steps: int = Field(default=200, gt=0, le=MAX_STEPS,
+                               description="steps per env per rollout (T); every rollout "
+                                           "starts fresh episodes")
+    iterations: int = Field(default=2, gt=0, le=MAX_ITERATIONS,
+                            description="rollout + fit rounds (later rounds bootstrap with the "
+                                        "critic fitted before them)")
+    epochs: int = Field(default=10, gt=0, le=MAX_EPOCHS,
+                        description="passes over each rollout's training envs")
+    batch_size: int = Field(default=1024, gt=0, le=MAX_BATCH,
+                            description="steps per minibatch; recurrent backbones take whole "
+                                        "env sequences, max(1, batch_size // rollout_steps)")
+    learning_rate: float = Field(default=1e-3, gt=0, description="Adam learning rate")
+    gamma: float = Field(default=0.99, ge=0, le=1, description="discount factor")
+    gae_lambda: float = Field(default=0.95, ge=0, le=1,
+                              description="GAE lambda of the value targets (1 = Monte Carlo, "
+                                          "bootstrapped at truncations)")
+    scenes: dict[str, float] = Field(default={"open": 0.5, "single": 0.5},
+                                     description="scene weights of the rollout envs")
+    holdout_fraction: float = Field(default=0.2, gt=0, lt=1,
+                                    description="fraction of each rollout's envs never fitted, "
+                                                "on which explained variance is measured")
+    deterministic: bool = Field(default=False,
+                                description="roll out the mean instead of sampling (PPO "
+                                            "samples: keep False to fit the value of the "
+                                            "policy PPO runs)")
 
-    def __post_init__(self) -> None:
-        positive = {
-            "num_envs": self.num_envs,
-            "rollout_steps": self.rollout_steps,
-            "iterations": self.iterations,
-            "epochs": self.epochs,
-            "batch_size": self.batch_size,
-        }
-        for name, value in positive.items():
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be a positive int, got {value!r}")
-        if not 0.0 < self.holdout_fraction < 1.0:
-            raise ValueError(f"holdout_fraction must be in (0, 1), got {self.holdout_fraction}")
+    @model_validator(mode="after")
+    def _check(self) -> CriticConfig:
+        check_scene_weights(self.scenes, "scenes", SCENES)
         held = round(self.num_envs * self.holdout_fraction)
         if held < 1 or held >= self.num_envs:
             raise ValueError(
                 f"num_envs={self.num_envs} with holdout_fraction={self.holdout_fraction} leaves "
                 "no training or no held-out env"
             )
+        return self
 
 
 @dataclass
@@ -148,17 +150,21 @@ def warmup_critic(
     make_env: EnvFactory = toy2d_env,
     progress: Callable[[dict[str, float]], None] | None = None,
     safety_filter: SafetyFilter | None = None,
+    seed: int = 0,
 ) -> CriticResult:
     """Fit ``policy``'s critic to returns of its own (frozen) actor; see the module doc.
 
     Args:
         policy: its critic parameters are trained in place; its actor is left untouched.
-        config: hyperparameters.
+        config: the settings.
         make_env: ``(num_envs, scenes, seed) -> vector env``, wrapped in
             ``SafetyWrapper(env, safety_filter)``.
         progress: called after each iteration with its metrics.
         safety_filter: the filter in the rollouts' loop (default ``DualBarrierCBF()``; a
             campaign passes its spec's, ``ops.safety_spec.build_filter``).
+        seed: iteration k's env reset, action noise, split and minibatch order are seeded
+            with ``derive_seed(seed, "iteration", k)``; the pipeline passes
+            ``derive_seed(spec.seed, "critic")``.
     """
     cfg = config
     network = policy.network
@@ -167,7 +173,7 @@ def warmup_critic(
     critic = network.critic_parameters()
     optimizer = torch.optim.Adam(critic, lr=cfg.learning_rate)
     began = time.perf_counter()
-    env = filtered_env(make_env, cfg.num_envs, cfg.scenes, cfg.seed, safety_filter)
+    env = filtered_env(make_env, cfg.num_envs, cfg.scenes, seed, safety_filter)
     num_held = round(cfg.num_envs * cfg.holdout_fraction)
     losses: list[float] = []
     variances: list[float] = []
@@ -178,10 +184,10 @@ def warmup_critic(
         for p in actor:  # the actor is frozen: no graph, no gradient, no optimizer state
             p.requires_grad_(False)
         for iteration in range(cfg.iterations):
-            seed = iteration_seed(cfg.seed, iteration)
-            generator = torch.Generator().manual_seed(seed)  # split and minibatch order
-            obs, start, state = reset_rollout_inputs(network, env, seed)
-            noise = torch.Generator(device=obs.device).manual_seed(seed)  # action noise
+            round_seed = derive_seed(seed, "iteration", iteration)
+            generator = torch.Generator().manual_seed(round_seed)  # split and minibatch order
+            obs, start, state = reset_rollout_inputs(network, env, round_seed)
+            noise = torch.Generator(device=obs.device).manual_seed(round_seed)  # action noise
             rollout = collect_rollout(
                 network, env, obs, start, state, cfg.rollout_steps, noise, cfg.deterministic
             )

@@ -51,13 +51,14 @@ import math
 import shutil
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 import pyarrow as pa
 import torch
+from pydantic import Field, model_validator
 
 from parallelcbf_core.algorithms.base import Algorithm, load
 from parallelcbf_core.algorithms.bc import BCConfig, BehaviorCloning
@@ -73,12 +74,15 @@ from parallelcbf_core.data.shards import ShardInfo, shard_path, write_shard
 from parallelcbf_core.envs.factory import EnvFactory, nominal_dim, toy2d_factory
 from parallelcbf_core.envs.scenes import SCENES
 from parallelcbf_core.ops.forensics import FailureForensics
-from parallelcbf_core.ops.watchdog import DefaultWatchdogRegistry
 from parallelcbf_core.safety.base import SafetyFilter
 from parallelcbf_core.safety.dual_barrier import DualBarrierCBF
 from parallelcbf_core.safety.wrapper import VectorSafetyWrapper
-from parallelcbf_core.seeding import seeded_rng
+from parallelcbf_core.seeding import derive_seed, seeded_rng
+from parallelcbf_core.settings import MAX_EPOCHS, MAX_ITERATIONS, Settings, check_scene_weights
 from parallelcbf_core.types import TerminationReason
+
+if TYPE_CHECKING:
+    from parallelcbf_core.ops.watchdog import DefaultWatchdogRegistry
 
 #: episode ids of one round occupy ``[offset + round * ROUND_ID_STRIDE, ... + num_envs)``
 ROUND_ID_STRIDE = 10**6
@@ -86,51 +90,37 @@ ROUND_ID_STRIDE = 10**6
 DONE_NAME = "done.json"
 #: the file a round writes before its retraining starts
 STARTED_NAME = "started.json"
-_MASK63 = (1 << 63) - 1
-_DAGGER_SALT = 0xDA66E2
 
 
-@dataclass
-class DAggerConfig:
-    """DAgger rounds: how many, how big, which scenes, how much retraining."""
+class DAggerConfig(Settings):
+    """The settings of DAgger's rounds (a campaign spec's ``stages.dagger``; the retraining
+    takes ``BCConfig`` with ``epochs = epochs_per_round``)."""
 
-    #: rounds of rollout -> relabel -> aggregate -> retrain
-    rounds: int = 2
-    #: envs (one learner episode each) per round, split over ``scenes``
-    num_envs: int = 256
-    #: fraction of each round's envs per scene (normalised; largest-remainder rounding)
-    scenes: dict[str, float] = field(
-        default_factory=lambda: {"open": 0.3, "single": 0.4, "multi": 0.3}
-    )
-    #: BC epochs over the aggregated data after each round's rollout
-    epochs_per_round: int = 5
-    #: rollout seeds: scene s of round r uses ``rollout_seed(r, s)``, a hash of (seed, r, s)
-    seed: int = 0
-    #: probability the teacher's action is executed instead of the learner's (0: the learner
-    #: always drives), drawn per env-step
-    beta: float = 0.0
-    #: the learner drives with its mean action (True) or samples from its policy (False)
-    deterministic: bool = True
-    #: DAgger episode ids start here (collection ids are attempt numbers from 0)
-    episode_id_offset: int = 10**9
+    rounds: int = Field(default=2, ge=0, le=MAX_ITERATIONS,
+                        description="rounds of rollout -> relabel -> aggregate -> retrain "
+                                    "(0 disables DAgger)")
+    num_envs: int = Field(default=256, gt=0, le=ROUND_ID_STRIDE,
+                          description="envs (one learner episode each) per round, split over "
+                                      "scenes")
+    scenes: dict[str, float] = Field(default={"open": 0.3, "single": 0.4, "multi": 0.3},
+                                     description="fraction of each round's envs per scene "
+                                                 "(normalised; largest-remainder rounding)")
+    epochs_per_round: int = Field(default=5, gt=0, le=MAX_EPOCHS,
+                                  description="BC epochs over the aggregated data per round")
+    beta: float = Field(default=0.0, ge=0, le=1,
+                        description="probability the teacher's action is executed instead of "
+                                    "the learner's, drawn per env-step (0: the learner drives)")
+    deterministic: bool = Field(default=True,
+                                description="the learner drives with its mean action (True) or "
+                                            "samples from its policy (False)")
+    episode_id_offset: int = Field(default=10**9, ge=0, le=2**62,
+                                   description="DAgger episode ids start here (collection ids "
+                                               "are attempt numbers from 0)")
 
-    def __post_init__(self) -> None:
-        if self.rounds < 1:
-            raise ValueError(f"rounds must be >= 1, got {self.rounds}")
-        if not 1 <= self.num_envs <= ROUND_ID_STRIDE:
-            raise ValueError(f"num_envs must be in [1, {ROUND_ID_STRIDE}], got {self.num_envs}")
-        if self.epochs_per_round < 1:
-            raise ValueError(f"epochs_per_round must be >= 1, got {self.epochs_per_round}")
-        if not 0.0 <= self.beta <= 1.0:
-            raise ValueError(f"beta must be in [0, 1], got {self.beta}")
-        if self.episode_id_offset < 0:
-            raise ValueError(f"episode_id_offset must be >= 0, got {self.episode_id_offset}")
-        unknown = sorted(set(self.scenes) - set(SCENES))
-        if unknown:
-            raise ValueError(f"unknown scenes {unknown}; scenes are {SCENES}")
-        weights = list(self.scenes.values())
-        if not weights or any(not math.isfinite(w) or w < 0 for w in weights) or sum(weights) <= 0:
-            raise ValueError(f"scene fractions must be finite, >= 0, not all 0: {self.scenes}")
+    @model_validator(mode="after")
+    def _check(self) -> DAggerConfig:
+        check_scene_weights(self.scenes, "scenes", SCENES)
+        return self
 
     def envs_per_scene(self) -> dict[str, int]:
         """``num_envs`` split over ``scenes`` by largest remainder (scenes in ``SCENES`` order;
@@ -143,14 +133,6 @@ class DAggerConfig:
         for i in by_remainder[: self.num_envs - sum(counts)]:
             counts[i] += 1
         return {s: n for s, n in zip(names, counts, strict=True) if n > 0}
-
-    def rollout_seed(self, round_index: int, scene: str) -> int:
-        """The env seed of ``scene`` in round ``round_index``: a well-mixed 63-bit number of
-        ``(seed, round, scene)``, so it collides neither with small evaluation seeds
-        (``seed + k``) nor with another round's or scene's."""
-        entropy = [int(self.seed) & _MASK63, round_index, SCENES.index(scene), _DAGGER_SALT]
-        state = np.random.SeedSequence(entropy).generate_state(1, np.uint64)
-        return int(state[0]) & _MASK63
 
 
 @dataclass(frozen=True)
@@ -284,6 +266,9 @@ class DAgger:
         progress: called as ``progress(scene, n)`` with the episodes that finished at a step.
         safety_filter: the filter in the loop and for the labels (default ``DualBarrierCBF()``;
             the pipeline passes its spec's, ``ops.safety_spec.build_filter(spec.safety)``).
+        seed: scene s of round r rolls out with ``derive_seed(seed, "round", r, s)`` and the
+            retraining runs with ``derive_seed(seed, "bc")``; the pipeline passes
+            ``derive_seed(spec.seed, "dagger")``.
 
     After ``learn``: ``history`` has one row per round that ran or was resumed ("dagger/round",
     "dagger/success_rate": the learner's success in that round's own rollout, before the
@@ -304,10 +289,12 @@ class DAgger:
         make_env: EnvFactory = toy2d_factory,
         progress: Callable[[str, int], None] | None = None,
         safety_filter: SafetyFilter | None = None,
+        seed: int = 0,
     ) -> None:
         self.policy = policy
         self.teacher = teacher
         self.config = config
+        self.seed = seed
         self.bc_config = bc_config
         self.work_dir = Path(work_dir)
         self.watchdogs_factory = watchdogs_factory
@@ -363,7 +350,7 @@ class DAgger:
                 self.teacher,
                 scene,
                 n,
-                seed=cfg.rollout_seed(r, scene),
+                seed=derive_seed(self.seed, "round", r, scene),
                 first_episode_id=first_id,
                 beta=cfg.beta,
                 deterministic=cfg.deterministic,
@@ -396,10 +383,11 @@ class DAgger:
         atomic_write_json(started_marker, {"round": r, "fingerprint": fingerprint})
         bc = BehaviorCloning(
             self.policy,
-            dataclasses.replace(self.bc_config, epochs=cfg.epochs_per_round),
+            self.bc_config.model_copy(update={"epochs": cfg.epochs_per_round}),
             checkpoint_dir=bc_dir,
             watchdogs=None if self.watchdogs_factory is None else self.watchdogs_factory(),
             forensics=self.forensics,
+            seed=derive_seed(self.seed, "bc"),
         ).learn([*base, *(Path(s.path) for s in self.shards)])
         bc_metrics = bc.metrics()
 
@@ -491,12 +479,12 @@ class DAgger:
         weights as ``learn`` received them."""
         weights = hashlib.sha256()
         _state_digest(self.policy.state_dict(), weights)
-        dagger = dataclasses.asdict(self.config)
-        dagger.pop("rounds")  # more rounds later continue the same run
         described = {
             "weights": weights.hexdigest(),
-            "dagger": dagger,
-            "bc": {k: v for k, v in dataclasses.asdict(self.bc_config).items() if k != "epochs"},
+            # more rounds later continue the same run
+            "dagger": self.config.model_dump(mode="json", exclude={"rounds"}),
+            "bc": self.bc_config.model_dump(mode="json", exclude={"epochs"}),
+            "seed": self.seed,
             "policy": self.policy.config(),
             "teacher": {"name": self.teacher.algorithm_name, "config": self.teacher.config()},
             "base_shards": [str(p.resolve()) for p in base],

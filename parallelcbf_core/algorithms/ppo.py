@@ -41,11 +41,11 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Self, cast
+from typing import TYPE_CHECKING, Any, Self, cast
 
 import torch
+from pydantic import Field, model_validator
 from torch import Tensor
 
 from parallelcbf_core.algorithms.policies import (
@@ -61,80 +61,72 @@ from parallelcbf_core.algorithms.rollout import (
     gaussian_entropy,
     gaussian_kl,
     gaussian_log_prob,
-    iteration_seed,
     recompute,
     reset_rollout_inputs,
     scene_split,
     toy2d_env,
 )
+from parallelcbf_core.envs.scenes import SCENES
 from parallelcbf_core.ops.checkpoint import AtomicCheckpoint
 from parallelcbf_core.ops.forensics import FailureForensics
-from parallelcbf_core.ops.watchdog import DefaultWatchdogRegistry
 from parallelcbf_core.safety import SafetyFilter
+from parallelcbf_core.seeding import derive_seed
+from parallelcbf_core.settings import (
+    MAX_BATCH,
+    MAX_ENVS,
+    MAX_EPISODES,
+    MAX_EPOCHS,
+    MAX_ITERATIONS,
+    MAX_STEPS,
+    Settings,
+    check_scene_weights,
+)
+
+if TYPE_CHECKING:
+    from parallelcbf_core.ops.watchdog import DefaultWatchdogRegistry
 
 #: history keys that measure wall-clock time (they differ between otherwise equal runs)
 TIMING_KEYS = ("ppo/env_steps_per_s", "ppo/iteration_seconds")
 
 
-@dataclass
-class PPOConfig:
-    """Hyperparameters of KL-anchored PPO."""
+class PPOConfig(Settings):
+    """The settings of KL-anchored PPO (a campaign spec's ``stages.ppo``)."""
 
-    #: PPO iterations (rollout + update each)
-    iterations: int = 20
-    #: envs stepped side by side per rollout (N)
-    num_envs: int = 256
-    #: steps per env per rollout (T); every rollout starts fresh episodes
-    rollout_steps: int = 64
-    #: passes over each rollout
-    update_epochs: int = 4
-    #: minibatches per pass (over steps for MLP, over env sequences for GRU/Transformer)
-    num_minibatches: int = 4
-    #: Adam learning rate (constant)
-    learning_rate: float = 3e-4
-    #: discount factor
-    gamma: float = 0.99
-    #: GAE lambda
-    gae_lambda: float = 0.95
-    #: PPO ratio clip range
-    clip_coef: float = 0.2
-    #: weight of the (unclipped) value loss
-    vf_coef: float = 0.5
-    #: weight of the entropy bonus
-    ent_coef: float = 0.0
-    #: gradient norm clip (actor and critic together)
-    max_grad_norm: float = 0.5
-    #: weight of KL(pi || anchor) at iteration 0
-    beta_start: float = 1.0
-    #: weight of KL(pi || anchor) at the last iteration (linear in between)
-    beta_end: float = 0.1
-    #: scene weights of the rollout envs (a curriculum dict, or one scene name)
-    scenes: dict[str, float] = field(default_factory=lambda: {"open": 0.5, "single": 0.5})
-    #: seed of everything: env resets, action noise, minibatch order, the final evaluation
-    seed: int = 0
-    #: complete episodes of the final policy for ``metrics()``'s success rate (0: use the last
-    #: iteration's rollout instead), split over ``scenes`` by weight
-    eval_episodes: int = 256
-    #: the final evaluation acts with the mean (True) or samples (False)
-    eval_deterministic: bool = True
+    iterations: int = Field(default=20, gt=0, le=MAX_ITERATIONS,
+                            description="PPO iterations (rollout + update each)")
+    num_envs: int = Field(default=256, gt=0, le=MAX_ENVS,
+                          description="envs stepped side by side per rollout (N)")
+    rollout_steps: int = Field(default=64, gt=0, le=MAX_STEPS,
+                               description="steps per env per rollout (T); every rollout "
+                                           "starts fresh episodes")
+    update_epochs: int = Field(default=4, gt=0, le=MAX_EPOCHS, description="passes per rollout")
+    num_minibatches: int = Field(default=4, gt=0, le=MAX_BATCH,
+                                 description="minibatches per pass (over steps for the MLP, "
+                                             "over env sequences for the GRU/Transformer)")
+    learning_rate: float = Field(default=1e-4, gt=0, description="Adam learning rate (constant)")
+    gamma: float = Field(default=0.99, ge=0, le=1, description="discount factor")
+    gae_lambda: float = Field(default=0.95, ge=0, le=1, description="GAE lambda")
+    clip_coef: float = Field(default=0.2, gt=0, description="PPO ratio clip range")
+    vf_coef: float = Field(default=0.5, ge=0, description="weight of the value loss")
+    ent_coef: float = Field(default=0.0, ge=0, description="weight of the entropy bonus")
+    max_grad_norm: float = Field(default=0.5, gt=0,
+                                 description="gradient-norm clip (actor and critic together)")
+    beta_start: float = Field(default=1.0, ge=0, description="KL-to-anchor weight at iteration 0")
+    beta_end: float = Field(default=0.1, ge=0,
+                            description="KL-to-anchor weight at the last iteration (linear)")
+    scenes: dict[str, float] = Field(default={"open": 0.5, "single": 0.5},
+                                     description="scene weights of the rollout envs")
+    eval_episodes: int = Field(default=256, ge=0, le=MAX_EPISODES,
+                               description="complete episodes of the final policy for the "
+                                           "success rate (0: the last rollout's), split over "
+                                           "scenes by weight")
+    eval_deterministic: bool = Field(default=True,
+                                     description="the final evaluation acts with the mean")
 
-    def __post_init__(self) -> None:
-        positive = {
-            "iterations": self.iterations,
-            "num_envs": self.num_envs,
-            "rollout_steps": self.rollout_steps,
-            "update_epochs": self.update_epochs,
-            "num_minibatches": self.num_minibatches,
-        }
-        for name, value in positive.items():
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be a positive int, got {value!r}")
-        if self.eval_episodes < 0:
-            raise ValueError(f"eval_episodes must be >= 0, got {self.eval_episodes}")
-        if not (0.0 <= self.gamma <= 1.0 and 0.0 <= self.gae_lambda <= 1.0):
-            raise ValueError("gamma and gae_lambda must be in [0, 1]")
-        if self.clip_coef <= 0 or self.max_grad_norm <= 0:
-            raise ValueError("clip_coef and max_grad_norm must be > 0")
+    @model_validator(mode="after")
+    def _check(self) -> PPOConfig:
+        check_scene_weights(self.scenes, "scenes", SCENES)
+        return self
 
     def beta(self, iteration: int) -> float:
         """The KL weight of ``iteration`` (linear from beta_start to beta_end)."""
@@ -144,13 +136,11 @@ class PPOConfig:
         return self.beta_start + (self.beta_end - self.beta_start) * frac
 
 
-def _resume_config(config: PPOConfig) -> dict[str, Any]:
+def _resume_config(config: PPOConfig, seed: int) -> dict[str, Any]:
     """The settings a resumed run must share with the run that wrote the checkpoint: all but the
     final evaluation's (``iterations`` too: it sets the beta schedule)."""
-    data = asdict(config)
-    for key in ("eval_episodes", "eval_deterministic"):
-        data.pop(key)
-    return data
+    data = config.model_dump(mode="json", exclude={"eval_episodes", "eval_deterministic"})
+    return {**data, "seed": seed}
 
 
 class _EnvMajor:
@@ -176,7 +166,7 @@ class KLAnchoredPPO:
     Args:
         policy: the policy to train (its network is updated in place).
         anchor: the frozen reference policy (never updated; may have another backbone).
-        config: hyperparameters.
+        config: the settings.
         checkpoint_dir: where ``AtomicCheckpoint`` keeps ``last``/``best``; a run resumes from
             ``last`` when one is there.
         watchdogs: per-iteration monitors (e.g. ``DefaultWatchdogRegistry.from_preregistration
@@ -188,6 +178,10 @@ class KLAnchoredPPO:
             for a halted iteration, which is not saved).
         safety_filter: the filter in the rollouts' and the final evaluation's loop (default
             ``DualBarrierCBF()``; a campaign passes its spec's, ``ops.safety_spec.build_filter``).
+        seed: iteration k's env reset, action noise and minibatch order are seeded with
+            ``derive_seed(seed, "iteration", k)``, the final evaluation with
+            ``derive_seed(seed, "evaluation")``; the pipeline passes
+            ``derive_seed(spec.seed, "ppo")``.
 
     ``history`` holds one dict per iteration:
 
@@ -219,6 +213,7 @@ class KLAnchoredPPO:
         make_env: EnvFactory = toy2d_env,
         progress: Callable[[dict[str, float]], None] | None = None,
         safety_filter: SafetyFilter | None = None,
+        seed: int = 0,
     ) -> None:
         if policy is anchor or policy.network is anchor.network:
             raise ValueError("the anchor must be a separate (frozen) copy of the policy")
@@ -231,6 +226,7 @@ class KLAnchoredPPO:
         self.policy = policy
         self.anchor = anchor
         self.config = config
+        self.seed = seed
         self.watchdogs = watchdogs
         self.forensics = forensics
         self.make_env = make_env
@@ -256,7 +252,7 @@ class KLAnchoredPPO:
         """Run the remaining iterations (resuming from ``last``), then evaluate the result."""
         cfg = self.config
         first = self._resume()
-        env = filtered_env(self.make_env, cfg.num_envs, cfg.scenes, cfg.seed,
+        env = filtered_env(self.make_env, cfg.num_envs, cfg.scenes, self.seed,
                            self.safety_filter)
         try:
             for iteration in range(first, cfg.iterations):
@@ -286,7 +282,7 @@ class KLAnchoredPPO:
         """One rollout and one update; returns the iteration's metrics."""
         cfg, network = self.config, self.network
         began = time.perf_counter()
-        seed = iteration_seed(cfg.seed, iteration)
+        seed = derive_seed(self.seed, "iteration", iteration)
         torch.manual_seed(seed)  # nothing should draw from it, but if anything does: reproducibly
         generator = torch.Generator().manual_seed(seed)  # minibatch order
         rollout_policy = {k: v.clone() for k, v in network.state_dict().items()}
@@ -449,7 +445,7 @@ class KLAnchoredPPO:
             "optimizer": self.optimizer.state_dict(),
             "iteration": iteration,
             "history": [dict(h) for h in self.history],
-            "config": _resume_config(self.config),
+            "config": _resume_config(self.config, self.seed),
         }
 
     def _resume(self) -> int:
@@ -458,7 +454,7 @@ class KLAnchoredPPO:
             return 0
         state = self.checkpoint.load("last")
         saved = state.get("config")
-        if saved is not None and saved != _resume_config(self.config):
+        if saved is not None and saved != _resume_config(self.config, self.seed):
             raise ValueError(
                 f"{self.checkpoint.directory} holds a run with another configuration "
                 f"({saved}); resume it with the same settings or use a new directory"
@@ -480,7 +476,7 @@ class KLAnchoredPPO:
         outcomes = evaluate_policy(
             self.policy,
             episodes,
-            seed=iteration_seed(cfg.seed, cfg.iterations),  # no training iteration used it
+            seed=derive_seed(self.seed, "evaluation"),
             deterministic=cfg.eval_deterministic,
             safety_filter=self.safety_filter,
             make_env=cast(Any, self.make_env),

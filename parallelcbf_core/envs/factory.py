@@ -1,14 +1,22 @@
-"""Building vector envs by name: the factory signature rollouts, collection and evaluation share,
-so tests can inject an env (a fault, a short horizon) without touching the algorithms, and a
-campaign spec can name its simulator (``toy2d`` or ``mujoco_uav``)."""
+"""Building vector envs from the environment's settings: the factory signature rollouts,
+collection and evaluation share, so tests can inject an env (a fault, a short horizon) without
+touching the algorithms, and a campaign spec's ``environment`` section (``envs.settings``: the
+simulator and every scene setting) is what every stage's envs are built from."""
 
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from functools import cache
+from functools import cache, partial
 from typing import Any
 
+from parallelcbf_core.envs.settings import (
+    ENVIRONMENTS,
+    EnvironmentSection,
+    Toy2DSettings,
+    UAVSettings,
+    environment_section,
+)
 from parallelcbf_core.envs.toy2d import Toy2DAvoidanceVecEnv
 
 #: a scene name, or a dict of weights over scene names (the curriculum)
@@ -18,15 +26,29 @@ SceneArg = str | Mapping[str, float]
 EnvFactory = Callable[[int, Any, int], Any]
 
 
-def toy2d_factory(num_envs: int, scene: SceneArg, seed: int) -> Toy2DAvoidanceVecEnv:
-    return Toy2DAvoidanceVecEnv(num_envs, scene=scene, seed=seed)
+def _toy2d(settings: Toy2DSettings, num_envs: int, scene: SceneArg,
+           seed: int) -> Toy2DAvoidanceVecEnv:
+    return Toy2DAvoidanceVecEnv(num_envs, scene=scene, seed=seed, **settings.env_kwargs())
 
 
-def mujoco_uav_factory(num_envs: int, scene: SceneArg, seed: int) -> Any:
+def _mujoco_uav(settings: UAVSettings, num_envs: int, scene: SceneArg, seed: int) -> Any:
     """The MuJoCo quadrotor env (imported on first use: mujoco is not needed for Toy2D)."""
     from parallelcbf_core.envs.mujoco_uav import MuJoCoUAVVecEnv
 
-    return MuJoCoUAVVecEnv(num_envs, scene=scene, seed=seed)
+    return MuJoCoUAVVecEnv(num_envs, scene=scene, seed=seed, **settings.env_kwargs())
+
+
+def make_factory(settings: EnvironmentSection) -> EnvFactory:
+    """``(num_envs, scene, seed) -> vector env`` of the simulator and settings ``settings``."""
+    if isinstance(settings, Toy2DSettings):
+        return partial(_toy2d, settings)
+    return partial(_mujoco_uav, settings)
+
+
+#: Toy2D with its default settings
+toy2d_factory: EnvFactory = make_factory(Toy2DSettings(name="toy2d"))
+#: the quadrotor with its default settings
+mujoco_uav_factory: EnvFactory = make_factory(UAVSettings(name="mujoco_uav"))
 
 
 @dataclass(frozen=True)
@@ -34,6 +56,8 @@ class EnvironmentInfo:
     """What the pipeline needs to know about a simulator before it builds one."""
 
     name: str
+    #: the settings ``make`` builds with
+    settings: EnvironmentSection
     make: EnvFactory
     #: spatial dimension D (the action is the (N, D) commanded acceleration)
     dim: int
@@ -43,19 +67,19 @@ class EnvironmentInfo:
     slot_size: int
 
 
-_FACTORIES: dict[str, EnvFactory] = {"toy2d": toy2d_factory, "mujoco_uav": mujoco_uav_factory}
-
-#: the simulators a campaign spec may name
-ENVIRONMENTS = tuple(_FACTORIES)
+def environment(settings: EnvironmentSection | Mapping[str, Any] | str) -> EnvironmentInfo:
+    """The environment of ``settings`` (a spec's ``environment`` section, its plain form, or a
+    simulator's name for its defaults: one of ``ENVIRONMENTS``), its spaces read from a one-env
+    instance."""
+    if isinstance(settings, str) and settings not in ENVIRONMENTS:
+        raise ValueError(f"environment must be one of {list(ENVIRONMENTS)}, got {settings!r}")
+    return _environment(environment_section(settings))
 
 
 @cache
-def environment(name: str) -> EnvironmentInfo:
-    """The simulator ``name`` (one of ``ENVIRONMENTS``), its spaces read from a one-env
-    instance."""
-    if name not in _FACTORIES:
-        raise ValueError(f"environment must be one of {list(ENVIRONMENTS)}, got {name!r}")
-    make = _FACTORIES[name]
+def _environment(settings: EnvironmentSection) -> EnvironmentInfo:
+    name = settings.name
+    make = make_factory(settings)
     probe = make(1, "open", 0)
     state = probe.safety_state()
     dim, obs_dim = state.dim, int(probe.single_observation_space.shape[0])
@@ -63,7 +87,7 @@ def environment(name: str) -> EnvironmentInfo:
     if (obs_dim - 3 * dim) % slots:
         raise ValueError(f"{name}: observation length {obs_dim} is not 3 D + slots x size")
     probe.close()
-    return EnvironmentInfo(name=name, make=make, dim=dim, obs_dim=obs_dim,
+    return EnvironmentInfo(name=name, settings=settings, make=make, dim=dim, obs_dim=obs_dim,
                            accel_limit=float(state.accel_limit),
                            slot_size=(obs_dim - 3 * dim) // slots)
 

@@ -12,9 +12,13 @@ from __future__ import annotations
 
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Annotated, Any
 
 import torch
+from pydantic import BeforeValidator, Field, model_validator
 from torch import Tensor
+
+from parallelcbf_core.settings import Settings
 
 SCENES: tuple[str, ...] = ("open", "single", "multi", "dynamic", "dynamic_fast")
 #: Scenes with moving obstacles; ``dynamic_fast`` lies outside the filter's guarantee (its
@@ -29,25 +33,53 @@ _CANDIDATES = 16
 _HEAD = 4
 
 
-@dataclass(frozen=True)
-class SceneConfig:
-    """Geometry shared by the scenes of one environment family."""
+def _pair(value: Any) -> Any:
+    """YAML and JSON give a list where a (low, high) tuple belongs."""
+    return tuple(value) if isinstance(value, list) else value
 
-    dim: int = 2
-    arena_half_width: float = 3.0
-    spawn_half_width: float = 2.4
-    robot_radius: float = 0.1
-    max_obstacles: int = 6
-    min_goal_distance: float = 2.0
-    static_radius: tuple[float, float] = (0.2, 0.45)
-    moving_radius: tuple[float, float] = (0.15, 0.3)
-    moving_speed: tuple[float, float] = (0.2, 0.6)
-    #: speeds of the moving obstacles in ``dynamic_fast``
-    fast_moving_speed: tuple[float, float] = (2.0, 3.5)
-    #: extra clearance between a static obstacle's surface and the start or goal
-    clearance: float = 0.3
-    #: extra clearance between a moving obstacle and the start
-    moving_clearance: float = 1.2
+
+#: a ``(low, high)`` range, low <= high
+Range = Annotated[tuple[float, float], BeforeValidator(_pair)]
+
+
+class SceneConfig(Settings):
+    """Geometry and speeds shared by the scenes of one environment family: a campaign spec's
+    ``environment.scene`` (lengths in metres, speeds in m/s, radii physical)."""
+
+    dim: int = Field(default=2, ge=2, le=3, description="spatial dimension D")
+    arena_half_width: float = Field(default=3.0, gt=0, le=1e3,
+                                    description="the arena is [-w, w]^D")
+    spawn_half_width: float = Field(default=2.4, gt=0, le=1e3,
+                                    description="starts and goals lie in [-s, s]^D")
+    robot_radius: float = Field(default=0.1, gt=0, le=1e2, description="the robot's radius")
+    max_obstacles: int = Field(default=6, ge=1, le=64,
+                               description="obstacle slots per env (sets the observation size)")
+    min_goal_distance: float = Field(default=2.0, ge=0, le=1e3,
+                                     description="least start-to-goal distance")
+    static_radius: Range = Field(default=(0.2, 0.45), description="static obstacles' radii")
+    moving_radius: Range = Field(default=(0.15, 0.3), description="moving obstacles' radii")
+    moving_speed: Range = Field(default=(0.2, 0.6),
+                                description="moving obstacles' speeds in dynamic")
+    fast_moving_speed: Range = Field(default=(2.0, 3.5),
+                                     description="moving obstacles' speeds in dynamic_fast")
+    clearance: float = Field(default=0.3, ge=0, le=1e2,
+                             description="extra clearance between a static obstacle's surface "
+                                         "and the start or goal")
+    moving_clearance: float = Field(default=1.2, ge=0, le=1e2,
+                                    description="extra clearance between a moving obstacle and "
+                                                "the start")
+
+    @model_validator(mode="after")
+    def _check(self) -> SceneConfig:
+        for name in ("static_radius", "moving_radius", "moving_speed", "fast_moving_speed"):
+            low, high = getattr(self, name)
+            if not 0 <= low <= high:
+                raise ValueError(f"{name}: expected 0 <= low <= high, got {(low, high)}")
+        if self.spawn_half_width + self.robot_radius > self.arena_half_width:
+            raise ValueError(f"spawn_half_width {self.spawn_half_width} + robot_radius "
+                             f"{self.robot_radius} must fit in arena_half_width "
+                             f"{self.arena_half_width}")
+        return self
 
 
 @dataclass(frozen=True)

@@ -362,7 +362,7 @@ class DatasetAudit:
     @classmethod
     def from_preregistration(cls, prereg: PreRegistration) -> DatasetAudit:
         """The audit a campaign pre-registered: its thresholds and its attempt split."""
-        return cls(prereg.audit, expected_attempts=dict(prereg.curriculum.attempts))
+        return cls(prereg.gates.audit, expected_attempts=dict(prereg.curriculum.attempts))
 
     # -- entry point --------------------------------------------------------------------
     def run(

@@ -23,26 +23,31 @@ from typing import Any, Literal
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
+from parallelcbf_core.algorithms.bc import BCConfig
+from parallelcbf_core.algorithms.critic import CriticConfig
+from parallelcbf_core.algorithms.dagger import DAggerConfig
+from parallelcbf_core.algorithms.ppo import PPOConfig
 from parallelcbf_core.data.integrity import atomic_write_text, canonical_json, sha256_bytes
 from parallelcbf_core.envs.scenes import SCENES
+from parallelcbf_core.envs.settings import ENVIRONMENTS, EnvironmentSpec
+from parallelcbf_core.evaluation import Stage0Config
 from parallelcbf_core.limits import MAX_PARAMETERS, parameter_estimate
 from parallelcbf_core.ops.safety_spec import SafetySpec, describe_error
+from parallelcbf_core.settings import (
+    MAX_ATTEMPTS,
+    MAX_EPISODES,
+    MAX_EPOCHS,
+    MAX_LAYERS,
+    MAX_SEED,
+    MAX_SHARD_ATTEMPTS,
+    MAX_STEPS,
+    MAX_WIDTH,
+    Settings,
+)
 
 Op = Literal["<=", ">=", "<", ">", "=="]
-ENVIRONMENTS = ("toy2d", "mujoco_uav")
-#: Upper bounds of the spec's counts and sizes: far above any campaign this project runs, low
-#: enough that a typo cannot hang the planner or ask for more memory than a machine has.
-MAX_SEED = 2**62  # seeds and offsets: their sums stay inside torch's 64-bit seeds
-MAX_ATTEMPTS = 10**8
-MAX_SHARD_ATTEMPTS = 10**6
-MAX_ENVS = 2**20
-MAX_STEPS = 10**6
-MAX_EPOCHS = 10**5
-MAX_ITERATIONS = 10**6
-MAX_BATCH = 2**24
-MAX_EPISODES = 10**7
-MAX_WIDTH = 2**16
-MAX_LAYERS = 64
+#: the training stages whose settings the spec's ``stages`` holds, in pipeline order
+TRAINING_STAGES = ("bc", "dagger", "critic", "ppo", "stage0")
 #: gate stages, in pipeline order
 STAGES = ("collection", "audit", "bc", "dagger", "critic", "ppo", "stage0")
 
@@ -59,8 +64,7 @@ class SpecMismatchError(SpecError):
     """A spec whose content no longer matches its committed SHA-256."""
 
 
-class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
+_Section = Settings
 
 
 class Curriculum(_Section):
@@ -202,154 +206,80 @@ class PolicySpec(_Section):
         }
 
 
-def _check_scenes(scenes: dict[str, float], what: str) -> None:
-    unknown = sorted(set(scenes) - set(SCENES))
-    if unknown:
-        raise ValueError(f"{what}: unknown scene(s) {unknown}; expected some of {SCENES}")
-    if any(w < 0 for w in scenes.values()) or sum(scenes.values()) <= 0:
-        raise ValueError(f"{what}: weights must be non-negative and not all zero")
-
-
-class BCCriteria(_Section):
-    """Behaviour cloning: its settings, the per-epoch monitors and the gate."""
+class BCGates(_Section):
+    """What behaviour cloning's monitors and gate read (``gates.bc``)."""
 
     max_val_loss: float = Field(gt=0, description="gate: best validation loss at most this")
     plateau_window: int = Field(
         default=5, ge=1, le=MAX_EPOCHS,
-        description="epochs without improvement before a plateau halts"
-    )
+        description="epochs without improvement before a plateau halts")
     plateau_min_delta: float = Field(
-        default=1e-4, ge=0, description="smallest val-loss drop that counts as improvement"
-    )
+        default=1e-4, ge=0, description="smallest val-loss drop that counts as improvement")
     max_train_val_ratio: float = Field(
-        default=1.5, gt=1, description="halt when val_loss / train_loss exceeds this (overfit)"
-    )
-    epochs: int = Field(default=20, gt=0, le=MAX_EPOCHS, description="training epochs")
-    batch_size: int = Field(default=256, gt=0, le=MAX_BATCH, description="windows per minibatch")
-    learning_rate: float = Field(default=3e-4, gt=0, description="Adam learning rate")
-    weight_decay: float = Field(default=0.0, ge=0, description="Adam weight decay")
-    val_fraction: float = Field(default=0.1, gt=0, lt=1, description="episodes held out")
-    window_budget: int = Field(
-        default=65536, gt=0, le=MAX_BATCH, description="shuffle buffer, in windows"
-    )
-    grad_clip: float = Field(default=1.0, gt=0, description="gradient-norm clip")
+        default=1.5, gt=1, description="halt when val_loss / train_loss exceeds this (overfit)")
 
 
-class DAggerCriteria(_Section):
-    """DAgger rounds: the learner drives, the teacher relabels; gated on closed-loop success."""
+class DAggerGates(_Section):
+    """What DAgger's monitors and gate read (``gates.dagger``)."""
 
     min_success_rate: float = Field(ge=0, le=1, description="gate: learner success rate")
-    rounds: int = Field(
-        default=2, ge=0, le=MAX_ITERATIONS, description="rounds (0 disables DAgger)"
-    )
-    num_envs: int = Field(default=256, gt=0, le=MAX_ENVS, description="learner episodes per round")
-    scenes: dict[str, float] = Field(
-        default={"open": 0.3, "single": 0.4, "multi": 0.3}, description="scene weights"
-    )
-    epochs_per_round: int = Field(
-        default=5, gt=0, le=MAX_EPOCHS, description="BC epochs after each round"
-    )
-    beta: float = Field(default=0.0, ge=0, le=1, description="probability the teacher drives")
     max_train_val_ratio: float = Field(
         default=3.0, gt=1,
         description="retraining halts when val/train loss exceeds this (the aggregated data "
         "holds the learner's harder states, so it sits above plain BC's)",
     )
 
-    @model_validator(mode="after")
-    def _check(self) -> DAggerCriteria:
-        _check_scenes(self.scenes, "dagger.scenes")
-        return self
 
-
-class CriticCriteria(_Section):
-    """Critic warmup on rollouts of the frozen BC policy; gated on explained variance."""
+class CriticGates(_Section):
+    """The critic warmup's gate (``gates.critic``)."""
 
     min_explained_variance: float = Field(le=1, description="gate: explained variance")
-    num_envs: int = Field(default=256, gt=0, le=MAX_ENVS, description="rollout envs")
-    rollout_steps: int = Field(default=200, gt=0, le=MAX_STEPS, description="steps per rollout")
-    iterations: int = Field(
-        default=2, gt=0, le=MAX_ITERATIONS, description="rollout-and-fit rounds"
-    )
-    epochs: int = Field(default=10, gt=0, le=MAX_EPOCHS, description="fitting epochs per round")
-    batch_size: int = Field(default=1024, gt=0, le=MAX_BATCH, description="minibatch size")
-    learning_rate: float = Field(default=1e-3, gt=0, description="Adam learning rate")
-    gamma: float = Field(default=0.99, gt=0, le=1, description="discount")
-    gae_lambda: float = Field(default=0.95, ge=0, le=1, description="GAE lambda")
-    scenes: dict[str, float] = Field(default={"open": 0.5, "single": 0.5},
-                                     description="scene weights")
-
-    @model_validator(mode="after")
-    def _check(self) -> CriticCriteria:
-        _check_scenes(self.scenes, "critic.scenes")
-        return self
 
 
-class PPOCriteria(_Section):
-    """KL-anchored PPO: its settings, the per-iteration monitors and the gate."""
+class PPOGates(_Section):
+    """PPO's per-iteration monitors and gate (``gates.ppo``)."""
 
     max_approx_kl: float = Field(gt=0, description="halt when approx KL exceeds this")
     max_clip_fraction: float = Field(gt=0, le=1, description="halt when clip fraction exceeds")
     max_collisions: int = Field(
-        default=0, ge=0, le=MAX_EPISODES, description="collisions allowed (must stay 0)"
-    )
+        default=0, ge=0, le=MAX_EPISODES, description="collisions allowed (must stay 0)")
     min_success_rate: float = Field(ge=0, le=1, description="gate: final success rate")
-    iterations: int = Field(default=10, gt=0, le=MAX_ITERATIONS, description="PPO iterations")
-    num_envs: int = Field(default=256, gt=0, le=MAX_ENVS, description="rollout envs")
-    rollout_steps: int = Field(default=64, gt=0, le=MAX_STEPS, description="steps per rollout")
-    update_epochs: int = Field(default=4, gt=0, le=MAX_EPOCHS, description="epochs per iteration")
-    num_minibatches: int = Field(default=4, gt=0, le=MAX_BATCH, description="minibatches per epoch")
-    learning_rate: float = Field(default=1e-4, gt=0, description="Adam learning rate")
-    gamma: float = Field(default=0.99, gt=0, le=1, description="discount")
-    gae_lambda: float = Field(default=0.95, ge=0, le=1, description="GAE lambda")
-    clip_coef: float = Field(default=0.2, gt=0, description="surrogate clip range")
-    vf_coef: float = Field(default=0.5, ge=0, description="value-loss weight")
-    ent_coef: float = Field(default=0.0, ge=0, description="entropy bonus weight")
-    max_grad_norm: float = Field(default=0.5, gt=0, description="gradient-norm clip")
-    beta_start: float = Field(default=1.0, ge=0, description="KL-to-BC weight at iteration 0")
-    beta_end: float = Field(default=0.1, ge=0, description="KL-to-BC weight at the last")
-    scenes: dict[str, float] = Field(default={"open": 0.5, "single": 0.5},
-                                     description="scene weights (static: collisions must be 0)")
-
-    @model_validator(mode="after")
-    def _check(self) -> PPOCriteria:
-        _check_scenes(self.scenes, "ppo.scenes")
-        return self
 
 
-class Stage0Criteria(_Section):
-    """Stage-0 evaluation: the trained policy, filter in the loop, on fresh seeds."""
+class Stage0Gates(_Section):
+    """Stage-0's gate (``gates.stage0``)."""
 
-    episodes: dict[str, int] = Field(description="gated evaluation episodes per scene")
-    report_episodes: dict[str, int] = Field(
-        default={"multi": 100, "dynamic": 100}, description="evaluated and reported, not gated"
-    )
-    seed_offset: int = Field(
-        default=1_000_003, ge=0, le=MAX_SEED,
-        description="evaluation seed = campaign seed + this"
-    )
-    min_success_rate: float = Field(ge=0, le=1, description="gate: success over all episodes")
+    min_success_rate: float = Field(ge=0, le=1, description="gate: success over gated episodes")
     max_collisions: int = Field(
         default=0, ge=0, le=MAX_EPISODES,
-        description="gate: collisions allowed, over gated and reported episodes"
-    )
+        description="gate: collisions allowed, over gated and reported episodes")
     max_out_of_arena: int = Field(
         default=0, ge=0, le=MAX_EPISODES,
-        description="gate: exits allowed, over gated and reported episodes"
-    )
+        description="gate: exits allowed, over gated and reported episodes")
 
-    @model_validator(mode="after")
-    def _check(self) -> Stage0Criteria:
-        for what, table in (("episodes", self.episodes), ("report_episodes",
-                                                          self.report_episodes)):
-            unknown = sorted(set(table) - set(SCENES))
-            if unknown:
-                raise ValueError(f"{what}: unknown scene(s) {unknown}; expected some of {SCENES}")
-            if any(n < 0 or n > MAX_EPISODES for n in table.values()):
-                raise ValueError(f"{what}: episode counts must be in [0, {MAX_EPISODES}]")
-        if sum(self.episodes.values()) == 0:
-            raise ValueError("episodes must be non-negative and not all zero")
-        return self
+
+class Stages(_Section):
+    """Every training stage's settings: each the library's own settings model, the one the
+    stage's class takes (``stages.<stage>``)."""
+
+    bc: BCConfig = Field(default=BCConfig(),
+                         description="behaviour cloning (and DAgger's retraining)")
+    dagger: DAggerConfig | None = Field(default=None, description="DAgger (None: skipped)")
+    critic: CriticConfig = Field(default=CriticConfig(), description="critic warmup")
+    ppo: PPOConfig = Field(default=PPOConfig(), description="KL-anchored PPO")
+    stage0: Stage0Config = Field(description="the final evaluation")
+
+
+class Gates(_Section):
+    """Every threshold a watchdog or a gate reads, kept apart from the settings
+    (``gates.<stage>``)."""
+
+    audit: AuditThresholds = Field(default=AuditThresholds(), description="the dataset audit")
+    bc: BCGates
+    dagger: DAggerGates | None = None
+    critic: CriticGates
+    ppo: PPOGates
+    stage0: Stage0Gates
 
 
 class Criterion(BaseModel):
@@ -467,29 +397,112 @@ def _describe(error: Any) -> tuple[str, str]:
     safety = describe_error(loc, error["type"], error["msg"], error.get("ctx"))
     if safety is not None:
         return safety
+    if loc[:1] == ("environment",):
+        if len(loc) == 1 and error["type"] == "union_tag_not_found":
+            return "environment.name", f"missing; name the simulator, one of {ENVIRONMENTS}"
+        if len(loc) == 1 and error["type"] == "union_tag_invalid":
+            return "environment.name", (f"unknown simulator {(error.get('ctx') or {}).get('tag')!r}"
+                                        f"; expected one of {ENVIRONMENTS}")
+        if len(loc) > 1 and loc[1] in ENVIRONMENTS:
+            loc = (loc[0], *loc[2:])
     return ".".join(str(p) for p in loc) or "(top level)", error["msg"]
 
 
+#: per training stage, the model its thresholds moved to (the layout before #21 mixed them in)
+GATE_MODELS: dict[str, type[Settings]] = {
+    "bc": BCGates, "dagger": DAggerGates, "critic": CriticGates, "ppo": PPOGates,
+    "stage0": Stage0Gates,
+}
+#: the top-level sections of the layout before #21 that moved
+_OLD_SECTIONS = ("audit", *TRAINING_STAGES)
+#: the start of the error a spec in the old layout gets
+LAYOUT_HINT = ("this spec has the layout before one-configuration (#21); "
+               "`parallelcbf prereg migrate FILE` rewrites it")
+
+
+def old_layout(data: Mapping[str, Any]) -> str:
+    """What moved, for a spec in the layout before #21 (``""`` for the current layout)."""
+    moves: list[str] = []
+    if isinstance(data.get("environment"), str):
+        env = data["environment"]
+        moves.append(f"environment: {env} -> environment: {{name: {env}}}")
+    for stage in TRAINING_STAGES:
+        if stage in data:
+            fields = ", ".join(GATE_MODELS[stage].model_fields)
+            moves.append(f"{stage} -> stages.{stage} (its {fields} -> gates.{stage})")
+    if "audit" in data:
+        moves.append("audit -> gates.audit")
+    if isinstance(data.get("stage0"), Mapping) and "seed_offset" in data["stage0"]:
+        moves.append("stage0.seed_offset removed (Stage-0's seeds derive from seed)")
+    return "; ".join(moves)
+
+
+def migrate_layout(data: Mapping[str, Any]) -> dict[str, Any]:
+    """A spec in the layout before #21 rewritten in the current one, values unchanged (the
+    stages' settings to ``stages``, their thresholds and ``audit`` to ``gates``, the
+    environment's name to ``environment.name``; ``stage0.seed_offset`` is dropped). A spec in
+    the current layout comes back as it is."""
+    if not old_layout(data):
+        return dict(data)
+    order = ("name", "seed", "description", "environment", "safety", "curriculum",
+             "predicted_yield", "policy", "stages", "gates")
+    env = data.get("environment", "toy2d")
+    stages: dict[str, Any] = {}
+    gates: dict[str, Any] = {}
+    if "audit" in data:
+        gates["audit"] = data["audit"]
+    for stage in TRAINING_STAGES:
+        section = data.get(stage)
+        if not isinstance(section, Mapping):
+            continue
+        fields = GATE_MODELS[stage].model_fields
+        gates[stage] = {k: v for k, v in section.items() if k in fields}
+        stages[stage] = {k: v for k, v in section.items()
+                         if k not in fields and k != "seed_offset"}
+    rest = {k: v for k, v in data.items() if k not in (*_OLD_SECTIONS, "environment")}
+    out = {**rest, "environment": {"name": env} if isinstance(env, str) else env,
+           "stages": stages, "gates": gates}
+    return {k: out[k] for k in sorted(out, key=lambda k: order.index(k) if k in order else -1)}
+
+
+def _changes(before: Any, after: Any, at: str) -> list[str]:
+    if isinstance(before, dict) and isinstance(after, dict):
+        keys = [*before, *(k for k in after if k not in before)]
+        return [c for k in keys
+                for c in _changes(before.get(k), after.get(k), f"{at}.{k}" if at else str(k))]
+    return [] if before == after else [f"{at or '(top level)'}: {before!r} -> {after!r}"]
+
+
 class PreRegistration(_Section):
-    """A campaign spec: what is collected, with which safety filter (``safety``, required:
-    ``safety_spec.build_filter(spec.safety)`` is the filter of every stage), what is
-    predicted, and every pass criterion."""
+    """A campaign spec: the only configuration of a run. What is collected (``curriculum``), in
+    which environment (``environment``: the simulator and every scene setting), with which
+    safety filter (``safety``: ``safety_spec.build_filter(spec.safety)`` is the filter of every
+    stage), with which policy and stage settings (``policy``, ``stages``: each the library's own
+    settings model), what is predicted (``predicted_yield``) and every threshold a watchdog or
+    gate reads (``gates``, kept apart from the settings)."""
 
     name: str = Field(min_length=1, pattern=r"^[a-z0-9][a-z0-9-]*$", description="campaign id")
-    seed: int = Field(ge=0, le=MAX_SEED, description="root seed; every task's seed derives from it")
-    environment: Literal["toy2d", "mujoco_uav"] = "toy2d"
+    seed: int = Field(ge=0, le=MAX_SEED, description="root seed; every task's seed derives from "
+                      "it (seeding.derive_seed)")
     description: str = ""
+    #: the simulator and its settings (``envs.factory.environment(spec.environment)``)
+    environment: EnvironmentSpec
     #: the safety filter every stage runs with (``safety_spec.build_filter``)
     safety: SafetySpec
     curriculum: Curriculum
     predicted_yield: YieldPrediction
-    audit: AuditThresholds = AuditThresholds()
     policy: PolicySpec = PolicySpec()
-    bc: BCCriteria
-    dagger: DAggerCriteria | None = None
-    critic: CriticCriteria
-    ppo: PPOCriteria
-    stage0: Stage0Criteria
+    stages: Stages
+    gates: Gates
+
+    @model_validator(mode="before")
+    @classmethod
+    def _layout(cls, data: Any) -> Any:
+        if isinstance(data, Mapping):
+            moved = old_layout(data)
+            if moved:
+                raise ValueError(f"{LAYOUT_HINT}: {moved}")
+        return data
 
     @model_validator(mode="after")
     def _check(self) -> PreRegistration:
@@ -497,6 +510,8 @@ class PreRegistration(_Section):
         missing = sorted(buckets - set(self.predicted_yield.per_bucket))
         if missing:
             raise ValueError(f"predicted_yield.per_bucket lacks attempted bucket(s) {missing}")
+        if (self.stages.dagger is None) != (self.gates.dagger is None):
+            raise ValueError("stages.dagger and gates.dagger go together: give both or neither")
         return self
 
     # -- loading and hashing ------------------------------------------------------------
@@ -507,6 +522,9 @@ class PreRegistration(_Section):
             raise SpecError(
                 f"{source}: expected a mapping at the top level, got {type(data).__name__}"
             )
+        moved = old_layout(data)
+        if moved:
+            raise SpecError(f"{source}: {LAYOUT_HINT}: {moved}")
         try:
             return cls.model_validate(data)
         except ValidationError as err:
@@ -562,12 +580,31 @@ class PreRegistration(_Section):
             )
         return spec
 
+    def changes(self, committed: PreRegistration) -> list[str]:
+        """The settings in which this spec differs from ``committed``, one
+        ``"field: committed -> now"`` each (dotted fields, in spec order)."""
+        return _changes(committed.model_dump(mode="json"), self.model_dump(mode="json"), "")
+
+    @classmethod
+    def verify_against(cls, path: str | os.PathLike[str],
+                       committed: str | os.PathLike[str]) -> PreRegistration:
+        """Load the spec at ``path`` and check it against the committed artifact ``committed``
+        (its canonical JSON): ``SpecMismatchError`` naming every changed field."""
+        spec = cls.from_yaml(path)
+        before = cls.from_yaml(committed)
+        if spec.sha256() != before.sha256():
+            raise SpecMismatchError(
+                f"{path}: the spec no longer matches its committed hash ({before.sha256()}): "
+                f"changed since commit: {'; '.join(spec.changes(before))}")
+        return spec
+
     # -- criteria -----------------------------------------------------------------------
     def criteria(self, stage: str) -> list[Criterion]:
         """The gate criteria of ``stage`` (one of ``STAGES``), thresholds from this spec only."""
         if stage not in STAGES:
             raise ValueError(f"stage must be one of {STAGES}, got {stage!r}")
         out: list[Criterion] = []
+        gates = self.gates
 
         def add(name: str, metric: str, op: Op, threshold: float) -> None:
             out.append(Criterion(stage=stage, name=name, metric=metric, op=op, threshold=threshold))
@@ -581,27 +618,27 @@ class PreRegistration(_Section):
         elif stage == "audit":
             add("audit-checks", "audit/failed_checks", "<=", 0)
         elif stage == "bc":
-            add("bc-val-loss", "bc/val_loss", "<=", self.bc.max_val_loss)
-            add("bc-overfit", "bc/train_val_ratio", "<=", self.bc.max_train_val_ratio)
+            add("bc-val-loss", "bc/val_loss", "<=", gates.bc.max_val_loss)
+            add("bc-overfit", "bc/train_val_ratio", "<=", gates.bc.max_train_val_ratio)
         elif stage == "dagger":
-            if self.dagger is not None:
-                add("dagger-success", "dagger/success_rate", ">=", self.dagger.min_success_rate)
-                add("dagger-rounds", "dagger/rounds", ">=", self.dagger.rounds)
+            if self.stages.dagger is not None and gates.dagger is not None:
+                add("dagger-success", "dagger/success_rate", ">=", gates.dagger.min_success_rate)
+                add("dagger-rounds", "dagger/rounds", ">=", self.stages.dagger.rounds)
         elif stage == "critic":
             add(
                 "critic-explained-variance", "critic/explained_variance", ">=",
-                self.critic.min_explained_variance,
+                gates.critic.min_explained_variance,
             )
         elif stage == "ppo":
-            add("ppo-success", "ppo/success_rate", ">=", self.ppo.min_success_rate)
-            add("ppo-collisions", "ppo/collisions", "<=", self.ppo.max_collisions)
+            add("ppo-success", "ppo/success_rate", ">=", gates.ppo.min_success_rate)
+            add("ppo-collisions", "ppo/collisions", "<=", gates.ppo.max_collisions)
             # the per-iteration monitors (approx KL, clip fraction, collisions) all held
             add("ppo-monitors", "ppo/monitor_halts", "<=", 0)
         else:
-            add("stage0-success", "stage0/success_rate", ">=", self.stage0.min_success_rate)
-            add("stage0-collisions", "stage0/collisions", "<=", self.stage0.max_collisions)
+            add("stage0-success", "stage0/success_rate", ">=", gates.stage0.min_success_rate)
+            add("stage0-collisions", "stage0/collisions", "<=", gates.stage0.max_collisions)
             add("stage0-out-of-arena", "stage0/out_of_arena", "<=",
-                self.stage0.max_out_of_arena)
+                gates.stage0.max_out_of_arena)
         return out
 
     def evaluate(self, metrics: Mapping[str, float], stage: str | None = None) -> CriteriaReport:

@@ -235,15 +235,15 @@ class DefaultWatchdogRegistry:
                 for c in prereg.criteria(stage)
             ]
         elif stage == "bc":
-            bc = prereg.bc
+            bc = prereg.gates.bc
             watchdogs = [
                 PlateauWatchdog("bc-plateau", "bc/val_loss", bc.plateau_window,
                                 bc.plateau_min_delta),
                 RatioWatchdog("bc-overfit", "bc/val_loss", "bc/train_loss",
                               bc.max_train_val_ratio),
             ]
-        elif stage == "dagger" and prereg.dagger is not None:
-            bc, dagger = prereg.bc, prereg.dagger
+        elif stage == "dagger" and prereg.gates.dagger is not None:
+            bc, dagger = prereg.gates.bc, prereg.gates.dagger
             watchdogs = [
                 PlateauWatchdog("dagger-plateau", "bc/val_loss", bc.plateau_window,
                                 bc.plateau_min_delta),
@@ -251,7 +251,7 @@ class DefaultWatchdogRegistry:
                               dagger.max_train_val_ratio),
             ]
         elif stage == "ppo":
-            ppo = prereg.ppo
+            ppo = prereg.gates.ppo
             watchdogs = [
                 ThresholdWatchdog("ppo-approx-kl", "ppo/approx_kl", "<=", ppo.max_approx_kl),
                 ThresholdWatchdog("ppo-clip-fraction", "ppo/clip_fraction", "<=",

@@ -12,8 +12,8 @@ from torch import Tensor
 from parallelcbf_core.algorithms import Algorithm, ScriptedTeacher
 from parallelcbf_core.algorithms.policies import PolicyAlgorithm
 from parallelcbf_core.data.collection import collect_episodes
-from parallelcbf_core.envs.scenes import SCENES
 from parallelcbf_core.evaluation import EpisodeOutcomes, evaluate_policy, evaluation_seed
+from parallelcbf_core.seeding import derive_seed
 
 OBS_DIM, ACTION_DIM = 42, 2
 
@@ -118,7 +118,7 @@ def test_scene_seed_does_not_depend_on_the_other_scenes() -> None:
     alone = evaluate_policy(ScriptedTeacher(), {"multi": 12}, seed=5)["multi"]
     together = evaluate_policy(ScriptedTeacher(), {"open": 4, "multi": 12}, seed=5)["multi"]
     assert alone == together
-    assert evaluation_seed(5, "multi") == 5 + SCENES.index("multi")
+    assert evaluation_seed(5, "multi") == derive_seed(5, "multi")
 
 
 def test_recurrent_state_is_threaded_and_reset_at_episode_starts() -> None:

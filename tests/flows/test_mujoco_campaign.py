@@ -25,7 +25,7 @@ def _mujoco_spec(tmp_path: Path) -> Path:
     path = training_spec(tmp_path / "uav.yaml", name="tiny-uav")
     data = yaml.safe_load(path.read_text())
     smoke = PreRegistration.from_yaml(CAMPAIGNS / "mujoco-smoke.yaml")
-    data["environment"] = "mujoco_uav"
+    data["environment"] = {"name": "mujoco_uav"}
     data["predicted_yield"] = smoke.predicted_yield.model_dump()
     path.write_text(yaml.safe_dump(data))
     return path

@@ -47,11 +47,28 @@ def test_verify_exit_codes(tmp_path: Path) -> None:
     code, _, _ = _invoke("prereg", "verify", committed, sha)
     assert code == 0
     data = json.loads(committed.read_text())
-    data["stage0"]["min_success_rate"] = 0.1
+    data["gates"]["stage0"]["min_success_rate"] = 0.1
     edited = tmp_path / "edited.json"
     edited.write_text(json.dumps(data))
     code, _, err = _invoke("prereg", "verify", edited, sha)
     assert code == 1 and "edited after commit" in err
+    # with the runs dir holding the committed artifact, the changed field is named
+    data["safety"]["gamma"] = 0.3
+    edited.write_text(json.dumps(data))
+    code, _, err = _invoke("prereg", "verify", edited, sha, "--runs-dir", tmp_path)
+    assert code == 1
+    assert "safety.gamma: 0.25 -> 0.3; gates.stage0.min_success_rate: 0.85 -> 0.1" in " ".join(
+        err.split())
+
+
+def test_migrate_rewrites_the_old_layout(tmp_path: Path) -> None:
+    old = Path(__file__).resolve().parents[1] / "core" / "ops" / "data" / "smoke-before-21.yaml"
+    code, _, err = _invoke("prereg", "commit", old, "--runs-dir", tmp_path)
+    assert code == 2 and "prereg migrate" in err
+    code, _, _ = _invoke("prereg", "migrate", old, "--output", tmp_path / "new.yaml")
+    assert code == 0
+    migrated = PreRegistration.from_yaml(tmp_path / "new.yaml")
+    assert migrated.sha256() == PreRegistration.from_yaml(CAMPAIGNS / "smoke.yaml").sha256()
 
 
 def test_bad_input_is_one_line_and_exit_2(tmp_path: Path) -> None:
@@ -59,11 +76,11 @@ def test_bad_input_is_one_line_and_exit_2(tmp_path: Path) -> None:
     malformed.write_text("name: smoke\ncurriculum: {total_attempts: 10\n")
     unknown = tmp_path / "unknown.yaml"
     data = yaml.safe_load((CAMPAIGNS / "smoke.yaml").read_text())
-    data["ppo"]["lerning_rate"] = 3e-4  # a typo: unknown fields are refused
+    data["stages"]["ppo"]["lerning_rate"] = 3e-4  # a typo: unknown fields are refused
     unknown.write_text(yaml.safe_dump(data))
     cases = {
         malformed: "not valid YAML",
-        unknown: "ppo.lerning_rate: Extra inputs are not permitted",
+        unknown: "stages.ppo.lerning_rate: Extra inputs are not permitted",
         tmp_path / "missing.yaml": "no such campaign spec file",
     }
     for spec, message in cases.items():

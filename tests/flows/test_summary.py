@@ -128,7 +128,7 @@ def test_a_halted_collection_publishes_its_summary_and_progress(tmp_path: Path) 
 def test_a_halted_pipeline_summarises_its_stages(tmp_path: Path) -> None:
     from flows.pipeline import pipeline_flow
 
-    spec = training_spec(tmp_path / "spec.yaml", name="tiny-halt", bc__max_val_loss=1e-9)
+    spec = training_spec(tmp_path / "spec.yaml", name="tiny-halt", gates__bc__max_val_loss=1e-9)
     state = pipeline_flow(str(spec), runs_dir=str(tmp_path / "runs"), return_state=True)
     assert state.is_failed(), state
     summary = latest_artifact("pipeline-summary")

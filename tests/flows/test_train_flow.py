@@ -14,6 +14,7 @@ import yaml
 from collect_support import training_spec
 
 from ledger import Ledger
+from parallelcbf_core.ops.prereg import PreRegistration, SpecMismatchError
 
 pytestmark = pytest.mark.usefixtures("prefect_harness")
 
@@ -119,7 +120,7 @@ def _calling_task() -> str:
     return "(outside tasks)"
 
 
-def test_every_stage_runs_the_filter_its_spec_names(
+def test_every_stage_runs_the_filter_and_env_its_spec_names(
     train: Any, monkeypatch: pytest.MonkeyPatch
 ) -> None:
     from parallelcbf_core.safety import DualBarrierCBF
@@ -133,20 +134,34 @@ def test_every_stage_runs_the_filter_its_spec_names(
         return original(self, *args, **kwargs)
 
     monkeypatch.setattr(DualBarrierCBF, "filter_action", spy)
-    # non-default settings: a stage that built its own default filter would show up here
-    state, runs = train(safety__gamma=0.2, safety__dodge_steps=12)  # collects, then trains
+    from parallelcbf_core.envs.scenes import SceneConfig
+    from parallelcbf_core.envs.toy2d import Toy2DWorld
+
+    scenes: set[tuple[str, SceneConfig]] = set()
+    world_init = Toy2DWorld.__init__
+
+    def env_spy(self: Toy2DWorld, *args: Any, **kwargs: Any) -> None:
+        world_init(self, *args, **kwargs)
+        scenes.add((_calling_task(), self.config))
+
+    monkeypatch.setattr(Toy2DWorld, "__init__", env_spy)
+    # non-default settings: a stage that built its own default filter or env would show here
+    state, runs = train(safety__gamma=0.2, safety__dodge_steps=12,  # collects, then trains
+                        environment__scene__clearance=0.35)
     assert state.is_completed(), state
     assert {stage for stage, _ in seen} == FILTERED_STAGES
     expected = DualBarrierSettings(gamma=0.2, dodge_steps=12)
     assert {settings for _, settings in seen} == {expected}
+    assert {stage for stage, _ in scenes} >= FILTERED_STAGES
+    assert {config for _, config in scenes} == {SceneConfig(clearance=0.35)}
 
     # the ledger answers which filter settings produced each checkpoint: checkpoint -> run,
     # and checkpoint -> run -> committed spec
     ledger = Ledger.in_runs_dir(runs)
     assert ledger.verify().ok
     rows = ledger.query(
-        "SELECT a.stage, r.parameters->>'$.safety.filter' AS filter, "
-        "CAST(r.parameters->>'$.safety.gamma' AS DOUBLE) AS gamma, "
+        "SELECT a.stage, r.safety->>'$.filter' AS filter, "
+        "CAST(r.safety->>'$.gamma' AS DOUBLE) AS gamma, "
         "CAST(p.metadata->>'$.safety.dodge_steps' AS INTEGER) AS dodge_steps "
         "FROM artifacts a JOIN runs r USING (run_id) "
         "JOIN artifacts p ON p.kind = 'prereg' AND p.sha256 = r.prereg_sha256 "
@@ -154,20 +169,40 @@ def test_every_stage_runs_the_filter_its_spec_names(
     assert rows == [{"stage": stage, "filter": "DualBarrierCBF", "gamma": 0.2,
                      "dodge_steps": 12} for stage in ("bc", "dagger", "critic", "ppo")]
     recorded = ledger.query(
-        "SELECT DISTINCT flow, parameters->'$.safety' AS safety FROM runs "
+        "SELECT DISTINCT flow, safety, environment FROM runs "
         "WHERE prereg_sha256 = (SELECT prereg_sha256 FROM runs WHERE flow = 'train') "
         "ORDER BY flow").to_pylist()
     assert [r["flow"] for r in recorded] == ["collect", "train"]
     assert all(json.loads(r["safety"]) == {**expected.model_dump(), "filter": "DualBarrierCBF"}
                for r in recorded)
+    env = PreRegistration.from_yaml(runs.parent / "spec.yaml").environment
+    assert all(json.loads(r["environment"]) == env.model_dump(mode="json") for r in recorded)
     from tasks.summary import summary_markdown
 
     summary = summary_markdown(ledger, state.result()["run_id"])
     assert "- safety filter: `DualBarrierCBF` (" in summary and "gamma=0.2" in summary
 
 
+def test_a_spec_edited_after_collection_is_refused_naming_each_field(
+    collected: Path, tmp_path: Path
+) -> None:
+    """The campaign's filter or scene changed after its data was collected: training refuses,
+    naming every changed field, instead of training on data the new settings did not make."""
+    from flows.train import train_flow
+
+    spec, runs = _copy(collected, tmp_path)
+    data = yaml.safe_load(spec.read_text())
+    data["environment"]["scene"]["robot_radius"] = 0.12
+    data["safety"]["gamma"] = 0.3
+    spec.write_text(yaml.safe_dump(data))
+    with pytest.raises(SpecMismatchError, match=r"its settings changed since: "
+                       r"environment\.scene\.robot_radius: 0\.1 -> 0\.12; "
+                       r"safety\.gamma: 0\.25 -> 0\.3;"):
+        train_flow(str(spec), runs_dir=str(runs))
+
+
 def test_unreachable_bc_criterion_halts_at_the_bc_gate(train: Any) -> None:
-    state, runs = train(bc__max_val_loss=1e-9)
+    state, runs = train(gates__bc__max_val_loss=1e-9)
     assert state.is_failed()
     ledger = Ledger.in_runs_dir(runs)
     assert ledger.verify().ok

@@ -58,7 +58,7 @@ def smoke_monitors() -> DefaultWatchdogRegistry:
 def val_loss(policy: PolicyAlgorithm, shards: list[Path], config: BCConfig, context: int) -> float:
     """The masked MSE of the policy on the validation split, computed here independently."""
     loader = ShardWindowLoader(shards, context=context, batch_size=512, split="val",
-                               val_fraction=config.val_fraction, seed=config.seed, shuffle=False)
+                               val_fraction=config.val_fraction, seed=0, shuffle=False)
     total, count = 0.0, 0
     with torch.no_grad():
         for b in loader:
@@ -199,7 +199,7 @@ def test_nan_loss_halts_through_the_pre_registered_monitors(
 
 def test_plateau_halts_at_the_pre_registered_window(shards: list[Path], tmp_path: Path) -> None:
     prereg = PreRegistration.from_yaml(SMOKE)
-    window = prereg.bc.plateau_window
+    window = prereg.gates.bc.plateau_window
     # a learning rate too small to move the loss by plateau_min_delta: a plateau from epoch 1
     config = BCConfig(epochs=window + 5, learning_rate=1e-9)
     monitors = smoke_monitors()
@@ -235,7 +235,7 @@ def test_resume_continues_from_the_last_checkpoint_bit_for_bit(
     shards: list[Path], tmp_path: Path
 ) -> None:
     def config(epochs: int) -> BCConfig:
-        return BCConfig(epochs=epochs, batch_size=256, learning_rate=3e-3, seed=7)
+        return BCConfig(epochs=epochs, batch_size=256, learning_rate=3e-3)
 
     data = shards[:1]
     straight = BehaviorCloning(make_policy(), config(5), tmp_path / "straight").learn(data)

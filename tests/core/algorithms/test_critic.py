@@ -20,7 +20,7 @@ from parallelcbf_core.data.schema import action_columns, obs_columns
 #: (on "single" it sometimes stalls behind the obstacle, which no critic can foresee)
 FIT = {
     "num_envs": 64, "rollout_steps": 200, "iterations": 2, "epochs": 10, "batch_size": 256,
-    "scenes": {"open": 1.0}, "seed": 1,
+    "scenes": {"open": 1.0},
 }  # fmt: skip
 
 
@@ -108,9 +108,9 @@ def test_recurrent_critics_fit_and_no_finished_episode_fails_closed(
     actor = policy.network.actor_parameters()
     before = _snapshot(actor)
     config = CriticConfig(
-        num_envs=16, rollout_steps=32, iterations=2, epochs=3, batch_size=128, seed=2
+        num_envs=16, rollout_steps=32, iterations=2, epochs=3, batch_size=128
     )
-    result: CriticResult = warmup_critic(policy, config)
+    result: CriticResult = warmup_critic(policy, config, seed=2)
     assert _unchanged(before, actor)
     assert len(result.value_loss) == 6 and all(math.isfinite(v) for v in result.value_loss)
     assert result.value_loss[-1] < result.value_loss[0]
@@ -129,7 +129,6 @@ def test_the_given_filter_runs_the_rollouts() -> None:
     torch.manual_seed(0)
     policy = PolicyAlgorithm(obs_dim=42, action_dim=2, hidden_sizes=(16,))
     shield = CountingFilter(gamma=0.2, dodge_steps=4)
-    config = CriticConfig(num_envs=8, rollout_steps=6, iterations=2, epochs=1, batch_size=32,
-                          seed=3)
-    warmup_critic(policy, config, safety_filter=shield)
+    config = CriticConfig(num_envs=8, rollout_steps=6, iterations=2, epochs=1, batch_size=32)
+    warmup_critic(policy, config, safety_filter=shield, seed=3)
     assert shield.calls == 2 * 6 and shield.batch_sizes == {8}  # every step of both rollouts

@@ -37,7 +37,7 @@ from parallelcbf_core.safety.dual_barrier import DualBarrierCBF
 from parallelcbf_core.types import SafetyState
 
 OBS_DIM, ACTION_DIM = 42, 2
-BC = BCConfig(epochs=1, batch_size=64, seed=0)
+BC = BCConfig(epochs=1, batch_size=64)
 
 
 @pytest.fixture(autouse=True, scope="module")
@@ -121,11 +121,8 @@ def test_config_splits_envs_over_scenes_and_validates() -> None:
         {"open": 1},
         {"multi": 1},
     )
-    seeds = {config.rollout_seed(r, s) for r in range(3) for s in split}
-    assert len(seeds) == 9 and all(0 <= s < 2**63 for s in seeds)
-    assert all(s > 10**6 for s in seeds)  # never one of the small evaluation seeds seed + k
     for bad in (
-        {"rounds": 0},
+        {"rounds": -1},
         {"num_envs": 0},
         {"num_envs": ROUND_ID_STRIDE + 1},
         {"beta": 1.5},
@@ -201,7 +198,7 @@ def one_round(
     """One DAgger round of 16 envs (open and single) from the poor policy."""
     seen: list[tuple[ShardInfo, int]] = []
     scenes = {"open": 0.5, "single": 0.5}
-    config = DAggerConfig(rounds=1, num_envs=16, scenes=scenes, epochs_per_round=1, seed=3)
+    config = DAggerConfig(rounds=1, num_envs=16, scenes=scenes, epochs_per_round=1)
     work = tmp_path_factory.mktemp("dagger")
     dagger = DAgger(
         _poor_policy(base),
@@ -210,6 +207,7 @@ def one_round(
         BC,
         work,
         on_shard=lambda info, r: seen.append((info, r)),
+        seed=3,
     ).learn(base[0])
     return dagger, seen
 
@@ -278,10 +276,11 @@ def test_resume_skips_done_rounds(
         return real_rollout(*args, **kwargs)
 
     monkeypatch.setattr(dagger_module, "relabelled_rollout", counting)
-    config = dataclasses.replace(done.config)
+    config = done.config.model_copy()
 
     # everything done: nothing reruns, the policy is the finished run's
-    resumed = DAgger(_poor_policy(base), ScriptedTeacher(), config, BC, work).learn(base[0])
+    resumed = DAgger(_poor_policy(base), ScriptedTeacher(), config, BC, work,
+                     seed=done.seed).learn(base[0])
     assert resumed.resumed_rounds == [0] and rollouts == []
     assert resumed.history == done.history
     assert [s.sha256 for s in resumed.shards] == [s.sha256 for s in done.shards]
@@ -289,16 +288,17 @@ def test_resume_skips_done_rounds(
     assert _weights_equal(resumed.policy, done.policy)
 
     # one more round: round 0 is skipped, only round 1 runs
-    more = dataclasses.replace(config, rounds=2)
-    extended = DAgger(_poor_policy(base), ScriptedTeacher(), more, BC, work).learn(base[0])
+    more = config.model_copy(update={"rounds": 2})
+    extended = DAgger(_poor_policy(base), ScriptedTeacher(), more, BC, work,
+                      seed=done.seed).learn(base[0])
     assert extended.resumed_rounds == [0] and rollouts == ["open", "single"]
     assert len(extended.history) == 2 and extended.history[0] == done.history[0]
     assert (work / "round-001" / DONE_NAME).exists()
 
     # a different run may not reuse the directory
-    other = dataclasses.replace(config, seed=config.seed + 1)
     with pytest.raises(ValueError, match="different DAgger run"):
-        DAgger(_poor_policy(base), ScriptedTeacher(), other, BC, work).learn(base[0])
+        DAgger(_poor_policy(base), ScriptedTeacher(), config, BC, work,
+               seed=done.seed + 1).learn(base[0])
 
 
 def test_a_round_whose_files_changed_is_redone(
@@ -310,7 +310,8 @@ def test_a_round_whose_files_changed_is_redone(
     work = tmp_path / "work"
     shutil.copytree(done.work_dir, work)
     (work / "shards" / "scene=single" / "dagger-round-000.parquet").unlink()
-    redone = DAgger(_poor_policy(base), ScriptedTeacher(), done.config, BC, work).learn(base[0])
+    redone = DAgger(_poor_policy(base), ScriptedTeacher(), done.config, BC, work,
+                    seed=done.seed).learn(base[0])
     assert redone.resumed_rounds == []
     # the rollout is deterministic, so the rewritten shards are the same files
     assert [s.sha256 for s in redone.shards] == [s.sha256 for s in done.shards]
@@ -350,8 +351,8 @@ def test_dagger_improves_a_poorly_trained_policy(
 
     policy = _poor_policy(base)
     before = success(policy)
-    config = DAggerConfig(rounds=2, num_envs=64, epochs_per_round=2, seed=1)
-    dagger = DAgger(policy, ScriptedTeacher(), config, BC, tmp_path).learn(base[0])
+    config = DAggerConfig(rounds=2, num_envs=64, epochs_per_round=2)
+    dagger = DAgger(policy, ScriptedTeacher(), config, BC, tmp_path, seed=1).learn(base[0])
     after = success(policy)
     assert after >= before + 0.2, (before, after)
     # the learner's own rollout success rises from round 0 to round 1 as well

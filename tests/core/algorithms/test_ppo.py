@@ -24,7 +24,7 @@ TINY: dict[str, dict[str, Any]] = {
     "gru": {"backbone": "gru", "hidden_size": 16},
     "transformer": {"backbone": "transformer", "d_model": 16, "num_heads": 2, "context": 8},
 }
-SMALL = {"iterations": 3, "num_envs": 32, "rollout_steps": 16, "eval_episodes": 8, "seed": 7}
+SMALL = {"iterations": 3, "num_envs": 32, "rollout_steps": 16, "eval_episodes": 8}
 HISTORY_KEYS = {
     "ppo/approx_kl", "ppo/clip_fraction", "ppo/collisions", "ppo/success_rate", "ppo/return",
     "ppo/kl_to_anchor", "ppo/beta", "ppo/value_loss", "ppo/policy_loss", "ppo/entropy",
@@ -216,8 +216,8 @@ def test_the_given_filter_runs_the_rollouts_and_the_evaluation(tmp_path: Path) -
     policy, anchor = _policies()
     shield = CountingFilter(gamma=0.2, dodge_steps=4)
     config = PPOConfig(iterations=1, num_envs=8, rollout_steps=4, update_epochs=1,
-                       num_minibatches=1, eval_episodes=3, seed=5)
-    KLAnchoredPPO(policy, anchor, config, tmp_path, safety_filter=shield).learn()
+                       num_minibatches=1, eval_episodes=3)
+    KLAnchoredPPO(policy, anchor, config, tmp_path, safety_filter=shield, seed=5).learn()
     # the rollout's 4 steps at 8 envs, then the evaluation's episodes (scene_split of 3 over
     # open and single: batches of 2 and 1) until each has ended
     assert shield.batch_sizes == {8, 2, 1}

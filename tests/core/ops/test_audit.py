@@ -266,14 +266,19 @@ def test_from_preregistration_feeds_the_audit_gate(clean: Dataset, tmp_path: Pat
         {
             "name": "audit-test",
             "seed": 0,
+            "environment": {"name": "toy2d"},
             "safety": {"filter": "DualBarrierCBF"},
             "curriculum": {"total_attempts": EPISODES, "attempts": FRACTIONS},
             "predicted_yield": {"per_bucket": dict.fromkeys(FRACTIONS, 0.7), "tolerance_pp": 10},
-            "audit": {"scene_tolerance": 0.01},
-            "bc": {"max_val_loss": 0.1},
-            "critic": {"min_explained_variance": 0.5},
-            "ppo": {"max_approx_kl": 0.05, "max_clip_fraction": 0.5, "min_success_rate": 0.8},
-            "stage0": {"episodes": {"open": 10}, "min_success_rate": 0.85},
+            "stages": {"stage0": {"episodes": {"open": 10}}},
+            "gates": {
+                "audit": {"scene_tolerance": 0.01},
+                "bc": {"max_val_loss": 0.1},
+                "critic": {"min_explained_variance": 0.5},
+                "ppo": {"max_approx_kl": 0.05, "max_clip_fraction": 0.5,
+                        "min_success_rate": 0.8},
+                "stage0": {"min_success_rate": 0.85},
+            },
         }
     )
     auditor = DatasetAudit.from_preregistration(spec)

@@ -11,7 +11,13 @@ import yaml
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+from parallelcbf_core.algorithms.bc import BCConfig
+from parallelcbf_core.algorithms.critic import CriticConfig
+from parallelcbf_core.algorithms.dagger import DAggerConfig
+from parallelcbf_core.algorithms.ppo import PPOConfig
 from parallelcbf_core.data.integrity import sha256_file
+from parallelcbf_core.envs.scenes import SceneConfig
+from parallelcbf_core.evaluation import Stage0Config
 from parallelcbf_core.ops.prereg import (
     MAX_ATTEMPTS,
     MAX_PARAMETERS,
@@ -20,6 +26,7 @@ from parallelcbf_core.ops.prereg import (
     PreRegistration,
     SpecError,
     SpecMismatchError,
+    migrate_layout,
 )
 
 CAMPAIGNS = Path(__file__).resolve().parents[3] / "campaigns"
@@ -44,8 +51,8 @@ def test_shipped_campaigns_load() -> None:
     assert paper.curriculum.total_attempts == 50_000
     assert paper.curriculum.attempts == {"open": 0.18, "single": 0.36, "multi": 0.26,
                                          "dynamic": 0.20}
-    assert paper.stage0.min_success_rate == 0.85
-    assert sum(paper.stage0.episodes.values()) == 200
+    assert paper.gates.stage0.min_success_rate == 0.85
+    assert sum(paper.stages.stage0.episodes.values()) == 200
     assert paper.curriculum.bucket_attempts() == {"open": 9000, "single": 18000,
                                                   "multi": 13000, "dynamic": 10000}
     smoke = _smoke()
@@ -80,7 +87,7 @@ def test_hash_ignores_formatting_but_not_values(tmp_path: Path) -> None:
                                                             default_flow_style=True))
     assert PreRegistration.from_yaml(reformatted).sha256() == spec.sha256()
     data = _smoke_dict()
-    data["stage0"]["min_success_rate"] = 0.5
+    data["gates"]["stage0"]["min_success_rate"] = 0.5
     assert PreRegistration.from_mapping(data).sha256() != spec.sha256()
 
 
@@ -88,7 +95,7 @@ def test_spec_edited_after_commit_fails_verify(tmp_path: Path) -> None:
     path = tmp_path / "prereg.json"
     sha = _smoke().commit_to_artifact(path)
     committed = json.loads(path.read_text())
-    committed["ppo"]["max_approx_kl"] = 10.0  # loosen a threshold after the fact
+    committed["gates"]["ppo"]["max_approx_kl"] = 10.0  # loosen a threshold after the fact
     path.write_text(json.dumps(committed))
     with pytest.raises(SpecMismatchError, match="edited after commit"):
         PreRegistration.verify(path, sha)
@@ -161,8 +168,8 @@ def test_malformed_yaml_names_the_line(tmp_path: Path) -> None:
 
 def test_unknown_field_is_named(tmp_path: Path) -> None:
     data = _smoke_dict()
-    data["stage0"]["min_sucess_rate"] = 0.9  # typo
-    with pytest.raises(SpecError, match=r"stage0\.min_sucess_rate: Extra inputs"):
+    data["gates"]["stage0"]["min_sucess_rate"] = 0.9  # typo
+    with pytest.raises(SpecError, match=r"gates\.stage0\.min_sucess_rate: Extra inputs"):
         PreRegistration.from_yaml(_write(tmp_path, data))
 
 
@@ -180,10 +187,22 @@ def test_top_level_must_be_a_mapping(tmp_path: Path) -> None:
         (lambda d: d["predicted_yield"]["per_bucket"].pop("multi"), "lacks attempted bucket"),
         (lambda d: d["predicted_yield"]["per_bucket"].update(open=1.5), r"in \[0, 1\]"),
         (lambda d: d.update(name="Smoke Test"), "name: String should match"),
-        (lambda d: d.update(environment="gazebo"), "environment: Input should be"),
-        (lambda d: d["stage0"].update(episodes={"open": 0}), "not all zero"),
-        (lambda d: d.pop("ppo"), "ppo: Field required"),
-        (lambda d: d["bc"].update(max_train_val_ratio="high"), "bc.max_train_val_ratio"),
+        (lambda d: d.update(environment={"name": "gazebo"}),
+         "environment.name: unknown simulator 'gazebo'"),
+        (lambda d: d.update(environment={}), "environment.name: missing"),
+        (lambda d: d["environment"].update(dt=0.1), "environment: .*dt = 0.05"),
+        (lambda d: d["environment"]["scene"].update(robot_radius=-1.0),
+         "environment.scene.robot_radius: Input should be greater than 0"),
+        (lambda d: d["environment"]["scene"].update(moving_speed=[0.6, 0.2]),
+         "environment.scene: .*moving_speed: expected 0 <= low <= high"),
+        (lambda d: d["stages"]["stage0"].update(episodes={"open": 0}), "not all zero"),
+        (lambda d: d["gates"].pop("ppo"), "gates.ppo: Field required"),
+        (lambda d: d["gates"]["bc"].update(max_train_val_ratio="high"),
+         "gates.bc.max_train_val_ratio"),
+        (lambda d: d["stages"]["ppo"].update(max_approx_kl=0.1),
+         "stages.ppo.max_approx_kl: Extra inputs"),  # thresholds live under gates only
+        (lambda d: d["stages"]["bc"].update(seed=3), "stages.bc.seed: Extra inputs"),
+        (lambda d: d["gates"].pop("dagger"), "stages.dagger and gates.dagger go together"),
         # out-of-range and ill-typed values (a spec cannot hang the planner or ask for memory
         # no machine has): one line naming the field
         (lambda d: d["curriculum"].update(total_attempts=True),
@@ -194,17 +213,19 @@ def test_top_level_must_be_a_mapping(tmp_path: Path) -> None:
          "curriculum.total_attempts: Input should be less than or equal to 100000000"),
         (lambda d: d["curriculum"].update(shard_attempts=10**8), "curriculum.shard_attempts"),
         (lambda d: d.update(seed=2**70), "seed: Input should be less than or equal"),
-        (lambda d: d["stage0"].update(seed_offset=2**63), "stage0.seed_offset"),
-        (lambda d: d["bc"].update(learning_rate=math.nan),
-         "bc.learning_rate: Input should be a finite number"),
-        (lambda d: d["bc"].update(max_val_loss=math.inf),
-         "bc.max_val_loss: Input should be a finite number"),
-        (lambda d: d["ppo"].update(num_envs=2**30), "ppo.num_envs: Input should be less"),
-        (lambda d: d["ppo"].update(iterations=3.0), "ppo.iterations: Input should be a valid int"),
+        (lambda d: d["stages"]["bc"].update(learning_rate=math.nan),
+         "stages.bc.learning_rate: Input should be a finite number"),
+        (lambda d: d["gates"]["bc"].update(max_val_loss=math.inf),
+         "gates.bc.max_val_loss: Input should be a finite number"),
+        (lambda d: d["stages"]["ppo"].update(num_envs=2**30),
+         "stages.ppo.num_envs: Input should be less"),
+        (lambda d: d["stages"]["ppo"].update(iterations=3.0),
+         "stages.ppo.iterations: Input should be a valid int"),
         (lambda d: d.update(policy={"hidden_sizes": [10**9]}), "policy: .*hidden_sizes"),
         (lambda d: d.update(policy={"hidden_sizes": [60000, 60000]}), "parameters"),
         (lambda d: d.update(policy={"backbone": "transformer", "d_model": 8192}), "parameters"),
-        (lambda d: d["stage0"]["episodes"].update(open=10**9), "episode counts must be in"),
+        (lambda d: d["stages"]["stage0"]["episodes"].update(open=10**9),
+         "episode counts must be in"),
         (lambda d: d["safety"].update(backup_slack=math.inf), "safety.backup_slack"),
     ],
 )
@@ -229,7 +250,7 @@ def test_a_committed_artifact_with_exponent_floats_loads_back(tmp_path: Path) ->
     """JSON writes 1e-05 without a dot, which YAML 1.1 reads as a string: the loader reads
     YAML 1.2 floats, so a strict float field takes the committed artifact back."""
     data = _smoke_dict()
-    data["audit"]["action_tolerance"] = 1e-05
+    data["gates"]["audit"]["action_tolerance"] = 1e-05
     spec = PreRegistration.from_mapping(data)
     path = tmp_path / "prereg.json"
     sha = spec.commit_to_artifact(path)
@@ -299,3 +320,78 @@ def test_the_loader_fuzzed_over_yaml_documents(tmp_path_factory: pytest.TempPath
         PreRegistration.from_yaml(path)
     except SpecError as err:
         assert "\n" not in str(err)
+
+
+# -- one configuration (#21): the layout, its migration, and edits named by section ----------
+OLD_SMOKE = Path(__file__).resolve().parent / "data" / "smoke-before-21.yaml"
+
+
+def test_a_spec_in_the_old_layout_says_what_moved_where() -> None:
+    with pytest.raises(SpecError) as err:
+        PreRegistration.from_yaml(OLD_SMOKE)
+    message = str(err.value)
+    assert "\n" not in message and "prereg migrate" in message
+    for moved in ("environment: toy2d -> environment: {name: toy2d}",
+                  "bc -> stages.bc (its max_val_loss, plateau_window", "-> gates.bc",
+                  "ppo -> stages.ppo", "audit -> gates.audit"):
+        assert moved in message
+
+
+def test_migrating_the_old_layout_keeps_every_value() -> None:
+    """The old smoke spec, migrated, is today's smoke spec: same settings, same hash."""
+    migrated = PreRegistration.from_mapping(migrate_layout(yaml.safe_load(OLD_SMOKE.read_text())))
+    assert migrated == _smoke()
+    assert migrated.sha256() == _smoke().sha256()
+    assert migrate_layout(_smoke_dict()) == _smoke_dict()  # the current layout is left alone
+
+
+def test_a_setting_has_one_definition() -> None:
+    """Each stage section is the library's own settings model (not a copy of its fields)."""
+    spec = _smoke()
+    assert type(spec.stages.bc) is BCConfig and type(spec.stages.ppo) is PPOConfig
+    assert type(spec.stages.critic) is CriticConfig and type(spec.stages.dagger) is DAggerConfig
+    assert type(spec.stages.stage0) is Stage0Config
+    assert type(spec.environment.scene) is SceneConfig  # type: ignore[union-attr]
+    # defaults come from the model: a spec that omits a setting commits the model's default
+    data = _smoke_dict()
+    del data["stages"]["ppo"]["learning_rate"]
+    assert PreRegistration.from_mapping(data).stages.ppo.learning_rate == \
+        PPOConfig().learning_rate
+    # the committed JSON writes out every setting, defaults included
+    committed = json.loads(spec.canonical_json())
+    assert set(committed["stages"]["ppo"]) == set(PPOConfig.model_fields)
+    assert set(committed["environment"]["scene"]) == set(SceneConfig.model_fields)
+
+
+@pytest.mark.parametrize(
+    ("section", "edit", "field"),
+    [
+        ("environment", lambda d: d["environment"]["scene"].update(robot_radius=0.12),
+         "environment.scene.robot_radius: 0.1 -> 0.12"),
+        ("environment", lambda d: d["environment"].update(perception_noise=0.01),
+         "environment.perception_noise: 0.0 -> 0.01"),
+        ("safety", lambda d: d["safety"].update(gamma=0.3), "safety.gamma: 0.25 -> 0.3"),
+        ("stages", lambda d: d["stages"]["bc"].update(learning_rate=0.002),
+         "stages.bc.learning_rate: 0.001 -> 0.002"),
+        ("stages", lambda d: d["stages"]["stage0"]["episodes"].update(open=50),
+         "stages.stage0.episodes.open: 100 -> 50"),
+        ("gates", lambda d: d["gates"]["ppo"].update(max_approx_kl=10.0),
+         "gates.ppo.max_approx_kl: 0.05 -> 10.0"),
+        ("policy", lambda d: d["policy"].update(hidden_sizes=[64, 64]),
+         "policy.hidden_sizes: [128, 128] -> [64, 64]"),
+        ("curriculum", lambda d: d["curriculum"].update(total_attempts=3000),
+         "curriculum.total_attempts: 2000 -> 3000"),
+    ],
+)
+def test_an_edit_after_commit_is_named_by_field(tmp_path: Path, section: str, edit,  # type: ignore[no-untyped-def]
+                                                field: str) -> None:
+    committed = tmp_path / "prereg.json"
+    sha = _smoke().commit_to_artifact(committed)
+    data = _smoke_dict()
+    edit(data)
+    edited = _write(tmp_path, data)
+    with pytest.raises(SpecMismatchError, match="edited after commit"):
+        PreRegistration.verify(edited, sha)
+    with pytest.raises(SpecMismatchError) as err:
+        PreRegistration.verify_against(edited, committed)
+    assert str(err.value).endswith(f"changed since commit: {field}"), (section, str(err.value))

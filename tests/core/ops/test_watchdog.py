@@ -129,7 +129,7 @@ def test_invalid_construction_is_refused() -> None:
 def test_gate_registry_uses_the_spec_thresholds() -> None:
     spec = _smoke()
     registry = DefaultWatchdogRegistry.from_preregistration(spec, "stage0")
-    threshold = spec.stage0.min_success_rate
+    threshold = spec.gates.stage0.min_success_rate
     ok = {"stage0/success_rate": threshold, "stage0/collisions": 0, "stage0/out_of_arena": 0}
     assert registry.update(ok, 0) == []
     assert not registry.should_halt
@@ -141,7 +141,7 @@ def test_gate_registry_uses_the_spec_thresholds() -> None:
 
 def test_bc_training_monitors_fire_on_nan_plateau_and_overfit() -> None:
     spec = _smoke()
-    window = spec.bc.plateau_window
+    window = spec.gates.bc.plateau_window
     nan = DefaultWatchdogRegistry.from_preregistration(spec, "bc", during_training=True)
     nan.update({"bc/train_loss": 0.5, "bc/val_loss": math.nan}, 0)
     assert nan.should_halt and nan.events[0].kind == "non_finite"
@@ -152,7 +152,7 @@ def test_bc_training_monitors_fire_on_nan_plateau_and_overfit() -> None:
     assert steps == [window]
 
     overfit = DefaultWatchdogRegistry.from_preregistration(spec, "bc", during_training=True)
-    ratio = spec.bc.max_train_val_ratio
+    ratio = spec.gates.bc.max_train_val_ratio
     events = overfit.update({"bc/train_loss": 0.1, "bc/val_loss": 0.1 * ratio * 1.01}, 0)
     assert [e.kind for e in events] == ["ratio"]
 
@@ -176,7 +176,7 @@ def test_edited_spec_refuses_to_start_watchdogs(tmp_path: Path) -> None:
     sha = _smoke().commit_to_artifact(path)
     assert DefaultWatchdogRegistry.from_committed(path, sha, "ppo").spec_sha256 == sha
     data = json.loads(path.read_text())
-    data["ppo"]["min_success_rate"] = 0.0
+    data["gates"]["ppo"]["min_success_rate"] = 0.0
     path.write_text(json.dumps(data))
     with pytest.raises(SpecMismatchError):
         DefaultWatchdogRegistry.from_committed(path, sha, "ppo")
@@ -187,11 +187,11 @@ def test_edited_spec_refuses_to_start_watchdogs(tmp_path: Path) -> None:
 
 def test_dagger_monitors_use_dagger_ratio_and_bc_plateau() -> None:
     spec = _smoke()
-    assert spec.dagger is not None
+    assert spec.gates.dagger is not None
     registry = DefaultWatchdogRegistry.from_preregistration(spec, "dagger", during_training=True)
-    ratio = spec.dagger.max_train_val_ratio
-    assert ratio > spec.bc.max_train_val_ratio  # DAgger's aggregated data sits higher
-    between = (spec.bc.max_train_val_ratio + ratio) / 2
+    ratio = spec.gates.dagger.max_train_val_ratio
+    assert ratio > spec.gates.bc.max_train_val_ratio  # DAgger's aggregated data sits higher
+    between = (spec.gates.bc.max_train_val_ratio + ratio) / 2
     assert registry.update({"bc/train_loss": 0.1, "bc/val_loss": 0.1 * between}, 0) == []
     events = registry.update({"bc/train_loss": 0.1, "bc/val_loss": 0.1 * ratio * 1.01}, 1)
     assert [e.watchdog for e in events] == ["dagger-overfit"]
@@ -199,9 +199,9 @@ def test_dagger_monitors_use_dagger_ratio_and_bc_plateau() -> None:
 
 def test_dagger_gate_requires_every_round() -> None:
     spec = _smoke()
-    assert spec.dagger is not None
-    ok = {"dagger/success_rate": 1.0, "dagger/rounds": spec.dagger.rounds}
+    assert spec.stages.dagger is not None
+    ok = {"dagger/success_rate": 1.0, "dagger/rounds": spec.stages.dagger.rounds}
     assert spec.evaluate(ok, "dagger").passed
-    short = dict(ok, **{"dagger/rounds": spec.dagger.rounds - 1})
+    short = dict(ok, **{"dagger/rounds": spec.stages.dagger.rounds - 1})
     assert [f.criterion.name for f in spec.evaluate(short, "dagger").failures] == [
         "dagger-rounds"]
