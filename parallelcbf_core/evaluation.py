@@ -6,6 +6,8 @@ taken from ``info["termination_reason"]``; interventions and fallbacks per env-s
 
 ``evaluate_policy`` runs any ``Algorithm`` for exactly one episode per env and scene (Stage-0,
 DAgger's before/after figures): the first episode of every env is counted, nothing else.
+
+Both are callers of the rollout layer (``rollouts.run_steps``, ``rollouts.run_episodes``).
 """
 
 from __future__ import annotations
@@ -29,10 +31,10 @@ from parallelcbf_core.algorithms.nominal import (
 from parallelcbf_core.envs.factory import EnvFactory, toy2d_factory
 from parallelcbf_core.envs.scenes import SCENES
 from parallelcbf_core.envs.toy2d import Scene, Toy2DAvoidanceVecEnv
+from parallelcbf_core.rollouts import Act, filtered_env, run_episodes, run_steps
 from parallelcbf_core.safety.base import SafetyFilter
 from parallelcbf_core.safety.dual_barrier import DualBarrierCBF
 from parallelcbf_core.safety.wrapper import VectorSafetyWrapper
-from parallelcbf_core.seeding import seeded_rng
 from parallelcbf_core.types import SafetyState, TerminationReason
 
 Policy = Callable[[Tensor, SafetyState, torch.Generator], Tensor]
@@ -90,20 +92,15 @@ def filtered_rollout(
     generator = torch.Generator(device=env.device)
     generator.manual_seed(seed + 1)
     obs, _ = wrapped.reset(seed=seed)
-    counts = torch.zeros(len(TerminationReason), dtype=torch.long, device=env.device)
-    interventions = fallbacks = 0
-    min_hard = min_soft = float("inf")
-    act = POLICIES[policy]
-    for _ in range(steps):
-        nominal = act(obs, env.safety_state(), generator)
-        obs, _, _, _, info = wrapped.step(nominal)
-        counts += torch.bincount(info["termination_reason"], minlength=len(TerminationReason))
-        safety = info["safety"]
-        interventions += int(safety["intervened"].sum())
-        fallbacks += int(safety["fallback"].sum())
-        min_hard = min(min_hard, float(safety["h_hard"].min()))
-        min_soft = min(min_soft, float(safety["h_soft"].min()))
-    c = counts.tolist()
+    nominal_policy = POLICIES[policy]
+
+    def act(obs: Tensor, episode_start: Tensor, state: Any) -> Act:
+        return Act(nominal_policy(obs, env.safety_state(), generator))
+
+    start = torch.ones(num_envs, dtype=torch.bool, device=env.device)
+    run = run_steps(wrapped, act, obs, start, None, steps)
+    tally = run.tally
+    c = run.reason_counts.tolist()
     return RolloutStats(
         scene=scene if isinstance(scene, str) else "curriculum",
         policy=policy,
@@ -113,10 +110,10 @@ def filtered_rollout(
         collision=c[TerminationReason.COLLISION],
         out_of_arena=c[TerminationReason.OUT_OF_ARENA],
         timeout=c[TerminationReason.TIMEOUT],
-        interventions=interventions,
-        fallbacks=fallbacks,
-        min_h_hard=min_hard,
-        min_h_soft=min_soft,
+        interventions=int(tally.interventions),
+        fallbacks=int(tally.fallbacks),
+        min_h_hard=float(tally.min_h_hard),
+        min_h_soft=float(tally.min_h_soft),
     )
 
 
@@ -214,40 +211,16 @@ def _evaluate_scene(
     make_env: EnvFactory,
 ) -> EpisodeOutcomes:
     """One episode per env of one scene; see ``evaluate_policy``."""
-    env = VectorSafetyWrapper(make_env(num_envs, scene, seed), safety_filter)
-    horizon = int(getattr(env.unwrapped, "max_episode_steps", 0))
-    if horizon < 1:
-        raise ValueError("the env must declare max_episode_steps (episodes must end)")
+    env = filtered_env(make_env, num_envs, scene, seed, safety_filter)
     obs, _ = env.reset(seed=seed)
-    device = obs.device
-    active = torch.ones(num_envs, dtype=torch.bool, device=device)
-    episode_start = torch.ones(num_envs, dtype=torch.bool, device=device)
-    final_reason = torch.zeros(num_envs, dtype=torch.long, device=device)
-    interventions = torch.zeros((), dtype=torch.long, device=device)
-    fallbacks = torch.zeros((), dtype=torch.long, device=device)
-    env_steps = torch.zeros((), dtype=torch.long, device=device)
-    min_h_hard = torch.full((), float("inf"), device=device)
-    state: Any = None
-    t = 0
-    with seeded_rng(seed, device), torch.no_grad():
-        while bool(active.any()):
-            if t >= horizon:
-                raise RuntimeError(f"episodes ran past max_episode_steps={horizon}")
-            action, state = policy.predict(obs, state, episode_start, deterministic)
-            obs, _, terminated, truncated, info = env.step(action)
-            reason = info["termination_reason"]
-            safety = info["safety"]
-            interventions += (safety["intervened"] & active).sum()
-            fallbacks += (safety["fallback"] & active).sum()
-            env_steps += active.sum()
-            h_hard = torch.where(active, safety["h_hard"].to(min_h_hard.dtype), float("inf"))
-            min_h_hard = torch.minimum(min_h_hard, h_hard.min())
-            ended = active & (terminated | truncated | (reason != TerminationReason.RUNNING))
-            final_reason[ended] = reason[ended].long()
-            active &= ~ended
-            episode_start = terminated | truncated
-            t += 1
-    counts = torch.bincount(final_reason, minlength=len(TerminationReason)).tolist()
+
+    def act(obs: Tensor, episode_start: Tensor, state: Any) -> Act:
+        action, state = policy.predict(obs, state, episode_start, deterministic)
+        return Act(action, state)
+
+    run = run_episodes(env, act, obs, rng_seed=seed)
+    tally = run.tally
+    counts = run.reason_counts.tolist()
     return EpisodeOutcomes(
         scene=scene,
         episodes=num_envs,
@@ -255,8 +228,8 @@ def _evaluate_scene(
         collision=counts[TerminationReason.COLLISION],
         out_of_arena=counts[TerminationReason.OUT_OF_ARENA],
         timeout=counts[TerminationReason.TIMEOUT],
-        interventions=int(interventions),
-        fallbacks=int(fallbacks),
-        env_steps=int(env_steps),
-        min_h_hard=float(min_h_hard),
+        interventions=int(tally.interventions),
+        fallbacks=int(tally.fallbacks),
+        env_steps=int(tally.env_steps),
+        min_h_hard=float(tally.min_h_hard.float()),  # float32, whatever the barrier's dtype
     )

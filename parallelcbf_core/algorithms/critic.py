@@ -37,18 +37,17 @@ from torch import Tensor
 
 from parallelcbf_core.algorithms.policies import PolicyAlgorithm, PolicyNetwork, select_state
 from parallelcbf_core.algorithms.rollout import (
-    EnvFactory,
     Rollout,
     collect_rollout,
     explained_variance,
-    filtered_env,
     finished_mask,
     gae,
     iteration_seed,
     recompute,
     reset_rollout_inputs,
-    toy2d_env,
 )
+from parallelcbf_core.envs.factory import EnvFactory, toy2d_factory
+from parallelcbf_core.rollouts import filtered_env
 from parallelcbf_core.safety import SafetyFilter
 
 
@@ -145,7 +144,7 @@ def _predict_values(network: PolicyNetwork, rollout: Rollout, envs: Tensor) -> T
 def warmup_critic(
     policy: PolicyAlgorithm,
     config: CriticConfig,
-    make_env: EnvFactory = toy2d_env,
+    make_env: EnvFactory = toy2d_factory,
     progress: Callable[[dict[str, float]], None] | None = None,
     safety_filter: SafetyFilter | None = None,
 ) -> CriticResult:

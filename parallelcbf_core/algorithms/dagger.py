@@ -58,11 +58,12 @@ from typing import Any
 import numpy as np
 import pyarrow as pa
 import torch
+from torch import Tensor
 
 from parallelcbf_core.algorithms.base import Algorithm, load
 from parallelcbf_core.algorithms.bc import BCConfig, BehaviorCloning
 from parallelcbf_core.algorithms.policies import PolicyAlgorithm
-from parallelcbf_core.data.episodes import episode_table, outcome_counts
+from parallelcbf_core.data.episodes import EpisodeBuffers
 from parallelcbf_core.data.integrity import (
     atomic_write_json,
     canonical_json,
@@ -74,11 +75,9 @@ from parallelcbf_core.envs.factory import EnvFactory, nominal_dim, toy2d_factory
 from parallelcbf_core.envs.scenes import SCENES
 from parallelcbf_core.ops.forensics import FailureForensics
 from parallelcbf_core.ops.watchdog import DefaultWatchdogRegistry
+from parallelcbf_core.rollouts import Act, Step, episode_horizon, filtered_env, run_episodes
 from parallelcbf_core.safety.base import SafetyFilter
 from parallelcbf_core.safety.dual_barrier import DualBarrierCBF
-from parallelcbf_core.safety.wrapper import VectorSafetyWrapper
-from parallelcbf_core.seeding import seeded_rng
-from parallelcbf_core.types import TerminationReason
 
 #: episode ids of one round occupy ``[offset + round * ROUND_ID_STRIDE, ... + num_envs)``
 ROUND_ID_STRIDE = 10**6
@@ -188,82 +187,42 @@ def relabelled_rollout(
     if num_envs < 1:
         raise ValueError(f"num_envs must be >= 1, got {num_envs}")
     shield = safety_filter or DualBarrierCBF()
-    env = VectorSafetyWrapper(make_env(num_envs, scene, seed), shield)
-    horizon = int(getattr(env.unwrapped, "max_episode_steps", 0))
-    if horizon < 1:
-        raise ValueError("the env must declare max_episode_steps (episodes must end)")
+    env = filtered_env(make_env, num_envs, scene, seed, shield)
+    horizon = episode_horizon(env)
     obs, _ = env.reset(seed=seed)
     n, obs_dim = obs.shape
-    dim = nominal_dim(env)
     device = obs.device
     mixing = torch.Generator(device=device)
     mixing.manual_seed(seed)
+    buffers = EpisodeBuffers(horizon, n, obs_dim, nominal_dim(env))
 
-    obs_buf = torch.zeros(horizon, n, obs_dim)
-    label_buf = torch.zeros(horizon, n, dim)
-    nominal_buf = torch.zeros(horizon, n, dim)
-    scalar_buf = torch.zeros(horizon, n, 3)  # reward, h_hard, h_soft
-    flag_buf = torch.zeros(horizon, n, 4, dtype=torch.bool)  # term, trunc, intervened, fallback
-    reason_buf = torch.zeros(horizon, n, dtype=torch.int8)
-    length = torch.zeros(n, dtype=torch.long)
-    final_reason = torch.zeros(n, dtype=torch.long)
-    active = torch.ones(n, dtype=torch.bool, device=device)
-    episode_start = torch.ones(n, dtype=torch.bool, device=device)
-    learner_state: Any = None
-    teacher_state: Any = None
+    def act(obs: Tensor, episode_start: Tensor, states: Any) -> Act:
+        learner_state, teacher_state = states
+        # the teacher's label at this state: its nominal action, filtered here and now
+        teacher_nominal, teacher_state = teacher.predict(
+            obs, teacher_state, episode_start, deterministic=True
+        )
+        label = shield.filter_action(obs, teacher_nominal, env.safety_state()).action
+        # the learner's own action is what gets executed (except with probability beta)
+        executed, learner_state = learner.predict(obs, learner_state, episode_start, deterministic)
+        if beta > 0.0:
+            use_teacher = torch.rand(n, generator=mixing, device=device) < beta
+            executed = torch.where(use_teacher.unsqueeze(1), teacher_nominal, executed)
+        return Act(executed, (learner_state, teacher_state), extras=(label, teacher_nominal))
 
-    t = 0
-    with seeded_rng(seed, device), torch.no_grad():
-        while bool(active.any()):
-            if t >= horizon:
-                raise RuntimeError(f"episodes ran past max_episode_steps={horizon}")
-            # the teacher's label at this state: its nominal action, filtered here and now
-            teacher_nominal, teacher_state = teacher.predict(
-                obs, teacher_state, episode_start, deterministic=True
-            )
-            label = shield.filter_action(obs, teacher_nominal, env.safety_state()).action
-            # the learner's own action is what gets executed (except with probability beta)
-            executed, learner_state = learner.predict(
-                obs, learner_state, episode_start, deterministic
-            )
-            if beta > 0.0:
-                use_teacher = torch.rand(n, generator=mixing, device=device) < beta
-                executed = torch.where(use_teacher.unsqueeze(1), teacher_nominal, executed)
-            next_obs, reward, terminated, truncated, info = env.step(executed)
-            safety = info["safety"]
-            reason = info["termination_reason"]
+    def record(step: Step) -> None:
+        label, teacher_nominal = step.act.extras
+        buffers.record(step, action=label, nominal=teacher_nominal)
 
-            obs_buf[t] = obs.cpu()
-            label_buf[t] = label.cpu()
-            nominal_buf[t] = teacher_nominal.cpu()
-            scalar_buf[t] = torch.stack([reward, safety["h_hard"], safety["h_soft"]], -1).cpu()
-            flag_buf[t] = torch.stack(
-                [terminated, truncated, safety["intervened"], safety["fallback"]], -1
-            ).cpu()
-            reason_buf[t] = reason.to(torch.int8).cpu()
-            ended = active & (terminated | truncated | (reason != TerminationReason.RUNNING))
-            ended_cpu = ended.cpu()
-            length[ended_cpu] = t + 1
-            final_reason[ended_cpu] = reason.cpu()[ended_cpu].long()
-            active &= ~ended
-            episode_start = terminated | truncated
-            obs = next_obs
-            t += 1
-            if progress is not None:
-                progress(int(ended_cpu.sum()))
-
-    table = episode_table(
-        obs=obs_buf, action=label_buf, nominal=nominal_buf, scalars=scalar_buf,
-        flags=flag_buf, reason=reason_buf, length=length, steps=t,
-        first_episode_id=first_episode_id, scene=scene,
-        accepted=np.ones(n, dtype=np.bool_),  # every relabelled state is training data
-    )
+    run = run_episodes(env, act, obs, (None, None), record=record, rng_seed=seed,
+                       progress=progress)
     return RelabelledRollout(
-        table=table,
+        # every relabelled state is training data
+        table=buffers.table(run, first_episode_id, scene, accepted=np.ones(n, dtype=np.bool_)),
         scene=scene,
         episodes=n,
-        outcomes=outcome_counts(final_reason),
-        env_steps=int(length.sum()),
+        outcomes=run.outcomes,
+        env_steps=int(run.length.sum()),
     )
 
 

@@ -43,7 +43,7 @@ import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any, Self, cast
+from typing import Any, Self
 
 import torch
 from torch import Tensor
@@ -53,10 +53,8 @@ from parallelcbf_core.algorithms.policies import (
     select_state,
 )
 from parallelcbf_core.algorithms.rollout import (
-    EnvFactory,
     Rollout,
     collect_rollout,
-    filtered_env,
     gae,
     gaussian_entropy,
     gaussian_kl,
@@ -65,11 +63,12 @@ from parallelcbf_core.algorithms.rollout import (
     recompute,
     reset_rollout_inputs,
     scene_split,
-    toy2d_env,
 )
+from parallelcbf_core.envs.factory import EnvFactory, toy2d_factory
 from parallelcbf_core.ops.checkpoint import AtomicCheckpoint
 from parallelcbf_core.ops.forensics import FailureForensics
 from parallelcbf_core.ops.watchdog import DefaultWatchdogRegistry
+from parallelcbf_core.rollouts import filtered_env
 from parallelcbf_core.safety import SafetyFilter
 
 #: history keys that measure wall-clock time (they differ between otherwise equal runs)
@@ -216,7 +215,7 @@ class KLAnchoredPPO:
         checkpoint_dir: str | Path,
         watchdogs: DefaultWatchdogRegistry | None = None,
         forensics: FailureForensics | None = None,
-        make_env: EnvFactory = toy2d_env,
+        make_env: EnvFactory = toy2d_factory,
         progress: Callable[[dict[str, float]], None] | None = None,
         safety_filter: SafetyFilter | None = None,
     ) -> None:
@@ -483,7 +482,7 @@ class KLAnchoredPPO:
             seed=iteration_seed(cfg.seed, cfg.iterations),  # no training iteration used it
             deterministic=cfg.eval_deterministic,
             safety_filter=self.safety_filter,
-            make_env=cast(Any, self.make_env),
+            make_env=self.make_env,
         )
         total = sum(o.episodes for o in outcomes.values())
         return {

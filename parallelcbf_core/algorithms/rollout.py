@@ -4,7 +4,8 @@
 the policy's inference batched over all envs (``network.step``) and its recurrent state threaded
 through and reset where an episode starts. The env autoresets on the same step, so the
 observation returned after a done step is the next episode's first one; ``episode_start`` of the
-following step says so. Everything is written into preallocated (T, N, ...) tensors.
+following step says so. The loop is the rollout layer's (``rollouts.run_steps``); this module
+says what the policy does at a step and writes it into preallocated (T, N, ...) tensors.
 
 The action the env sees is the policy's sample clamped to the actuator box; the buffers keep the
 sample itself (pre-clamp), whose log-probability is what PPO's ratio needs. The safety filter
@@ -19,9 +20,7 @@ bootstrapped with ``last_value``.
 from __future__ import annotations
 
 import time
-from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import cast
 
 import numpy as np
 import torch
@@ -29,32 +28,10 @@ from gymnasium.vector import VectorEnv
 from torch import Tensor
 
 from parallelcbf_core.algorithms.policies import PolicyNetwork, PolicyState, select_state
-from parallelcbf_core.envs.toy2d import Toy2DAvoidanceVecEnv
-from parallelcbf_core.safety import DualBarrierCBF, SafetyFilter, SafetyWrapper
-from parallelcbf_core.types import TerminationReason
-
-Scenes = str | Mapping[str, float]
-#: ``(num_envs, scene or scene weights, seed) -> vector env`` (a ``SafeVectorEnv``)
-EnvFactory = Callable[[int, Scenes, int], VectorEnv]
+from parallelcbf_core.envs.factory import SceneArg
+from parallelcbf_core.rollouts import Act, Step, run_steps
 
 _LOG_SQRT_2PI = 0.5 * float(np.log(2.0 * np.pi))
-
-
-def toy2d_env(num_envs: int, scenes: Scenes, seed: int) -> VectorEnv:
-    """The default factory: ``Toy2DAvoidanceVecEnv(num_envs, scene=scenes, seed=seed)``."""
-    return Toy2DAvoidanceVecEnv(num_envs, scene=scenes, seed=seed)
-
-
-def filtered_env(
-    make_env: EnvFactory,
-    num_envs: int,
-    scenes: Scenes,
-    seed: int,
-    safety_filter: SafetyFilter | None = None,
-) -> VectorEnv:
-    """``SafetyWrapper(make_env(num_envs, scenes, seed), safety_filter or DualBarrierCBF())``."""
-    wrapped = SafetyWrapper(make_env(num_envs, scenes, seed), safety_filter or DualBarrierCBF())
-    return cast(VectorEnv, wrapped)
 
 
 def iteration_seed(seed: int, iteration: int) -> int:
@@ -202,57 +179,45 @@ def collect_rollout(
     reward_buf = torch.zeros(steps, n, dtype=f32, device=device)
     done_buf = torch.zeros(steps, n, dtype=torch.bool, device=device)
     trunc_value_buf = torch.zeros(steps, n, dtype=f32, device=device)
-    reason_counts = torch.zeros(len(TerminationReason), dtype=torch.long, device=device)
-    interventions = torch.zeros((), dtype=torch.long, device=device)
-    fallbacks = torch.zeros((), dtype=torch.long, device=device)
 
-    initial_state = state
     log_std = network.log_std.detach().clone()
+
+    def act(obs: Tensor, episode_start: Tensor, state: PolicyState) -> Act:
+        obs = torch.as_tensor(obs, dtype=f32, device=device)
+        out = network.step(obs, episode_start, state)
+        if deterministic:
+            action = out.mean
+        else:
+            noise = torch.randn(out.mean.shape, generator=generator, device=device)
+            action = out.mean + torch.exp(out.log_std) * noise
+        return Act(action.clamp(-limit, limit), out.state, extras=(out, action))
+
+    def record(step: Step) -> None:
+        t = step.t
+        out, action = step.act.extras
+        obs_buf[t] = step.obs
+        start_buf[t] = step.episode_start
+        action_buf[t] = action
+        logprob_buf[t] = gaussian_log_prob(action, out.mean, out.log_std)
+        mean_buf[t] = out.mean
+        value_buf[t] = out.value
+        reward_buf[t] = torch.as_tensor(step.reward, dtype=f32, device=device)
+        done_buf[t] = step.done
+        # bootstrap time-limit truncations from the value of the episode's final observation
+        cut = (step.truncated & ~step.terminated).nonzero().flatten()
+        if cut.numel():
+            final_obs = torch.as_tensor(step.info["final_obs"], dtype=f32, device=device)[cut]
+            no_start = torch.zeros(cut.numel(), dtype=torch.bool, device=device)
+            tail = network.step(final_obs, no_start, select_state(out.state, cut))
+            trunc_value_buf[t, cut] = tail.value
+
     begin = time.perf_counter()
+    run = run_steps(env, act, obs, episode_start, state, steps, record=record)
+    next_obs = torch.as_tensor(run.obs, dtype=f32, device=device)
     with torch.no_grad():
-        for t in range(steps):
-            out = network.step(obs, episode_start, state)
-            if deterministic:
-                action = out.mean
-            else:
-                noise = torch.randn(out.mean.shape, generator=generator, device=device)
-                action = out.mean + torch.exp(out.log_std) * noise
-            next_obs, reward, terminated, truncated, info = env.step(action.clamp(-limit, limit))
-            terminated = torch.as_tensor(terminated, device=device)
-            truncated = torch.as_tensor(truncated, device=device)
-
-            obs_buf[t] = obs
-            start_buf[t] = episode_start
-            action_buf[t] = action
-            logprob_buf[t] = gaussian_log_prob(action, out.mean, out.log_std)
-            mean_buf[t] = out.mean
-            value_buf[t] = out.value
-            reward_buf[t] = torch.as_tensor(reward, dtype=f32, device=device)
-            done = terminated | truncated
-            done_buf[t] = done
-
-            # bootstrap time-limit truncations from the value of the episode's final observation
-            cut = (truncated & ~terminated).nonzero().flatten()
-            if cut.numel():
-                final_obs = torch.as_tensor(info["final_obs"], dtype=f32, device=device)[cut]
-                no_start = torch.zeros(cut.numel(), dtype=torch.bool, device=device)
-                tail = network.step(final_obs, no_start, select_state(out.state, cut))
-                trunc_value_buf[t, cut] = tail.value
-
-            reason = torch.as_tensor(info["termination_reason"], device=device).long()
-            reason_counts += torch.bincount(reason, minlength=len(TerminationReason))
-            safety = info["safety"]
-            interventions += torch.as_tensor(safety["intervened"], device=device).sum()
-            fallbacks += torch.as_tensor(safety["fallback"], device=device).sum()
-
-            obs = torch.as_tensor(next_obs, dtype=f32, device=device)
-            episode_start = done
-            state = out.state
-        last_value = network.step(obs, episode_start, state).value
+        last_value = network.step(next_obs, run.episode_start, run.state).value
     seconds = time.perf_counter() - begin
 
-    counts = reason_counts.tolist()
-    outcomes = {r.name.lower(): int(counts[r]) for r in TerminationReason if r}
     return Rollout(
         obs=obs_buf,
         episode_start=start_buf,
@@ -265,13 +230,13 @@ def collect_rollout(
         dones=done_buf,
         truncation_values=trunc_value_buf,
         last_value=last_value,
-        initial_state=initial_state,
-        next_obs=obs,
-        next_episode_start=episode_start,
-        next_state=state,
-        outcomes=outcomes,
-        interventions=int(interventions),
-        fallbacks=int(fallbacks),
+        initial_state=state,
+        next_obs=next_obs,
+        next_episode_start=run.episode_start,
+        next_state=run.state,
+        outcomes=run.outcomes,
+        interventions=int(run.tally.interventions),
+        fallbacks=int(run.tally.fallbacks),
         seconds=seconds,
     )
 
@@ -359,7 +324,7 @@ def explained_variance(prediction: Tensor, target: Tensor) -> float:
     return 1.0 - float((target - prediction).var(unbiased=False)) / var
 
 
-def scene_split(scenes: Scenes, total: int) -> dict[str, int]:
+def scene_split(scenes: SceneArg, total: int) -> dict[str, int]:
     """``total`` episodes over ``scenes`` (a name, or weights) by weight: largest remainder,
     scenes with no episode dropped."""
     items = {scenes: 1.0} if isinstance(scenes, str) else scenes

@@ -2,26 +2,27 @@
 
 ``collect_episodes`` runs ``attempts`` envs of one scene side by side, each for exactly one
 episode (the first one; same-step autoreset would start another, which is ignored), with the
-teacher's nominal actions filtered by ``SafetyWrapper``. Steps are written into preallocated
-(T, N, ...) tensors and the rows of each episode are then laid out contiguously, in step order,
-as the shard schema requires. The same seed gives the same table, bit for bit.
+teacher's nominal actions filtered by ``SafetyWrapper``: ``rollouts.run_episodes`` steps them,
+with the teacher as its actor. Steps are written into preallocated (T, N, ...) buffers
+(``EpisodeBuffers``) and the rows of each episode are then laid out contiguously, in step
+order, as the shard schema requires. The same seed gives the same table, bit for bit.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any
 
 import pyarrow as pa
-import torch
+from torch import Tensor
 
 from parallelcbf_core.algorithms.base import Algorithm
 from parallelcbf_core.algorithms.teacher import ScriptedTeacher
-from parallelcbf_core.data.episodes import episode_table, outcome_counts
+from parallelcbf_core.data.episodes import EpisodeBuffers
 from parallelcbf_core.envs.factory import EnvFactory, nominal_dim, toy2d_factory
+from parallelcbf_core.rollouts import Act, Step, episode_horizon, filtered_env, run_episodes
 from parallelcbf_core.safety.base import SafetyFilter
-from parallelcbf_core.safety.dual_barrier import DualBarrierCBF
-from parallelcbf_core.safety.wrapper import VectorSafetyWrapper
 from parallelcbf_core.types import TerminationReason
 
 
@@ -62,62 +63,27 @@ def collect_episodes(
     """
     if attempts < 1:
         raise ValueError(f"attempts must be >= 1, got {attempts}")
-    teacher = teacher or ScriptedTeacher()
-    env = VectorSafetyWrapper(make_env(attempts, scene, seed), safety_filter or DualBarrierCBF())
-    horizon = int(getattr(env.unwrapped, "max_episode_steps", 0))
-    if horizon < 1:
-        raise ValueError("the env must declare max_episode_steps (episodes must end)")
+    act_with = teacher or ScriptedTeacher()
+    env = filtered_env(make_env, attempts, scene, seed, safety_filter)
+    horizon = episode_horizon(env)
     obs, _ = env.reset(seed=seed)
     n, obs_dim = obs.shape
-    dim = int(nominal_dim(env))
+    buffers = EpisodeBuffers(horizon, n, obs_dim, nominal_dim(env))
 
-    obs_buf = torch.zeros(horizon, n, obs_dim)
-    action_buf = torch.zeros(horizon, n, dim)
-    nominal_buf = torch.zeros(horizon, n, dim)
-    scalar_buf = torch.zeros(horizon, n, 3)  # reward, h_hard, h_soft
-    flag_buf = torch.zeros(horizon, n, 4, dtype=torch.bool)  # term, trunc, intervened, fallback
-    reason_buf = torch.zeros(horizon, n, dtype=torch.int8)
-    length = torch.zeros(n, dtype=torch.long)
-    final_reason = torch.zeros(n, dtype=torch.long)
-    active = torch.ones(n, dtype=torch.bool)
+    def act(obs: Tensor, episode_start: Tensor, state: Any) -> Act:
+        nominal, _ = act_with.predict(obs, deterministic=True)
+        return Act(nominal)
 
-    t = 0
-    while bool(active.any()):
-        if t >= horizon:
-            raise RuntimeError(f"episodes ran past max_episode_steps={horizon}")
-        nominal, _ = teacher.predict(obs, deterministic=True)
-        next_obs, reward, terminated, truncated, info = env.step(nominal)
-        safety = info["safety"]
-        reason = info["termination_reason"]
-        obs_buf[t] = obs
-        action_buf[t] = safety["action"]
-        nominal_buf[t] = nominal
-        scalar_buf[t] = torch.stack([reward, safety["h_hard"], safety["h_soft"]], -1).float()
-        flag_buf[t] = torch.stack(
-            [terminated, truncated, safety["intervened"], safety["fallback"]], -1
-        )
-        reason_buf[t] = reason.to(torch.int8)
-        ended = active & ((terminated | truncated) | (reason != TerminationReason.RUNNING))
-        length[ended] = t + 1
-        final_reason[ended] = reason[ended]
-        active &= ~ended
-        obs = next_obs
-        t += 1
-        if progress is not None:
-            progress(int(ended.sum()))
+    def record(step: Step) -> None:
+        buffers.record(step, action=step.safety["action"], nominal=step.act.action)
 
-    success = (final_reason == TerminationReason.SUCCESS).numpy()
-    table = episode_table(
-        obs=obs_buf, action=action_buf, nominal=nominal_buf, scalars=scalar_buf,
-        flags=flag_buf, reason=reason_buf, length=length, steps=t,
-        first_episode_id=first_episode_id, scene=scene, accepted=success,
-    )
-    outcomes = outcome_counts(final_reason)
+    run = run_episodes(env, act, obs, record=record, progress=progress)
+    success = (run.final_reason == TerminationReason.SUCCESS).cpu().numpy()
     return CollectionResult(
-        table=table,
+        table=buffers.table(run, first_episode_id, scene, accepted=success),
         scene=scene,
         attempted=n,
         accepted=int(success.sum()),
-        env_steps=t * n,
-        outcomes=outcomes,
+        env_steps=run.steps * n,
+        outcomes=run.outcomes,
     )

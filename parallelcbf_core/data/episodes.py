@@ -1,5 +1,7 @@
 """Laying out one-episode-per-env rollout buffers as shard rows (collection and DAgger share it).
 
+``EpisodeBuffers`` records the steps of ``rollouts.run_episodes`` into those buffers.
+
 Rollouts record steps into preallocated (T, N, ...) buffers; a shard wants each episode's rows
 contiguous and in step order. ``episode_table`` transposes to (N, T), keeps the steps before
 each env's episode ended, and builds the Arrow table in the shard schema's column order.
@@ -18,7 +20,7 @@ from parallelcbf_core.data.schema import (
     obs_columns,
     shard_arrow_schema,
 )
-from parallelcbf_core.types import TerminationReason
+from parallelcbf_core.rollouts import EpisodeRun, Step
 
 
 def episode_table(
@@ -82,7 +84,41 @@ def episode_table(
     return pa.table({name: columns[name] for name in schema.names}, schema=schema)
 
 
-def outcome_counts(final_reason: Tensor) -> dict[str, int]:
-    """Episodes per termination reason (lower-case names), RUNNING left out."""
-    counts = torch.bincount(final_reason, minlength=len(TerminationReason))
-    return {r.name.lower(): int(counts[r]) for r in TerminationReason if r}
+class EpisodeBuffers:
+    """Preallocated (T, N, ...) CPU buffers of a one-episode-per-env run, in the shard layout.
+
+    ``record(step, action, nominal)`` writes one ``Step`` of ``rollouts.run_episodes`` (the
+    observation acted on, the action the rows label, the nominal action, and the step's
+    reward, barriers, flags and reason); ``table(run, ...)`` lays the recorded episodes out
+    as shard rows (``episode_table``).
+    """
+
+    def __init__(self, horizon: int, num_envs: int, obs_dim: int, dim: int) -> None:
+        t, n = horizon, num_envs
+        self.obs = torch.zeros(t, n, obs_dim)
+        self.action = torch.zeros(t, n, dim)
+        self.nominal = torch.zeros(t, n, dim)
+        self.scalars = torch.zeros(t, n, 3)  # reward, h_hard, h_soft
+        self.flags = torch.zeros(t, n, 4, dtype=torch.bool)  # term, trunc, intervened, fallback
+        self.reason = torch.zeros(t, n, dtype=torch.int8)
+
+    def record(self, step: Step, action: Tensor, nominal: Tensor) -> None:
+        t, safety = step.t, step.safety
+        self.obs[t] = step.obs.cpu()
+        self.action[t] = action.cpu()
+        self.nominal[t] = nominal.cpu()
+        self.scalars[t] = torch.stack([step.reward, safety["h_hard"], safety["h_soft"]], -1).cpu()
+        self.flags[t] = torch.stack(
+            [step.terminated, step.truncated, safety["intervened"], safety["fallback"]], -1
+        ).cpu()
+        self.reason[t] = step.reason.to(torch.int8).cpu()
+
+    def table(
+        self, run: EpisodeRun, first_episode_id: int, scene: str, accepted: np.ndarray
+    ) -> pa.Table:
+        """The shard rows of ``run``'s episodes (``accepted``: (N,) bool per episode)."""
+        return episode_table(
+            obs=self.obs, action=self.action, nominal=self.nominal, scalars=self.scalars,
+            flags=self.flags, reason=self.reason, length=run.length.cpu(), steps=run.steps,
+            first_episode_id=first_episode_id, scene=scene, accepted=accepted,
+        )

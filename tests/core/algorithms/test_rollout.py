@@ -14,7 +14,6 @@ from parallelcbf_core.algorithms.rollout import (
     Rollout,
     collect_rollout,
     explained_variance,
-    filtered_env,
     finished_mask,
     gae,
     gaussian_entropy,
@@ -25,6 +24,7 @@ from parallelcbf_core.algorithms.rollout import (
     reset_rollout_inputs,
     scene_split,
 )
+from parallelcbf_core.rollouts import filtered_env
 
 TINY = {
     "mlp": {"hidden_sizes": (16, 16)},
