@@ -42,7 +42,7 @@ import math
 import time
 from collections.abc import Callable
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Self, cast
+from typing import TYPE_CHECKING, Any, Self
 
 import torch
 from pydantic import Field, model_validator
@@ -53,10 +53,8 @@ from parallelcbf_core.algorithms.policies import (
     select_state,
 )
 from parallelcbf_core.algorithms.rollout import (
-    EnvFactory,
     Rollout,
     collect_rollout,
-    filtered_env,
     gae,
     gaussian_entropy,
     gaussian_kl,
@@ -64,11 +62,12 @@ from parallelcbf_core.algorithms.rollout import (
     recompute,
     reset_rollout_inputs,
     scene_split,
-    toy2d_env,
 )
+from parallelcbf_core.envs.factory import EnvFactory, toy2d_factory
 from parallelcbf_core.envs.scenes import SCENES
 from parallelcbf_core.ops.checkpoint import AtomicCheckpoint
 from parallelcbf_core.ops.forensics import FailureForensics
+from parallelcbf_core.rollouts import filtered_env
 from parallelcbf_core.safety import SafetyFilter
 from parallelcbf_core.seeding import derive_seed
 from parallelcbf_core.settings import (
@@ -210,7 +209,7 @@ class KLAnchoredPPO:
         checkpoint_dir: str | Path,
         watchdogs: DefaultWatchdogRegistry | None = None,
         forensics: FailureForensics | None = None,
-        make_env: EnvFactory = toy2d_env,
+        make_env: EnvFactory = toy2d_factory,
         progress: Callable[[dict[str, float]], None] | None = None,
         safety_filter: SafetyFilter | None = None,
         seed: int = 0,
@@ -479,7 +478,7 @@ class KLAnchoredPPO:
             seed=derive_seed(self.seed, "evaluation"),
             deterministic=cfg.eval_deterministic,
             safety_filter=self.safety_filter,
-            make_env=cast(Any, self.make_env),
+            make_env=self.make_env,
         )
         total = sum(o.episodes for o in outcomes.values())
         return {

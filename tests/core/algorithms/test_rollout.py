@@ -14,17 +14,16 @@ from parallelcbf_core.algorithms.rollout import (
     Rollout,
     collect_rollout,
     explained_variance,
-    filtered_env,
     finished_mask,
     gae,
     gaussian_entropy,
     gaussian_kl,
     gaussian_log_prob,
-    iteration_seed,
     recompute,
     reset_rollout_inputs,
     scene_split,
 )
+from parallelcbf_core.rollouts import filtered_env
 
 TINY = {
     "mlp": {"hidden_sizes": (16, 16)},
@@ -155,5 +154,3 @@ def test_small_helpers() -> None:
     target = torch.tensor([1.0, 2.0, 3.0, 4.0])
     assert explained_variance(target, target) == 1.0
     assert explained_variance(torch.full((4,), 2.5), target) == 0.0
-    seeds = {iteration_seed(0, i) for i in range(100)} | {iteration_seed(1, i) for i in range(100)}
-    assert len(seeds) == 200 and all(0 <= s < 2**63 for s in seeds)
