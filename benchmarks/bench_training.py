@@ -138,7 +138,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     paper_case = next((c for c in cases if c["profile"] == "paper"
                        and c["backbone"] == paper.policy.backbone), None)
     if paper_case:
-        p = paper
+        p = paper.stages
         bc_rows = PAPER_ROWS * (1 - p.bc.val_fraction) * p.bc.epochs
         estimate["bc_s"] = bc_rows / paper_case["bc_samples_per_s"]
         if p.dagger is not None:

@@ -10,7 +10,7 @@ import os
 import time
 from collections.abc import Mapping, Sequence
 from pathlib import Path
-from typing import Annotated, Any
+from typing import TYPE_CHECKING, Annotated, Any
 
 import typer
 from rich.console import Console
@@ -18,6 +18,9 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from flows.errors import EXIT_HALTED, cli_errors, debugging, err_console
+
+if TYPE_CHECKING:
+    from tasks.train import StageResult
 
 run_app = typer.Typer(
     help="Run a campaign's flows: collect (and audit), train (and evaluate), or both.",
@@ -124,12 +127,12 @@ def _stage0_table(rows: Sequence[Mapping[str, Any]]) -> Table:
     return table
 
 
-def _stages_table(stages: Mapping[str, Mapping[str, Any]]) -> Table:
+def _stages_table(stages: Mapping[str, StageResult]) -> Table:
     table = Table(title="Training stages (every gate passed)")
     table.add_column("stage")
     table.add_column("gate metrics")
     for name, result in stages.items():
-        shown = ", ".join(f"{k.split('/', 1)[1]}={v:.4g}" for k, v in result["metrics"].items()
+        shown = ", ".join(f"{k.split('/', 1)[1]}={v:.4g}" for k, v in result.metrics.items()
                           if isinstance(v, (int, float)))
         table.add_row(name, shown)
     return table
@@ -193,7 +196,7 @@ def _run(flow_name: str, campaign: Path, runs_dir: Path, runner: str, workers: i
         console.print(_yield_table(collected["yields"], spec.predicted_yield.tolerance_pp))
     if trained is not None:
         console.print(_stages_table(trained["stages"]))
-        console.print(_stage0_table(trained["stages"]["stage0"]["rows"]))
+        console.print(_stage0_table(trained["stages"]["stage0"].rows))
     report = Ledger.in_runs_dir(runs_dir).verify()
     state = "[green]intact[/green]" if report.ok else "[red]MISMATCH[/red]"
     lines = [f"{flow_name} {summary['campaign']} done in {elapsed:.1f} s (run {summary['run_id']})",

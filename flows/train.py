@@ -7,6 +7,7 @@ spec and halts the flow (forensics, ``gates`` rows, artifact, flow Failed, nothi
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import time
 from pathlib import Path
@@ -26,6 +27,7 @@ from tasks.prereg import commit_spec
 from tasks.runs import check_runs_dir, recording_run
 from tasks.train import (
     StageContext,
+    StageResult,
     bc_stage,
     critic_stage,
     dagger_stage,
@@ -61,14 +63,14 @@ def audited_shards(ledger: Ledger, prereg_sha256: str) -> list[str]:
     return [str(ledger.resolve_path(r["path"])) for r in rows]
 
 
-def _gate(name: str, result: dict[str, Any], ctx: StageContext, stage: str) -> None:
+def _gate(name: str, result: StageResult, ctx: StageContext, stage: str) -> None:
     context = GateContext(runs_dir=ctx.runs_dir, run_id=ctx.run_id,
                           prereg_path=ctx.prereg_path, prereg_sha256=ctx.prereg_sha256,
                           dataset_sha256=ctx.dataset_sha256,
-                          config={"stage": stage, "policy": result.get("policy_path")})
-    detail = f"Halt reason from the stage's monitors: {result['halt_reason']}\n" \
-        if result.get("halt_reason") else ""
-    gate(name, [stage], result["metrics"], context, history=result.get("history", []),
+                          config={"stage": stage, "policy": result.policy_path})
+    detail = f"Halt reason from the stage's monitors: {result.halt_reason}\n" \
+        if result.halt_reason else ""
+    gate(name, [stage], result.metrics, context, history=result.history,
          details_markdown=detail)
 
 
@@ -101,20 +103,21 @@ def train_flow(campaign: str, runs_dir: str = "runs") -> dict[str, Any]:
                        prereg_sha256=sha,
                        dataset_sha256=hashlib.sha256("\n".join(shard_hashes).encode())
                        .hexdigest())
-    results: dict[str, Any] = {}
+    results: dict[str, StageResult] = {}
 
     plots_dir = Path(runs_dir) / "reports" / run_id / "plots"
 
     def plot(stage: str, plotter: Any) -> None:
-        path = plotter(results[stage]["history"], plots_dir / f"{stage}.png")
-        record_plots(runs_dir, run_id, stage, [path], [results[stage]["policy_sha256"]])
+        path = plotter(results[stage].history, plots_dir / f"{stage}.png")
+        record_plots(runs_dir, run_id, stage, [path], [results[stage].policy_sha256])
         publish_plots(runs_dir, [path], f"{stage} plots of {spec.name}")
 
     def run(stage: str, task: Any, *args: Any) -> str:
         started = time.perf_counter()
-        results[stage] = {**task(ctx, *args), "seconds": time.perf_counter() - started}
+        result: StageResult = task(ctx, *args)
+        results[stage] = dataclasses.replace(result, seconds=time.perf_counter() - started)
         _gate(stage, results[stage], ctx, stage)
-        return str(results[stage]["policy_path"])
+        return results[stage].policy_path
 
     with_dagger = spec.stages.dagger is not None and spec.stages.dagger.rounds > 0
     stages = ["bc", *(["dagger"] if with_dagger else []), "critic", "ppo", "stage0"]
@@ -132,7 +135,7 @@ def train_flow(campaign: str, runs_dir: str = "runs") -> dict[str, Any]:
         run("stage0", stage0_stage, policy)
         tracker.finish()
     logger.info("campaign %s trained: Stage-0 success %.1f %%", spec.name,
-                100 * results["stage0"]["metrics"]["stage0/success_rate"])
+                100 * results["stage0"].metrics["stage0/success_rate"])
     return {"run_id": run_id, "campaign": spec.name, "prereg_sha256": sha,
-            "ledger": str(ledger.path), "final_policy": results["ppo"]["policy_path"],
+            "ledger": str(ledger.path), "final_policy": results["ppo"].policy_path,
             "report_dir": str(Path(runs_dir) / "reports" / run_id), "stages": results}

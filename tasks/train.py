@@ -15,7 +15,7 @@ import copy
 import math
 import os
 from collections.abc import Callable, Iterable, Mapping, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +39,30 @@ from parallelcbf_core.ops.watchdog import DefaultWatchdogRegistry
 from parallelcbf_core.seeding import derive_seed
 from tasks import progress
 from tasks.artifacts import publish_table
+
+
+@dataclass(frozen=True)
+class StageResult:
+    """What a training stage returns to the flow (its gate reads ``metrics``)."""
+
+    stage: str
+    #: the gate's inputs (``<stage>/<metric>``); NaN where a stage diverged
+    metrics: dict[str, float]
+    #: one row per epoch, iteration or round (plain floats), for the stage's plots
+    history: list[dict[str, float]]
+    #: why the stage's monitors halted it (None: they did not)
+    halt_reason: str | None
+    #: the policy the stage produced (Stage-0: the policy it evaluated) and its SHA-256
+    policy_path: str
+    policy_sha256: str
+    #: BC: the actor's parameter count
+    params: int | None = None
+    #: Stage-0: one row per evaluated scene (gated and reported)
+    rows: list[dict[str, Any]] = field(default_factory=list)
+    #: Stage-0: the report's path
+    report_path: str | None = None
+    #: wall-clock seconds (the flow sets it)
+    seconds: float = 0.0
 
 
 class InputIntegrityError(RuntimeError):
@@ -151,7 +175,7 @@ def _units(stage: str, total: int) -> Callable[..., None]:
     return step
 
 
-def bc_stage_fn(ctx: StageContext, shard_paths: Sequence[str]) -> dict[str, Any]:
+def bc_stage_fn(ctx: StageContext, shard_paths: Sequence[str]) -> StageResult:
     """Behaviour cloning on the accepted episodes of the audited shards."""
     spec = ctx.spec()
     hashes = verify_inputs(ctx.ledger(), shard_paths)
@@ -166,14 +190,14 @@ def bc_stage_fn(ctx: StageContext, shard_paths: Sequence[str]) -> dict[str, Any]
                          seed=derive_seed(spec.seed, "bc")).learn(shard_paths)
     path, sha = _record_policy(ctx, policy, "bc", [*hashes.values(), ctx.prereg_sha256],
                                {"backbone": spec.policy.backbone, **bc.metrics()})
-    return {"stage": "bc", "metrics": bc.metrics(), "history": _plain(bc.history),
-            "halt_reason": bc.halt_reason, "policy_path": path, "policy_sha256": sha,
-            "params": policy.network.num_actor_parameters()}
+    return StageResult(stage="bc", metrics=bc.metrics(), history=_plain(bc.history),
+                       halt_reason=bc.halt_reason, policy_path=path, policy_sha256=sha,
+                       params=policy.network.num_actor_parameters())
 
 
 def dagger_stage_fn(
     ctx: StageContext, policy_path: str, shard_paths: Sequence[str]
-) -> dict[str, Any]:
+) -> StageResult:
     """DAgger rounds from the BC policy; every aggregated shard is recorded in the ledger."""
     spec = ctx.spec()
     hashes = verify_inputs(ctx.ledger(), [policy_path, *shard_paths])
@@ -209,11 +233,12 @@ def dagger_stage_fn(
     ).learn(shard_paths)
     parents = [*hashes.values(), *recorded]  # the BC policy, its shards, the DAgger shards
     path, sha = _record_policy(ctx, policy, "dagger", parents, dagger.metrics())
-    return {"stage": "dagger", "metrics": dagger.metrics(), "history": _plain(dagger.history),
-            "halt_reason": dagger.halt_reason, "policy_path": path, "policy_sha256": sha}
+    return StageResult(stage="dagger", metrics=dagger.metrics(),
+                       history=_plain(dagger.history), halt_reason=dagger.halt_reason,
+                       policy_path=path, policy_sha256=sha)
 
 
-def critic_stage_fn(ctx: StageContext, policy_path: str) -> dict[str, Any]:
+def critic_stage_fn(ctx: StageContext, policy_path: str) -> StageResult:
     """Fit the value function on rollouts of the frozen policy."""
     spec = ctx.spec()
     hashes = verify_inputs(ctx.ledger(), [policy_path])
@@ -225,15 +250,15 @@ def critic_stage_fn(ctx: StageContext, policy_path: str) -> dict[str, Any]:
                            seed=derive_seed(spec.seed, "critic"))
     metrics = result.metrics()
     path, sha = _record_policy(ctx, policy, "critic", [hashes[policy_path]], metrics)
-    return {"stage": "critic", "metrics": metrics, "history": [],
-            "halt_reason": None, "policy_path": path, "policy_sha256": sha}
+    return StageResult(stage="critic", metrics=metrics, history=[],
+                       halt_reason=result.halt_reason, policy_path=path, policy_sha256=sha)
 
 
 #: the PPO rollout env factory; tests swap it to inject faults (e.g. a collision)
 ppo_env_factory: Callable[..., Any] | None = None
 
 
-def ppo_stage_fn(ctx: StageContext, policy_path: str) -> dict[str, Any]:
+def ppo_stage_fn(ctx: StageContext, policy_path: str) -> StageResult:
     """KL-anchored PPO from the warmed-up policy, anchored to a frozen copy of it."""
     spec = ctx.spec()
     hashes = verify_inputs(ctx.ledger(), [policy_path])
@@ -251,11 +276,11 @@ def ppo_stage_fn(ctx: StageContext, policy_path: str) -> dict[str, Any]:
                         seed=derive_seed(spec.seed, "ppo")).learn()
     metrics = {**ppo.metrics(), "ppo/monitor_halts": float(len(monitors.events))}
     path, sha = _record_policy(ctx, policy, "ppo", [hashes[policy_path]], metrics)
-    return {"stage": "ppo", "metrics": metrics, "history": _plain(ppo.history),
-            "halt_reason": ppo.halt_reason, "policy_path": path, "policy_sha256": sha}
+    return StageResult(stage="ppo", metrics=metrics, history=_plain(ppo.history),
+                       halt_reason=ppo.halt_reason, policy_path=path, policy_sha256=sha)
 
 
-def stage0_stage_fn(ctx: StageContext, policy_path: str) -> dict[str, Any]:
+def stage0_stage_fn(ctx: StageContext, policy_path: str) -> StageResult:
     """Stage-0: the final policy, deterministic, filter in the loop, on fresh seeds; the gated
     scenes and the reported ones."""
     spec = ctx.spec()
@@ -305,9 +330,9 @@ def stage0_stage_fn(ctx: StageContext, policy_path: str) -> dict[str, Any]:
         "stage0/timeouts": float(sum(o.timeout for o in gated.values())),
         "stage0/episodes": float(total),
     }
-    return {"stage": "stage0", "metrics": metrics, "rows": rows, "history": [],
-            "halt_reason": None, "policy_path": policy_path,
-            "policy_sha256": hashes[policy_path], "report_path": str(report_path)}
+    return StageResult(stage="stage0", metrics=metrics, history=[], halt_reason=None,
+                       policy_path=policy_path, policy_sha256=hashes[policy_path], rows=rows,
+                       report_path=str(report_path))
 
 
 bc_stage = task(name="bc")(bc_stage_fn)

@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -33,6 +33,7 @@ import torch
 from pydantic import Field
 from torch import Tensor
 
+from parallelcbf_core.algorithms.callbacks import Callback, training_callbacks
 from parallelcbf_core.algorithms.policies import PolicyAlgorithm
 from parallelcbf_core.data.loader import ShardWindowLoader, WindowBatch
 from parallelcbf_core.ops.checkpoint import AtomicCheckpoint
@@ -88,6 +89,8 @@ class BehaviorCloning:
             during_training=True)``), updated once per epoch.
         forensics: records every epoch's metrics (stage ``"bc"``).
         progress: called with every epoch's metrics.
+        callbacks: more ``Callback``s, run after the watchdogs each epoch (``callbacks``: the
+            one sequence every trainer runs: forensics, watchdogs, halt, checkpoint, progress).
         seed: seeds the split (``seed``) and each epoch's shuffle and torch's CPU generator
             (``derive_seed(seed, "epoch", k)``); the pipeline passes
             ``derive_seed(spec.seed, "bc")``.
@@ -102,13 +105,13 @@ class BehaviorCloning:
         forensics: FailureForensics | None = None,
         progress: Callable[[dict[str, float]], None] | None = None,
         seed: int = 0,
+        callbacks: Iterable[Callback] = (),
     ) -> None:
         self.policy = policy
         self.config = config
         self.seed = seed
-        self.watchdogs = watchdogs
-        self.forensics = forensics
-        self.progress = progress
+        self.callbacks = training_callbacks(STAGE, forensics=forensics, watchdogs=watchdogs,
+                                            progress=progress, callbacks=callbacks)
         self.network = policy.network
         self.optimizer = torch.optim.Adam(
             self.network.actor_parameters(),
@@ -205,22 +208,18 @@ class BehaviorCloning:
             "bc/lr": self.optimizer.param_groups[0]["lr"],
         }
         self.history.append(row)
-        if self.forensics is not None:
-            self.forensics.record(row, step=epoch, stage=STAGE)
-        if self.watchdogs is not None:
-            self.watchdogs.update(row, step=epoch)
+        reason = self.callbacks.on_update(row, epoch)
         finite = math.isfinite(train_loss) and math.isfinite(val_loss)
-        if self.watchdogs is not None and self.watchdogs.should_halt:
-            self.halted, self.halt_reason = True, self.watchdogs.halt_reason()
+        if reason is not None:
+            self.halted, self.halt_reason = True, reason
         elif not finite:
             self.halted = True
             self.halt_reason = (
                 f"bc loss is not finite at epoch {epoch} (train {train_loss}, val {val_loss})"
             )
-        if finite:
+        if finite:  # a halting epoch is saved too: a rerun stays halted (it resumes from it)
             self.checkpoint.save(self._checkpoint_state(epoch), step=epoch, metric=val_loss)
-        if self.progress is not None:
-            self.progress(dict(row))
+        self.callbacks.on_saved(row, epoch)
 
     def _train_epoch(self, epoch: int, loader: ShardWindowLoader) -> tuple[float, int, float]:
         """One pass over the train split -> (mean loss, steps trained, seconds).
@@ -306,11 +305,10 @@ class BehaviorCloning:
         self.history = [dict(row) for row in state["history"]]
         self.halted = bool(state["halted"])
         self.halt_reason = state["halt_reason"]
-        if self.watchdogs is not None:
-            for row in self.history:
-                self.watchdogs.update(row, step=int(row["epoch"]))
-            if self.watchdogs.should_halt:
-                self.halted, self.halt_reason = True, self.watchdogs.halt_reason()
+        reasons = [self.callbacks.on_restored(row, int(row["epoch"])) for row in self.history]
+        reason = next((r for r in reversed(reasons) if r is not None), None)
+        if reason is not None:
+            self.halted, self.halt_reason = True, reason
         return int(state["epoch"]) + 1
 
     def _restore_best(self) -> None:

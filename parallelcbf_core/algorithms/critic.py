@@ -29,13 +29,14 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 
 import torch
 from pydantic import Field, model_validator
 from torch import Tensor
 
+from parallelcbf_core.algorithms.callbacks import Callback, training_callbacks
 from parallelcbf_core.algorithms.policies import PolicyAlgorithm, PolicyNetwork, select_state
 from parallelcbf_core.algorithms.rollout import (
     Rollout,
@@ -122,6 +123,8 @@ class CriticResult:
     env_steps: int = 0
     #: wall-clock seconds of the whole warmup
     seconds: float = 0.0
+    #: why a callback ended the warmup early (None: every iteration ran)
+    halt_reason: str | None = None
 
     def metrics(self) -> dict[str, float]:
         """The gate's inputs (``critic/explained_variance``) and the final training loss."""
@@ -150,6 +153,7 @@ def warmup_critic(
     progress: Callable[[dict[str, float]], None] | None = None,
     safety_filter: SafetyFilter | None = None,
     seed: int = 0,
+    callbacks: Iterable[Callback] = (),
 ) -> CriticResult:
     """Fit ``policy``'s critic to returns of its own (frozen) actor; see the module doc.
 
@@ -164,8 +168,12 @@ def warmup_critic(
         seed: iteration k's env reset, action noise, split and minibatch order are seeded
             with ``derive_seed(seed, "iteration", k)``; the pipeline passes
             ``derive_seed(spec.seed, "critic")``.
+        callbacks: more ``Callback``s, given each iteration's metrics (``callbacks``); a reason
+            one returns ends the warmup after that iteration (``CriticResult.halt_reason``).
     """
     cfg = config
+    hooks = training_callbacks("critic", progress=progress, callbacks=callbacks)
+    halt_reason: str | None = None
     network = policy.network
     recurrent = network.config.backbone != "mlp"
     actor = network.actor_parameters()
@@ -239,16 +247,17 @@ def warmup_critic(
             target = mc_returns[:, held].transpose(0, 1)[known]
             variances.append(explained_variance(predicted, target))
             heldout_loss = float(((predicted - target) ** 2).mean()) if known.any() else math.nan
-            if progress is not None:
-                progress(
-                    {
-                        "critic/iteration": float(iteration),
-                        "critic/explained_variance": variances[-1],
-                        "critic/value_loss": losses[-1],
-                        "critic/heldout_value_loss": heldout_loss,
-                        "critic/env_steps_per_s": rollout.env_steps_per_s,
-                    }
-                )
+            metrics = {
+                "critic/iteration": float(iteration),
+                "critic/explained_variance": variances[-1],
+                "critic/value_loss": losses[-1],
+                "critic/heldout_value_loss": heldout_loss,
+                "critic/env_steps_per_s": rollout.env_steps_per_s,
+            }
+            halt_reason = hooks.on_update(metrics, iteration)
+            hooks.on_saved(metrics, iteration)  # nothing to save: the critic is in memory
+            if halt_reason is not None:
+                break
     finally:
         for p, flag in zip(actor, flags, strict=True):
             p.requires_grad_(flag)
@@ -260,4 +269,5 @@ def warmup_critic(
         heldout_value_loss=heldout_loss,
         env_steps=env_steps,
         seconds=time.perf_counter() - began,
+        halt_reason=halt_reason,
     )

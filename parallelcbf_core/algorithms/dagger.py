@@ -50,7 +50,7 @@ import json
 import math
 import shutil
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -63,6 +63,7 @@ from torch import Tensor
 
 from parallelcbf_core.algorithms.base import Algorithm, load
 from parallelcbf_core.algorithms.bc import BCConfig, BehaviorCloning
+from parallelcbf_core.algorithms.callbacks import Callback, training_callbacks
 from parallelcbf_core.algorithms.policies import PolicyAlgorithm
 from parallelcbf_core.data.episodes import EpisodeBuffers
 from parallelcbf_core.data.integrity import (
@@ -229,6 +230,8 @@ class DAgger:
         seed: scene s of round r rolls out with ``derive_seed(seed, "round", r, s)`` and the
             retraining runs with ``derive_seed(seed, "bc")``; the pipeline passes
             ``derive_seed(spec.seed, "dagger")``.
+        callbacks: more ``Callback``s, run after each round (``callbacks``: forensics first, the
+            round's metrics; a reason they return halts DAgger before the round is marked done).
 
     After ``learn``: ``history`` has one row per round that ran or was resumed ("dagger/round",
     "dagger/success_rate": the learner's success in that round's own rollout, before the
@@ -250,6 +253,7 @@ class DAgger:
         progress: Callable[[str, int], None] | None = None,
         safety_filter: SafetyFilter | None = None,
         seed: int = 0,
+        callbacks: Iterable[Callback] = (),
     ) -> None:
         self.policy = policy
         self.teacher = teacher
@@ -258,7 +262,8 @@ class DAgger:
         self.bc_config = bc_config
         self.work_dir = Path(work_dir)
         self.watchdogs_factory = watchdogs_factory
-        self.forensics = forensics
+        self.forensics = forensics  # the rounds' BC records into it too
+        self.callbacks = training_callbacks("dagger", forensics=forensics, callbacks=callbacks)
         self.on_shard = on_shard
         self.make_env = make_env
         self.progress = progress
@@ -362,11 +367,12 @@ class DAgger:
             **per_scene,
         }
         self.history.append(row)
-        if self.forensics is not None:
-            self.forensics.record(row, step=r, stage="dagger")
+        reason = self.callbacks.on_update(row, r)
         if bc.halted:
-            self.halted = True
-            self.halt_reason = f"DAgger round {r}: behaviour cloning halted: {bc.halt_reason}"
+            reason = f"DAgger round {r}: behaviour cloning halted: {bc.halt_reason}"
+        if reason is not None:  # a halted round writes no marker: a rerun redoes it
+            self.halted, self.halt_reason = True, reason
+            self.callbacks.on_saved(row, r)
             return False
 
         # the marker goes last: a round is done only once everything it names is durable
@@ -384,6 +390,7 @@ class DAgger:
                 ],
             },
         )
+        self.callbacks.on_saved(row, r)
         return True
 
     # -- resume -------------------------------------------------------------------------
@@ -418,6 +425,7 @@ class DAgger:
         self.policy.load_state_dict(load(policy_path).state_dict())
         self.shards.extend(shards)
         self.history.append({k: float(v) for k, v in done["history"].items()})
+        self.callbacks.on_restored(self.history[-1], r)
         return True
 
     def _check_fingerprint(self, marker: Path, found: Any, fingerprint: str) -> None:

@@ -40,7 +40,7 @@ from __future__ import annotations
 
 import math
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterable
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Self
 
@@ -48,6 +48,7 @@ import torch
 from pydantic import Field, model_validator
 from torch import Tensor
 
+from parallelcbf_core.algorithms.callbacks import Callback, training_callbacks
 from parallelcbf_core.algorithms.policies import (
     PolicyAlgorithm,
     select_state,
@@ -177,6 +178,8 @@ class KLAnchoredPPO:
             for a halted iteration, which is not saved).
         safety_filter: the filter in the rollouts' and the final evaluation's loop (default
             ``DualBarrierCBF()``; a campaign passes its spec's, ``ops.safety_spec.build_filter``).
+        callbacks: more ``Callback``s, run after the watchdogs each iteration (``callbacks``:
+            forensics, watchdogs, halt, checkpoint, progress, the sequence every trainer runs).
         seed: iteration k's env reset, action noise and minibatch order are seeded with
             ``derive_seed(seed, "iteration", k)``, the final evaluation with
             ``derive_seed(seed, "evaluation")``; the pipeline passes
@@ -213,6 +216,7 @@ class KLAnchoredPPO:
         progress: Callable[[dict[str, float]], None] | None = None,
         safety_filter: SafetyFilter | None = None,
         seed: int = 0,
+        callbacks: Iterable[Callback] = (),
     ) -> None:
         if policy is anchor or policy.network is anchor.network:
             raise ValueError("the anchor must be a separate (frozen) copy of the policy")
@@ -226,10 +230,9 @@ class KLAnchoredPPO:
         self.anchor = anchor
         self.config = config
         self.seed = seed
-        self.watchdogs = watchdogs
-        self.forensics = forensics
+        self.callbacks = training_callbacks("ppo", forensics=forensics, watchdogs=watchdogs,
+                                            progress=progress, callbacks=callbacks)
         self.make_env = make_env
-        self.progress = progress
         self.safety_filter = safety_filter
         self.network = policy.network
         self.optimizer = torch.optim.Adam(
@@ -257,18 +260,13 @@ class KLAnchoredPPO:
             for iteration in range(first, cfg.iterations):
                 metrics = self._iteration(env, iteration)
                 self.history.append(metrics)
-                if self.forensics is not None:
-                    self.forensics.record(metrics, step=iteration, stage="ppo")
-                if self.watchdogs is not None:
-                    self.watchdogs.update(metrics, iteration)
-                    if self.watchdogs.should_halt:
-                        self.halted = True
-                        self.halt_reason = self.watchdogs.halt_reason()
-                if not self.halted:
+                reason = self.callbacks.on_update(metrics, iteration)
+                if reason is not None:
+                    self.halted, self.halt_reason = True, reason
+                else:  # a halting iteration is not saved: a rerun redoes it
                     success = metrics["ppo/success_rate"]
                     self.checkpoint.save(self._state(iteration), iteration, success)
-                if self.progress is not None:
-                    self.progress(metrics)
+                self.callbacks.on_saved(metrics, iteration)
                 if self.halted:
                     break
         finally:
@@ -461,6 +459,8 @@ class KLAnchoredPPO:
         self.policy.load_state_dict(state["policy"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.history = [dict(h) for h in state["history"]]
+        for iteration, row in enumerate(self.history):  # saved iterations never halted
+            self.callbacks.on_restored(row, iteration)
         self.resumed_from = int(state["iteration"])
         return self.resumed_from + 1
 

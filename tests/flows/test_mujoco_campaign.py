@@ -58,5 +58,5 @@ def test_collect_and_train_on_the_mujoco_uav(tmp_path: Path) -> None:
         "ORDER BY seq", [trained["run_id"]]).to_pylist()
     assert [e["scene"] for e in evaluations] == ["open", "single", "multi"]
     assert all(e["collision"] == 0 and e["out_of_arena"] == 0 for e in evaluations[:2])
-    report = json.loads(Path(trained["stages"]["stage0"]["report_path"]).read_text())
+    report = json.loads(Path(trained["stages"]["stage0"].report_path).read_text())
     assert {row["scene"] for row in report["scenes"]} == {"open", "single", "multi"}

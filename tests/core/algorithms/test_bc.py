@@ -301,3 +301,31 @@ def test_bad_configs_and_mismatched_shards_are_refused(
         BehaviorCloning(make_policy(), BCConfig(epochs=1), tmp_path).learn(
             [tmp_path / "missing.parquet"]
         )
+
+
+def test_a_user_callback_halts_bc_and_a_rerun_stays_halted(
+    shards: list[Path], tmp_path: Path
+) -> None:
+    """The callbacks' sequence in BC: a halting epoch is checkpointed (BC's own rule), so the
+    stage run again resumes halted and trains nothing."""
+    from parallelcbf_core.algorithms.callbacks import Callback
+
+    class StopAtTwo(Callback):
+        def __init__(self) -> None:
+            self.restored: list[int] = []
+
+        def on_update(self, metrics: object, step: int) -> str | None:
+            return "enough" if step == 2 else None
+
+        def on_restored(self, metrics: object, step: int) -> str | None:
+            self.restored.append(step)
+            return None
+
+    bc = BehaviorCloning(make_policy(), BCConfig(epochs=5, batch_size=128), tmp_path,
+                         callbacks=[StopAtTwo()]).learn(shards[:1])
+    assert bc.halted and bc.halt_reason == "enough" and bc.epochs_run == 2
+    assert AtomicCheckpoint(tmp_path).last.step == 2  # type: ignore[union-attr]
+    user = StopAtTwo()
+    again = BehaviorCloning(make_policy(), BCConfig(epochs=5, batch_size=128), tmp_path,
+                            callbacks=[user]).learn(shards[:1])
+    assert again.halted and again.epochs_run == 2 and user.restored == [1, 2]

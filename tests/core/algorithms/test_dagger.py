@@ -336,6 +336,22 @@ def test_bc_halt_halts_dagger(base: tuple[list[str], dict[str, Any]], tmp_path: 
     assert dagger.metrics()["dagger/halted"] == 1.0 and dagger.metrics()["dagger/rounds"] == 0.0
 
 
+def test_a_user_callback_halts_dagger_before_the_round_is_marked_done(
+    base: tuple[list[str], dict[str, Any]], tmp_path: Path
+) -> None:
+    from parallelcbf_core.algorithms.callbacks import Callback
+
+    class StopAtZero(Callback):
+        def on_update(self, metrics: object, step: int) -> str | None:
+            return "the user stopped DAgger" if step == 0 else None
+
+    config = DAggerConfig(rounds=2, num_envs=6, epochs_per_round=1, scenes={"open": 1.0})
+    dagger = DAgger(_poor_policy(base), ScriptedTeacher(), config, BC, tmp_path,
+                    callbacks=[StopAtZero()]).learn(base[0])
+    assert dagger.halted and dagger.halt_reason == "the user stopped DAgger"
+    assert len(dagger.history) == 1 and not (tmp_path / "round-000" / DONE_NAME).exists()
+
+
 @pytest.mark.slow
 def test_dagger_improves_a_poorly_trained_policy(
     base: tuple[list[str], dict[str, Any]], tmp_path: Path
