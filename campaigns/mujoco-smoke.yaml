@@ -6,6 +6,12 @@ description: 'Smoke-size campaign on the MuJoCo UAV (D = 3): collection, audit, 
   with the unchanged DualBarrierCBF.'
 environment:
   name: mujoco_uav
+  # the spawn sampler (parallelcbf_core.envs.scenes.SpawnSettings); the arena, the obstacle
+  # slots and the drone's radius are the MJCF model's
+  scene:
+    static_radius: [0.2, 0.45]
+    moving_radius: [0.15, 0.3]
+    moving_speed: [0.2, 0.6]
 safety:
   filter: DualBarrierCBF
   gamma: 0.25

@@ -42,18 +42,13 @@ def _pair(value: Any) -> Any:
 Range = Annotated[tuple[float, float], BeforeValidator(_pair)]
 
 
-class SceneConfig(Settings):
-    """Geometry and speeds shared by the scenes of one environment family: a campaign spec's
-    ``environment.scene`` (lengths in metres, speeds in m/s, radii physical)."""
+class SpawnSettings(Settings):
+    """How a scene's obstacles, start and goal are drawn (lengths in metres, speeds in m/s,
+    radii physical): the part of ``SceneConfig`` every simulator takes from its spec (the
+    quadrotor's ``environment.scene``; its plane, arena, slots and radius are its model's)."""
 
-    dim: int = Field(default=2, ge=2, le=3, description="spatial dimension D")
-    arena_half_width: float = Field(default=3.0, gt=0, le=1e3,
-                                    description="the arena is [-w, w]^D")
     spawn_half_width: float = Field(default=2.4, gt=0, le=1e3,
                                     description="starts and goals lie in [-s, s]^D")
-    robot_radius: float = Field(default=0.1, gt=0, le=1e2, description="the robot's radius")
-    max_obstacles: int = Field(default=6, ge=1, le=64,
-                               description="obstacle slots per env (sets the observation size)")
     min_goal_distance: float = Field(default=2.0, ge=0, le=1e3,
                                      description="least start-to-goal distance")
     static_radius: Range = Field(default=(0.2, 0.45), description="static obstacles' radii")
@@ -70,11 +65,27 @@ class SceneConfig(Settings):
                                                 "the start")
 
     @model_validator(mode="after")
-    def _check(self) -> SceneConfig:
+    def _ranges(self) -> SpawnSettings:
         for name in ("static_radius", "moving_radius", "moving_speed", "fast_moving_speed"):
             low, high = getattr(self, name)
             if not 0 <= low <= high:
                 raise ValueError(f"{name}: expected 0 <= low <= high, got {(low, high)}")
+        return self
+
+
+class SceneConfig(SpawnSettings):
+    """Geometry and speeds shared by the scenes of one environment family: Toy2D's
+    ``environment.scene`` (``SpawnSettings`` and the arena, the slots and the robot)."""
+
+    dim: int = Field(default=2, ge=2, le=3, description="spatial dimension D")
+    arena_half_width: float = Field(default=3.0, gt=0, le=1e3,
+                                    description="the arena is [-w, w]^D")
+    robot_radius: float = Field(default=0.1, gt=0, le=1e2, description="the robot's radius")
+    max_obstacles: int = Field(default=6, ge=1, le=64,
+                               description="obstacle slots per env (sets the observation size)")
+
+    @model_validator(mode="after")
+    def _fits(self) -> SceneConfig:
         if self.spawn_half_width + self.robot_radius > self.arena_half_width:
             raise ValueError(f"spawn_half_width {self.spawn_half_width} + robot_radius "
                              f"{self.robot_radius} must fit in arena_half_width "

@@ -8,15 +8,17 @@ campaign spec commits (``environment``). One model per simulator, chosen by ``na
 
     environment:
       name: mujoco_uav
+      scene: {moving_speed: [0.2, 0.6], static_radius: [0.2, 0.45]}
       perception_noise: 0.0
 
 Every scene parameter of Toy2D (arena, radii, obstacle counts and speeds, clearances) is
-``SceneConfig``'s, and the env takes it as it is. The quadrotor's geometry is its MJCF model's
-(arena, pillars, the drone's radius); its scene takes ``SceneConfig``'s defaults for the
-obstacle radii and speeds. ``dt``, ``episode_steps`` and ``accel_limit`` are fixed by each
-simulator in this version: the spec still writes them out, so the committed hash covers the
-values that ran, and a spec that asks for other values is refused with the field named rather
-than silently run at the simulator's own.
+``SceneConfig``'s, and the env takes it as it is. The quadrotor's scene is ``SpawnSettings``
+(the obstacles' radii and speeds, clearances, the spawn box: ``SceneConfig``'s own fields); its
+plane, arena, obstacle slots and the drone's radius are its MJCF model's. ``dt``,
+``episode_steps`` and ``accel_limit`` are fixed by each simulator in this version: the spec
+still writes them out, so the committed hash covers the values that ran, and a spec that asks
+for other values is refused with the field named rather than silently run at the simulator's
+own.
 
 ``environment_section`` validates a section's plain form (a task's input that crossed a process
 boundary); ``envs.factory.environment`` turns a section into the factory every stage uses.
@@ -29,7 +31,7 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, Field, TypeAdapter, ValidationError, model_validator
 
-from parallelcbf_core.envs.scenes import SceneConfig
+from parallelcbf_core.envs.scenes import SceneConfig, SpawnSettings
 from parallelcbf_core.settings import Settings
 
 #: the simulators' fixed constants (``dt`` seconds, ``episode_steps``, ``accel_limit`` m/s^2):
@@ -77,10 +79,27 @@ class Toy2DSettings(_Environment):
         return {**super().env_kwargs(), "config": self.scene}
 
 
+#: the quadrotor's arena half-width (its MJCF walls, ``mujoco_uav.world.ARENA_HALF_WIDTH``)
+UAV_ARENA_HALF_WIDTH = 3.0
+
+
 class UAVSettings(_Environment):
-    """``environment`` for ``MuJoCoUAVVecEnv`` (the geometry is the MJCF model's)."""
+    """``environment`` for ``MuJoCoUAVVecEnv``: its obstacle and spawn settings (the sampling
+    plane, the arena, the slots and the drone's radius are the MJCF model's)."""
 
     name: Literal["mujoco_uav"] = Field(description="the simulator")
+    scene: SpawnSettings = Field(default=SpawnSettings(),
+                                 description="the spawn sampler's settings")
+
+    @model_validator(mode="after")
+    def _scene(self) -> UAVSettings:
+        if self.scene.spawn_half_width >= UAV_ARENA_HALF_WIDTH:
+            raise ValueError(f"scene.spawn_half_width {self.scene.spawn_half_width} must lie "
+                             f"inside the arena (half-width {UAV_ARENA_HALF_WIDTH})")
+        return self
+
+    def env_kwargs(self) -> dict[str, Any]:
+        return {**super().env_kwargs(), "scene_settings": self.scene.model_dump()}
 
 
 #: a validated ``environment`` section

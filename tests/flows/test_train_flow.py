@@ -199,6 +199,16 @@ def test_a_spec_edited_after_collection_is_refused_naming_each_field(
                        r"environment\.scene\.robot_radius: 0\.1 -> 0\.12; "
                        r"safety\.gamma: 0\.25 -> 0\.3;"):
         train_flow(str(spec), runs_dir=str(runs))
+    # `run train` says so in one line and exits 1 (a check failed), not 2
+    from typer.testing import CliRunner
+
+    from flows.cli import app
+
+    result = CliRunner().invoke(app, ["run", "train", "--campaign", str(spec),
+                                      "--runs-dir", str(runs)])
+    assert result.exit_code == 1, result.stderr
+    message = " ".join(result.stderr.split())
+    assert message.startswith("refused:") and "safety.gamma: 0.25 -> 0.3" in message
 
 
 def test_unreachable_bc_criterion_halts_at_the_bc_gate(train: Any) -> None:

@@ -20,6 +20,7 @@ obstacle (``COLLISION``), with the floor, walls or ceiling (``OUT_OF_ARENA``), o
 
 from __future__ import annotations
 
+from collections.abc import Mapping
 from typing import Any
 
 from torch import Tensor
@@ -61,6 +62,9 @@ class MuJoCoUAVVecEnv(_GroundTruth, WorldVecEnv):
             the observation and ``safety_state()`` (``envs.perception``); 0: exact.
         perception_noise_velocity: std (m/s) of the noise on moving spheres' velocities;
             None: the same number as ``perception_noise``.
+        scene_settings: ``SceneConfig`` fields for the spawn sampler (obstacle radii and
+            speeds, clearances, spawn box: ``envs.scenes.SpawnSettings``); the plane, the
+            arena, the slots and the drone's radius are the MJCF model's.
 
     ``step`` takes the commanded acceleration (N, 3) in ``[-1, 1]^3`` m/s^2 and returns torch
     tensors; besides ``WorldVecEnv``'s, ``info["contacts"]`` holds the step's contact flags per
@@ -77,10 +81,12 @@ class MuJoCoUAVVecEnv(_GroundTruth, WorldVecEnv):
         nthread: int | None = None,
         perception_noise: float = 0.0,
         perception_noise_velocity: float | None = None,
+        scene_settings: Mapping[str, Any] | None = None,
     ):
         world = UAVWorld(num_envs, scene=scene, seed=seed, nthread=nthread,
                          perception_noise=perception_noise,
-                         perception_noise_velocity=perception_noise_velocity)
+                         perception_noise_velocity=perception_noise_velocity,
+                         scene_settings=scene_settings)
         super().__init__(world, scene, accel_limit=ACCEL_LIMIT, max_episode_steps=MAX_STEPS)
 
     def step_info(self) -> dict[str, Any]:

@@ -40,6 +40,7 @@ import secrets
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import mujoco
 import mujoco.batch
@@ -152,6 +153,7 @@ class UAVWorld:
         nthread: int | None = None,
         perception_noise: float = 0.0,
         perception_noise_velocity: float | None = None,
+        scene_settings: Mapping[str, Any] | None = None,
     ):
         if not isinstance(num_envs, int) or isinstance(num_envs, bool) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
@@ -174,10 +176,14 @@ class UAVWorld:
         self.params = QuadrotorParams.from_model(self.model)
         self.controller = TrackingController(self.params)
         self.robot_radius = bounding_radius(self.model)
-        #: the 2-D sampler's robot radius carries the margin, so spawns are certified for it
+        #: the 2-D sampler's robot radius carries the margin, so spawns are certified for it;
+        #: the model fixes the plane, the arena, the slots and the radius, ``scene_settings``
+        #: (``envs.scenes.SpawnSettings``'s fields) the rest
         self.scene_config = SceneConfig(
+            **dict(scene_settings or {}),
             dim=2,
             arena_half_width=ARENA_HALF_WIDTH,
+            max_obstacles=NUM_SLOTS,
             robot_radius=self.robot_radius + TRACKING_MARGIN,
         )
         threads = min(nthread or available_threads(), n)
