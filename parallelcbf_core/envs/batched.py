@@ -131,6 +131,13 @@ class WorldSafety(SafetyAPI):
     def hard_constraint_violations(self) -> ConstraintViolations:
         return self.world.last_violations
 
+    def certify_spawns_for(self, dodge_steps: int) -> None:
+        """Certify every later spawn with moving obstacles for a backup library of
+        ``dodge_steps`` (the filter's in the loop: ``SafetyWrapper`` calls this when it
+        wraps the env, so the spawn certificate is the one the filter's gate verifies)."""
+        if hasattr(self.world, "spawn_dodge_steps"):
+            self.world.spawn_dodge_steps = int(dodge_steps)
+
 
 class WorldVecEnv(WorldSafety, SafeVectorEnv):
     """N episodes of a world stepped as one batch, with same-step autoreset.

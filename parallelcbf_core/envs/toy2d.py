@@ -46,6 +46,7 @@ from parallelcbf_core.envs.scenes import (
     sample_scene_ids,
     scene_weights,
 )
+from parallelcbf_core.safety.backup import DODGE_STEPS
 from parallelcbf_core.types import ConstraintViolations, SafetyState
 
 DT = 0.05
@@ -231,6 +232,8 @@ class Toy2DWorld:
         self._derived_of: tuple[Tensor, Tensor, tuple[int, int]] | None = None
         #: spawns whose moving obstacles were removed after SPAWN_TRIES uncertified draws
         self.spawns_without_moving = 0
+        #: the backup library spawns are certified for (``certify_spawns_for``: the filter's)
+        self.spawn_dodge_steps = DODGE_STEPS
         self.set_compiled(compile)
 
     def set_compiled(self, enabled: bool) -> None:
@@ -314,7 +317,7 @@ class Toy2DWorld:
                 obstacle_low=self._derived[1][rows], obstacle_high=self._derived[2][rows],
                 horizon=torch.full((rows.numel(),), MAX_STEPS, dtype=torch.int64,
                                    device=self.device))
-            ok[has] = certify(sub)
+            ok[has] = certify(sub, dodge_steps=self.spawn_dodge_steps)
         return ok
 
     def advance(self, action: Tensor) -> tuple[Tensor, Tensor]:

@@ -32,6 +32,11 @@ class SafetyWrapper(SafetyAPI):
     def _attach(self, safety_filter: SafetyFilter) -> None:
         self.safety_filter = safety_filter
         self._obs = None
+        # the env certifies its spawns for this filter's backup library, not a default one
+        dodge_steps = getattr(getattr(safety_filter, "settings", None), "dodge_steps", None)
+        certify_for = getattr(self.env.unwrapped, "certify_spawns_for", None)
+        if isinstance(dodge_steps, int) and callable(certify_for):
+            certify_for(dodge_steps)
         self._counters = {
             "filter_calls": 0.0,
             "interventions": 0.0,

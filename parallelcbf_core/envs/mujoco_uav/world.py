@@ -67,6 +67,7 @@ from parallelcbf_core.envs.scenes import (
     sample_scene_ids,
     scene_weights,
 )
+from parallelcbf_core.safety.backup import DODGE_STEPS
 from parallelcbf_core.types import ConstraintViolations, SafetyState
 
 MODEL_PATH = Path(__file__).resolve().parent / "assets" / "uav.xml"
@@ -214,6 +215,8 @@ class UAVWorld:
         self.counts = new_counts()
         #: spawns whose moving spheres were removed after SPAWN_TRIES uncertified draws
         self.spawns_without_moving = 0
+        #: the backup library spawns are certified for (``certify_spawns_for``: the filter's)
+        self.spawn_dodge_steps = DODGE_STEPS
         self.contact_counts = {"obstacle": 0, "floor": 0, "walls": 0}
         self.h_hard_min = float("inf")
         self.clearance_min = float("inf")
@@ -322,7 +325,8 @@ class UAVWorld:
                 arena_high=state.arena_high, accel_limit=state.accel_limit, dt=state.dt,
                 obstacle_low=low[rows], obstacle_high=high[rows],
                 obstacle_planar=self.is_pillar[rows],
-                horizon=torch.full((rows.numel(),), MAX_STEPS, dtype=torch.int64)))
+                horizon=torch.full((rows.numel(),), MAX_STEPS, dtype=torch.int64)),
+                dodge_steps=self.spawn_dodge_steps)
         return ok
 
     def _place(self, sims: np.ndarray) -> None:

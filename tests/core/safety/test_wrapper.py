@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from typing import Any
+
 import numpy as np
 import pytest
 import torch
@@ -73,3 +75,29 @@ def test_wrapper_rejects_an_env_without_safety_state() -> None:
         SafetyWrapper(gymnasium.make("CartPole-v1"), DualBarrierCBF())
     with pytest.raises(TypeError, match="SafetyFilter"):
         SafetyWrapper(Toy2DAvoidanceVecEnv(2), object())  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("simulator", ["toy2d", "mujoco_uav"])
+def test_spawns_are_certified_for_the_filter_in_the_loop(
+    simulator: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The env's spawn certificate uses the wrapped filter's backup library (its
+    ``dodge_steps``), not a default one: the filter's gate verifies that same certificate."""
+    from parallelcbf_core.envs.factory import environment
+    from parallelcbf_core.safety import backup
+
+    used: list[int] = []
+    original = backup.certify
+
+    def spy(state: Any, dodge_steps: int = backup.DODGE_STEPS, **kwargs: Any) -> Any:
+        used.append(dodge_steps)
+        return original(state, dodge_steps=dodge_steps, **kwargs)
+
+    monkeypatch.setattr(backup, "certify", spy)
+    env = environment(simulator).make(16, "dynamic", 0)
+    env.reset(seed=0)
+    assert set(used) == {backup.DODGE_STEPS}  # unwrapped: the default library
+    used.clear()
+    wrapped = SafetyWrapper(env, DualBarrierCBF(dodge_steps=7))
+    wrapped.reset(seed=1)
+    assert used and set(used) == {7}
