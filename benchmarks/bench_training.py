@@ -50,7 +50,12 @@ PAPER_ROWS = 4.1e6
 
 
 def sizes(spec: PreRegistration, backbone: str) -> dict[str, Any]:
-    data = spec.policy.model_copy(update={"backbone": backbone}).network_config()
+    """The spec's network with ``backbone``; a GRU has one layer, as the paper's (the spec's
+    ``num_layers`` is its Transformer's when the campaign's own backbone is not the GRU)."""
+    update: dict[str, Any] = {"backbone": backbone}
+    if backbone == "gru":
+        update["num_layers"] = 1
+    data = spec.policy.model_copy(update=update).model_dump()
     return {"obs_dim": 42, "action_dim": 2, "accel_limit": 1.0, **data}
 
 

@@ -34,10 +34,9 @@ policy:
   backbone: mlp
   hidden_sizes: [128, 128]
   hidden_size: 64
-  gru_layers: 1
   d_model: 64
   num_heads: 4
-  transformer_layers: 2
+  num_layers: 2
   context: 16
   init_log_std: -1.0
 stages:

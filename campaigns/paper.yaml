@@ -28,10 +28,9 @@ policy:
   backbone: gru
   hidden_sizes: [256, 256]
   hidden_size: 128
-  gru_layers: 1
   d_model: 256
   num_heads: 8
-  transformer_layers: 4
+  num_layers: 1   # the paper's GRU; its Transformer: backbone transformer, num_layers 4
   context: 64
   init_log_std: -1.0
 stages:

@@ -50,10 +50,9 @@ policy:
   hidden_sizes: [128, 128]
   # used when the backbone is switched to gru or transformer (a spec change only)
   hidden_size: 64
-  gru_layers: 1
   d_model: 64
   num_heads: 4
-  transformer_layers: 2
+  num_layers: 2             # GRU layers / Transformer layers
   context: 16
   init_log_std: -1.0
 stages:

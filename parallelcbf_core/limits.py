@@ -6,7 +6,7 @@ import itertools
 
 #: The most weights a policy network may have (about 400 MB in float32 for the actor and the
 #: critic each): a config asking for more is refused before anything is allocated, whether it
-#: comes from a campaign spec (``ops.prereg.PolicySpec``) or from a saved file
+#: comes from a campaign spec (``policies.NetworkSettings``) or from a saved file
 #: (``algorithms.policies.PolicyConfig``).
 MAX_PARAMETERS = 10**8
 

@@ -134,7 +134,7 @@ def make_policy(spec: PreRegistration) -> PolicyAlgorithm:
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(derive_seed(spec.seed, "policy"))
         return PolicyAlgorithm(obs_dim=env.obs_dim, action_dim=env.dim,
-                               accel_limit=env.accel_limit, **spec.policy.network_config())
+                               accel_limit=env.accel_limit, **spec.policy.model_dump())
 
 
 def _load_policy(path: str) -> PolicyAlgorithm:

@@ -35,84 +35,89 @@ from __future__ import annotations
 
 import itertools
 import math
-from dataclasses import asdict, dataclass
-from typing import Any, NamedTuple, Self
+from typing import Annotated, Any, Literal, NamedTuple, Self
 
 import torch
+from pydantic import BeforeValidator, Field, ValidationError, model_validator
 from torch import Tensor, nn
 
 from parallelcbf_core.algorithms.base import Algorithm
 from parallelcbf_core.limits import MAX_PARAMETERS, parameter_estimate
+from parallelcbf_core.settings import MAX_LAYERS, MAX_STEPS, MAX_WIDTH, Settings, settings_error
 
 BACKBONES = ("mlp", "gru", "transformer")
 
 
-@dataclass(frozen=True)
-class PolicyConfig:
-    """Sizes of a policy network (plain data: the saved file's config)."""
+def _widths(value: Any) -> Any:
+    """YAML, JSON and saved configs give a list where the tuple of widths belongs."""
+    return tuple(value) if isinstance(value, list) else value
 
-    #: observation size (42 for Toy2D)
-    obs_dim: int
-    #: action size (2 for Toy2D, 3 for the UAV)
-    action_dim: int
-    #: actuator box |a_i| <= accel_limit; the mean is accel_limit * tanh(.)
-    accel_limit: float = 1.0
-    #: one of BACKBONES: "mlp", "gru", "transformer"
-    backbone: str = "mlp"
-    #: widths of the MLP trunk (Linear + Tanh each); empty = linear policy
-    hidden_sizes: tuple[int, ...] = (128, 128)
-    #: GRU hidden size
-    hidden_size: int = 128
-    #: GRU layers / Transformer layers
-    num_layers: int = 1
-    #: Transformer width (the feed-forward width is 4 * d_model)
-    d_model: int = 64
-    #: Transformer attention heads (must divide d_model)
-    num_heads: int = 4
-    #: Transformer attention window; the BPTT window for the GRU; ignored by the MLP
-    context: int = 16
-    #: initial value of every entry of the learned log standard deviation
-    init_log_std: float = -1.0
 
-    def __post_init__(self) -> None:
-        # saved configs round-trip through plain data, where tuples may come back as lists
-        object.__setattr__(self, "hidden_sizes", tuple(int(h) for h in self.hidden_sizes))
-        if self.backbone not in BACKBONES:
-            raise ValueError(f"unknown backbone {self.backbone!r}; choose one of {BACKBONES}")
-        sizes = {
-            "obs_dim": self.obs_dim,
-            "action_dim": self.action_dim,
-            "hidden_size": self.hidden_size,
-            "num_layers": self.num_layers,
-            "d_model": self.d_model,
-            "num_heads": self.num_heads,
-            "context": self.context,
-        }
-        for name, value in sizes.items():
-            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
-                raise ValueError(f"{name} must be a positive integer, got {value!r}")
+class NetworkSettings(Settings):
+    """The policy network's settings: a campaign spec's ``policy`` section (swapping the
+    backbone is a spec change only) and, with the env's sizes, ``PolicyConfig``."""
+
+    backbone: Literal["mlp", "gru", "transformer"] = Field(
+        default="mlp", description="one of BACKBONES")
+    hidden_sizes: Annotated[tuple[int, ...], BeforeValidator(_widths)] = Field(
+        default=(128, 128), description="widths of the MLP trunk (Linear + Tanh each); "
+                                        "empty: a linear policy")
+    hidden_size: int = Field(default=128, gt=0, le=MAX_WIDTH, description="GRU hidden size")
+    num_layers: int = Field(default=1, gt=0, le=MAX_LAYERS,
+                            description="GRU layers / Transformer layers")
+    d_model: int = Field(default=64, gt=0, le=MAX_WIDTH,
+                         description="Transformer width (the feed-forward width is 4 d_model)")
+    num_heads: int = Field(default=4, gt=0, le=MAX_WIDTH,
+                           description="Transformer attention heads (must divide d_model)")
+    context: int = Field(default=16, gt=0, le=MAX_STEPS,
+                         description="Transformer attention window; the GRU's BPTT window; "
+                                     "ignored by the MLP")
+    init_log_std: float = Field(default=-1.0, description="initial log std of the Gaussian")
+
+    def _io_width(self) -> int:
+        return 0
+
+    @model_validator(mode="after")
+    def _check_sizes(self) -> Self:
         if any(h < 1 for h in self.hidden_sizes):
             raise ValueError(f"hidden_sizes must all be positive, got {list(self.hidden_sizes)}")
-        if not (math.isfinite(self.accel_limit) and self.accel_limit > 0):
-            raise ValueError(f"accel_limit must be positive and finite, got {self.accel_limit}")
-        if not math.isfinite(self.init_log_std):
-            raise ValueError(f"init_log_std must be finite, got {self.init_log_std}")
+        if len(self.hidden_sizes) > MAX_LAYERS or max(self.hidden_sizes, default=0) > MAX_WIDTH:
+            raise ValueError(f"hidden_sizes: at most {MAX_LAYERS} layers of at most "
+                             f"{MAX_WIDTH} units")
         if self.d_model % self.num_heads:
             raise ValueError(
-                f"d_model ({self.d_model}) must be divisible by num_heads ({self.num_heads})"
-            )
-        weights = parameter_estimate(self.backbone, self.hidden_sizes, self.hidden_size,
-                                     self.num_layers, self.d_model,
-                                     self.obs_dim + self.action_dim)
+                f"d_model ({self.d_model}) must be divisible by num_heads ({self.num_heads})")
+        weights = self.parameter_estimate()
         if weights > MAX_PARAMETERS:
-            raise ValueError(f"a {self.backbone} policy of about {weights:.3g} weights is more "
-                             f"than {MAX_PARAMETERS:.0e}: shrink its widths or layers")
+            raise ValueError(f"a {self.backbone} policy of about {weights:.3g} weights "
+                             f"(parameters) is more than {MAX_PARAMETERS:.0e}: shrink its "
+                             "widths or layers")
+        return self
+
+    def parameter_estimate(self) -> int:
+        """The weight count of the backbone's layers (``limits.parameter_estimate``): what the
+        settings ask memory for, bounded before anything is allocated."""
+        return parameter_estimate(self.backbone, self.hidden_sizes, self.hidden_size,
+                                  self.num_layers, self.d_model, self._io_width())
+
+
+class PolicyConfig(NetworkSettings):
+    """Sizes of a policy network: ``NetworkSettings`` and the env's (plain data: the saved
+    file's config)."""
+
+    obs_dim: int = Field(gt=0, le=MAX_WIDTH, description="observation size (42 for Toy2D)")
+    action_dim: int = Field(gt=0, le=MAX_WIDTH,
+                            description="action size (2 for Toy2D, 3 for the UAV)")
+    accel_limit: float = Field(default=1.0, gt=0,
+                               description="actuator box |a_i| <= accel_limit; the mean is "
+                                           "accel_limit * tanh(.)")
+
+    def _io_width(self) -> int:
+        return self.obs_dim + self.action_dim
 
     def to_dict(self) -> dict[str, Any]:
         """Plain data (lists, not tuples) for ``Algorithm.config``."""
-        data = asdict(self)
-        data["hidden_sizes"] = list(self.hidden_sizes)
-        return data
+        return self.model_dump(mode="json")
 
 
 class PolicyState(NamedTuple):
@@ -441,7 +446,10 @@ class PolicyAlgorithm(Algorithm):
     algorithm_name = "policy"
 
     def __init__(self, **config_fields: Any) -> None:
-        self.settings = PolicyConfig(**config_fields)
+        try:
+            self.settings = PolicyConfig(**config_fields)
+        except ValidationError as err:
+            raise settings_error(PolicyConfig, err) from None
         self.network = PolicyNetwork(self.settings)
 
     @staticmethod

@@ -26,22 +26,20 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_valida
 from parallelcbf_core.algorithms.bc import BCConfig
 from parallelcbf_core.algorithms.critic import CriticConfig
 from parallelcbf_core.algorithms.dagger import DAggerConfig
+from parallelcbf_core.algorithms.policies import NetworkSettings
 from parallelcbf_core.algorithms.ppo import PPOConfig
 from parallelcbf_core.data.integrity import atomic_write_text, canonical_json, sha256_bytes
 from parallelcbf_core.envs.scenes import SCENES
 from parallelcbf_core.envs.settings import ENVIRONMENTS, EnvironmentSpec
 from parallelcbf_core.evaluation import Stage0Config
-from parallelcbf_core.limits import MAX_PARAMETERS, parameter_estimate
 from parallelcbf_core.ops.safety_spec import SafetySpec, describe_error
 from parallelcbf_core.settings import (
     MAX_ATTEMPTS,
     MAX_EPISODES,
     MAX_EPOCHS,
-    MAX_LAYERS,
     MAX_SEED,
     MAX_SHARD_ATTEMPTS,
     MAX_STEPS,
-    MAX_WIDTH,
     Settings,
 )
 
@@ -149,61 +147,6 @@ class AuditThresholds(_Section):
     max_length_outlier_fraction: float = Field(
         default=0.01, ge=0, le=1, description="fraction of outlier episodes tolerated"
     )
-
-
-class PolicySpec(_Section):
-    """The policy network. Swapping the backbone is a spec change only."""
-
-    backbone: Literal["mlp", "gru", "transformer"] = Field(default="mlp", description="backbone")
-    hidden_sizes: list[int] = Field(default=[128, 128], description="MLP trunk widths")
-    hidden_size: int = Field(default=128, gt=0, le=MAX_WIDTH, description="GRU hidden size")
-    gru_layers: int = Field(default=1, gt=0, le=MAX_LAYERS, description="GRU layers")
-    transformer_layers: int = Field(
-        default=2, gt=0, le=MAX_LAYERS, description="Transformer layers"
-    )
-    d_model: int = Field(default=64, gt=0, le=MAX_WIDTH, description="Transformer width")
-    num_heads: int = Field(default=4, gt=0, le=MAX_WIDTH, description="Transformer attention heads")
-    context: int = Field(
-        default=16, gt=0, le=MAX_STEPS, description="Transformer attention window; GRU BPTT window"
-    )
-    init_log_std: float = Field(default=-1.0, description="initial log std of the Gaussian")
-
-    @model_validator(mode="after")
-    def _check(self) -> PolicySpec:
-        if any(h <= 0 for h in self.hidden_sizes) or not self.hidden_sizes:
-            raise ValueError("hidden_sizes must be a non-empty list of positive widths")
-        if len(self.hidden_sizes) > MAX_LAYERS or max(self.hidden_sizes) > MAX_WIDTH:
-            raise ValueError(f"hidden_sizes: at most {MAX_LAYERS} layers of at most "
-                             f"{MAX_WIDTH} units")
-        if self.parameter_estimate() > MAX_PARAMETERS:
-            raise ValueError(f"the {self.backbone} network would have about "
-                             f"{self.parameter_estimate():.3g} parameters, more than "
-                             f"{MAX_PARAMETERS:.0e}: shrink its widths or layers")
-        if self.d_model % self.num_heads:
-            raise ValueError(f"d_model {self.d_model} must be divisible by num_heads "
-                             f"{self.num_heads}")
-        return self
-
-    def parameter_estimate(self) -> int:
-        """The weight count of the backbone's hidden layers (``policies.parameter_estimate``;
-        the input and output layers, a few dozen units wide, add little)."""
-        layers = self.gru_layers if self.backbone == "gru" else self.transformer_layers
-        return parameter_estimate(self.backbone, self.hidden_sizes, self.hidden_size, layers,
-                                  self.d_model)
-
-    def network_config(self) -> dict[str, Any]:
-        """The ``PolicyConfig`` fields this spec sets (obs/action dims come from the env)."""
-        layers = self.gru_layers if self.backbone == "gru" else self.transformer_layers
-        return {
-            "backbone": self.backbone,
-            "hidden_sizes": list(self.hidden_sizes),
-            "hidden_size": self.hidden_size,
-            "num_layers": layers,
-            "d_model": self.d_model,
-            "num_heads": self.num_heads,
-            "context": 1 if self.backbone == "mlp" else self.context,
-            "init_log_std": self.init_log_std,
-        }
 
 
 class BCGates(_Section):
@@ -432,6 +375,10 @@ def old_layout(data: Mapping[str, Any]) -> str:
             moves.append(f"{stage} -> stages.{stage} (its {fields} -> gates.{stage})")
     if "audit" in data:
         moves.append("audit -> gates.audit")
+    policy = data.get("policy")
+    if isinstance(policy, Mapping) and ({"gru_layers", "transformer_layers"} & set(policy)):
+        moves.append("policy.gru_layers / policy.transformer_layers -> policy.num_layers (the "
+                     "backbone's)")
     if isinstance(data.get("stage0"), Mapping) and "seed_offset" in data["stage0"]:
         moves.append("stage0.seed_offset removed (Stage-0's seeds derive from seed)")
     return "; ".join(moves)
@@ -440,8 +387,9 @@ def old_layout(data: Mapping[str, Any]) -> str:
 def migrate_layout(data: Mapping[str, Any]) -> dict[str, Any]:
     """A spec in the layout before #21 rewritten in the current one, values unchanged (the
     stages' settings to ``stages``, their thresholds and ``audit`` to ``gates``, the
-    environment's name to ``environment.name``; ``stage0.seed_offset`` is dropped). A spec in
-    the current layout comes back as it is."""
+    environment's name to ``environment.name``, the backbone's layer count to
+    ``policy.num_layers``; ``stage0.seed_offset`` is dropped). A spec in the current layout
+    comes back as it is."""
     if not old_layout(data):
         return dict(data)
     order = ("name", "seed", "description", "environment", "safety", "curriculum",
@@ -460,6 +408,13 @@ def migrate_layout(data: Mapping[str, Any]) -> dict[str, Any]:
         stages[stage] = {k: v for k, v in section.items()
                          if k not in fields and k != "seed_offset"}
     rest = {k: v for k, v in data.items() if k not in (*_OLD_SECTIONS, "environment")}
+    policy = rest.get("policy")
+    if isinstance(policy, Mapping) and ({"gru_layers", "transformer_layers"} & set(policy)):
+        layers = policy.get("gru_layers" if policy.get("backbone") == "gru"
+                            else "transformer_layers")
+        rest["policy"] = {**{k: v for k, v in policy.items()
+                             if k not in ("gru_layers", "transformer_layers")},
+                          **({"num_layers": layers} if layers is not None else {})}
     out = {**rest, "environment": {"name": env} if isinstance(env, str) else env,
            "stages": stages, "gates": gates}
     return {k: out[k] for k in sorted(out, key=lambda k: order.index(k) if k in order else -1)}
@@ -491,7 +446,7 @@ class PreRegistration(_Section):
     safety: SafetySpec
     curriculum: Curriculum
     predicted_yield: YieldPrediction
-    policy: PolicySpec = PolicySpec()
+    policy: NetworkSettings = NetworkSettings()
     stages: Stages
     gates: Gates
 

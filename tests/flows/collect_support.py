@@ -49,7 +49,7 @@ def training_spec(path: Path, name: str = "tiny-train", **overrides: Any) -> Pat
     data["name"] = name
     data["curriculum"].update(total_attempts=120, shard_attempts=60)
     data["policy"].update(hidden_sizes=[32, 32], hidden_size=16, d_model=16, num_heads=2,
-                          transformer_layers=1, context=8)
+                          num_layers=1, context=8)
     stages, gates = data["stages"], data["gates"]
     stages["bc"].update(epochs=2, batch_size=128)
     stages["dagger"].update(rounds=1, num_envs=16, epochs_per_round=1)

@@ -301,18 +301,21 @@ def test_paper_parameter_counts() -> None:
 @pytest.mark.parametrize(
     ("fields", "match"),
     [
-        ({"backbone": "lstm"}, r"unknown backbone 'lstm'.*mlp.*gru.*transformer"),
+        ({"backbone": "lstm"}, r"PolicyConfig.backbone: Input should be 'mlp', 'gru' or "
+                               r"'transformer'"),
         ({"backbone": "transformer", "d_model": 30, "num_heads": 4}, "divisible by num_heads"),
-        ({"hidden_size": 0}, "hidden_size must be a positive integer"),
-        ({"context": -1}, "context must be a positive integer"),
-        ({"obs_dim": 0}, "obs_dim must be a positive integer"),
+        ({"hidden_size": 0}, "PolicyConfig.hidden_size: Input should be greater than 0"),
+        ({"context": -1}, "PolicyConfig.context: Input should be greater than 0"),
+        ({"obs_dim": 0}, "PolicyConfig.obs_dim: Input should be greater than 0"),
         ({"hidden_sizes": (16, 0)}, "hidden_sizes must all be positive"),
-        ({"accel_limit": 0.0}, "accel_limit must be positive"),
+        ({"accel_limit": 0.0}, "PolicyConfig.accel_limit: Input should be greater than 0"),
+        ({"num_layers": True}, "PolicyConfig.num_layers: Input should be a valid integer"),
     ],
 )
 def test_bad_config_is_named(fields: dict[str, Any], match: str) -> None:
-    with pytest.raises(ValueError, match=match):
+    with pytest.raises(ValueError, match=match) as err:
         PolicyAlgorithm(**{**SMALL, **fields})
+    assert "\n" not in str(err.value)
 
 
 @pytest.mark.parametrize("backbone", BACKBONES)
@@ -340,8 +343,10 @@ def test_a_config_too_large_is_refused_before_anything_is_allocated() -> None:
     built (the same bound as the campaign spec's)."""
     from parallelcbf_core.limits import MAX_PARAMETERS
 
-    with pytest.raises(ValueError, match=r"weights is more than 1e\+08"):
+    with pytest.raises(ValueError, match=r"hidden_sizes: at most 64 layers of at most 65536"):
         PolicyConfig(obs_dim=4, action_dim=2, hidden_sizes=(10**9,))
+    with pytest.raises(ValueError, match=r"weights \(parameters\) is more than 1e\+08"):
+        PolicyConfig(obs_dim=4, action_dim=2, hidden_sizes=(60000, 60000))
     with pytest.raises(ValueError, match="weights"):
         PolicyConfig(obs_dim=4, action_dim=2, backbone="gru", hidden_size=2**14, num_layers=8)
     assert PolicyConfig(obs_dim=42, action_dim=2).hidden_sizes == (128, 128)
@@ -385,6 +390,9 @@ def test_a_truncated_file_fails_in_one_line(tmp_path: Path) -> None:
     [
         ({"algorithm": "policy", "config": {"obs_dim": 4, "action_dim": 2,
                                             "hidden_sizes": [10**9]}, "state_dict": {}},
+         "invalid policy config: .*hidden_sizes: at most"),
+        ({"algorithm": "policy", "config": {"obs_dim": 4, "action_dim": 2,
+                                            "hidden_sizes": [60000, 60000]}, "state_dict": {}},
          "invalid policy config: .*weights"),
         ({"algorithm": "policy", "config": {"obs_dim": 4, "action_dim": 2, "colour": 1},
           "state_dict": {}}, "invalid policy config"),

@@ -14,20 +14,20 @@ from hypothesis import strategies as st
 from parallelcbf_core.algorithms.bc import BCConfig
 from parallelcbf_core.algorithms.critic import CriticConfig
 from parallelcbf_core.algorithms.dagger import DAggerConfig
+from parallelcbf_core.algorithms.policies import NetworkSettings, PolicyConfig
 from parallelcbf_core.algorithms.ppo import PPOConfig
 from parallelcbf_core.data.integrity import sha256_file
 from parallelcbf_core.envs.scenes import SceneConfig
 from parallelcbf_core.evaluation import Stage0Config
+from parallelcbf_core.limits import MAX_PARAMETERS
 from parallelcbf_core.ops.prereg import (
-    MAX_ATTEMPTS,
-    MAX_PARAMETERS,
-    MAX_SEED,
     STAGES,
     PreRegistration,
     SpecError,
     SpecMismatchError,
     migrate_layout,
 )
+from parallelcbf_core.settings import MAX_ATTEMPTS, MAX_SEED
 
 CAMPAIGNS = Path(__file__).resolve().parents[3] / "campaigns"
 
@@ -333,7 +333,8 @@ def test_a_spec_in_the_old_layout_says_what_moved_where() -> None:
     assert "\n" not in message and "prereg migrate" in message
     for moved in ("environment: toy2d -> environment: {name: toy2d}",
                   "bc -> stages.bc (its max_val_loss, plateau_window", "-> gates.bc",
-                  "ppo -> stages.ppo", "audit -> gates.audit"):
+                  "ppo -> stages.ppo", "audit -> gates.audit",
+                  "policy.gru_layers / policy.transformer_layers -> policy.num_layers"):
         assert moved in message
 
 
@@ -352,6 +353,8 @@ def test_a_setting_has_one_definition() -> None:
     assert type(spec.stages.critic) is CriticConfig and type(spec.stages.dagger) is DAggerConfig
     assert type(spec.stages.stage0) is Stage0Config
     assert type(spec.environment.scene) is SceneConfig  # type: ignore[union-attr]
+    assert type(spec.policy) is NetworkSettings  # PolicyConfig's own fields, less the env's
+    assert set(NetworkSettings.model_fields) < set(PolicyConfig.model_fields)
     # defaults come from the model: a spec that omits a setting commits the model's default
     data = _smoke_dict()
     del data["stages"]["ppo"]["learning_rate"]
