@@ -164,11 +164,12 @@ def render_report(ledger: Ledger, run_id: str) -> str:
             return None
         return "halt" if halted else "fail"
 
-    parameters = run.get("parameters")
-    if isinstance(parameters, str):
-        with contextlib.suppress(ValueError):
-            parameters = json.dumps(json.loads(parameters), sort_keys=True)
-    run_row = {**run, "parameters": parameters}
+    run_row = dict(run)
+    for column in ("parameters", "environment", "safety"):  # JSON: one canonical line each
+        value = run.get(column)
+        if isinstance(value, str):
+            with contextlib.suppress(ValueError):
+                run_row[column] = json.dumps(json.loads(value), sort_keys=True)
     title = f"Run {run_id} ({run.get('flow')}, {run.get('campaign')})"
     parts = [
         "<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">",
@@ -185,6 +186,8 @@ def render_report(ledger: Ledger, run_id: str) -> str:
         "<h2>Run</h2>",
         _table([run_row], ["run_id", "flow", "campaign", "status", "started_at",
                            "finished_at", "code_version", "parameters"]),
+        "<h3>Settings the run executed with (from the committed spec)</h3>",
+        _table([run_row], ["environment", "safety"]),
         "<h2>Yields</h2>", yields_note,
         _table(yields, ["bucket", "attempts", "accepted", "observed_yield",
                         "predicted_yield", "delta_pp", "delta_sigma"]),

@@ -165,6 +165,10 @@ def test_collect_and_train_then_report(tmp_path: Path) -> None:
         assert "http://" not in html and "https://" not in html  # self-contained
     train_html = (runs / "reports" / trained["run_id"] / "report.html").read_text()
     assert "stage0" in train_html and "<h2>Evaluations</h2>" in train_html
+    # the settings the run executed with, from the committed spec
+    assert "<th>environment</th>" in train_html and "<th>safety</th>" in train_html
+    assert "&quot;gamma&quot;: 0.25" in train_html and "&quot;name&quot;: &quot;toy2d&quot;" in \
+        train_html
     collect_html = (runs / "reports" / collected["run_id"] / "report.html").read_text()
     assert "<td>audit_report</td>" in collect_html  # each report lists its own run's artifacts
     assert "<td>audit_report</td>" not in train_html
