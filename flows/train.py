@@ -18,12 +18,11 @@ from prefect import flow, get_run_logger
 from prefect.runtime import flow_run
 
 from ledger import Ledger
-from parallelcbf_core.ops.prereg import PreRegistration, SpecMismatchError
 from tasks import progress
 from tasks.artifacts import RunProgressArtifact
 from tasks.gate import GateContext, gate
 from tasks.plots import plot_bc, plot_ppo, publish_plots, record_plots
-from tasks.prereg import commit_spec
+from tasks.prereg import commit_spec, refuse_changed_spec
 from tasks.runs import check_runs_dir, recording_run
 from tasks.train import (
     StageContext,
@@ -34,23 +33,6 @@ from tasks.train import (
     ppo_stage,
     stage0_stage,
 )
-
-
-def refuse_changed_spec(ledger: Ledger, spec: PreRegistration, campaign: str) -> None:
-    """``SpecMismatchError`` naming every changed field when ``spec`` is a campaign that was
-    committed and collected under other settings (the spec was edited after collection)."""
-    rows = ledger.query(
-        "SELECT p.path, p.sha256 FROM artifacts AS p WHERE p.kind = 'prereg' "
-        "AND p.metadata->>'$.campaign' = ? AND EXISTS (SELECT 1 FROM artifacts AS s "
-        "WHERE s.kind = 'shard' AND s.metadata->>'$.prereg_sha256' = p.sha256) "
-        "ORDER BY p.seq DESC LIMIT 1", [spec.name]).to_pylist()
-    if rows:
-        committed = PreRegistration.verify(ledger.resolve_path(rows[0]["path"]), rows[0]["sha256"])
-        raise SpecMismatchError(
-            f"{campaign}: campaign {spec.name!r} was collected under the spec committed as "
-            f"{rows[0]['sha256'][:12]}, and its settings changed since: "
-            f"{'; '.join(spec.changes(committed))}; restore them, or give the changed campaign "
-            "a new name and collect it")
 
 
 def audited_shards(ledger: Ledger, prereg_sha256: str) -> list[str]:

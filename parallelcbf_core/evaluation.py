@@ -32,12 +32,13 @@ from parallelcbf_core.algorithms.nominal import (
 from parallelcbf_core.envs.factory import EnvFactory, toy2d_factory
 from parallelcbf_core.envs.scenes import SCENES
 from parallelcbf_core.envs.toy2d import Scene, Toy2DAvoidanceVecEnv
+from parallelcbf_core.limits import MAX_EPISODES
 from parallelcbf_core.rollouts import Act, filtered_env, run_episodes, run_steps
 from parallelcbf_core.safety.base import SafetyFilter
 from parallelcbf_core.safety.dual_barrier import DualBarrierCBF
 from parallelcbf_core.safety.wrapper import VectorSafetyWrapper
 from parallelcbf_core.seeding import derive_seed
-from parallelcbf_core.settings import MAX_EPISODES, Settings
+from parallelcbf_core.settings import Settings
 from parallelcbf_core.types import SafetyState, TerminationReason
 
 Policy = Callable[[Tensor, SafetyState, torch.Generator], Tensor]

@@ -4,6 +4,20 @@ from __future__ import annotations
 
 import itertools
 
+#: upper bounds of counts and sizes: far above any campaign this project runs
+MAX_SEED = 2**62  # seeds and offsets: their sums stay inside torch's 64-bit seeds
+MAX_ATTEMPTS = 10**8
+MAX_SHARD_ATTEMPTS = 10**6
+MAX_ENVS = 2**20
+MAX_STEPS = 10**6
+MAX_EPOCHS = 10**5
+MAX_ITERATIONS = 10**6
+MAX_BATCH = 2**24
+MAX_EPISODES = 10**7
+MAX_WIDTH = 2**16
+MAX_LAYERS = 64
+
+
 #: The most weights a policy network may have (about 400 MB in float32 for the actor and the
 #: critic each): a config asking for more is refused before anything is allocated, whether it
 #: comes from a campaign spec (``policies.NetworkSettings``) or from a saved file

@@ -7,8 +7,9 @@ Each stage's settings (``BCConfig``, ``DAggerConfig``, ``CriticConfig``, ``PPOCo
 setting has one definition, one bound and one default.
 
 ``Settings`` refuses what a typo would otherwise slip through: unknown fields, a bool or string
-where a number belongs (strict), NaN and infinity. Upper bounds (``MAX_*``) keep a mistyped
-count from hanging the planner or asking for more memory than a machine has.
+where a number belongs (strict), NaN and infinity; the upper bounds the fields use
+(``limits.MAX_*``) keep a mistyped count from hanging the planner or asking for more memory than
+a machine has.
 """
 
 from __future__ import annotations
@@ -18,19 +19,6 @@ from typing import Any
 
 from pydantic import BaseModel, ConfigDict, ValidationError
 
-#: upper bounds of counts and sizes: far above any campaign this project runs
-MAX_SEED = 2**62  # seeds and offsets: their sums stay inside torch's 64-bit seeds
-MAX_ATTEMPTS = 10**8
-MAX_SHARD_ATTEMPTS = 10**6
-MAX_ENVS = 2**20
-MAX_STEPS = 10**6
-MAX_EPOCHS = 10**5
-MAX_ITERATIONS = 10**6
-MAX_BATCH = 2**24
-MAX_EPISODES = 10**7
-MAX_WIDTH = 2**16
-MAX_LAYERS = 64
-
 
 class Settings(BaseModel):
     """Frozen, strict settings: unknown fields, non-numbers in numeric fields and NaN/inf are
@@ -39,13 +27,16 @@ class Settings(BaseModel):
     model_config = ConfigDict(extra="forbid", frozen=True, strict=True, allow_inf_nan=False)
 
 
-def settings_error(model: type[BaseModel], err: ValidationError) -> ValueError:
-    """A one-line ``ValueError`` naming every offending field of ``model``."""
-    problems = "; ".join(
-        f"{model.__name__}.{'.'.join(str(p) for p in e['loc']) or '(top level)'}: {e['msg']}"
-        for e in err.errors()
-    )
-    return ValueError(problems)
+def settings_error(err: ValidationError, model: type[BaseModel] | None = None) -> ValueError:
+    """A one-line ``ValueError`` naming every offending field (``Model.field`` with ``model``)
+    and the value it got."""
+    prefix = f"{model.__name__}." if model is not None else ""
+    problems = []
+    for e in err.errors():
+        field = ".".join(str(p) for p in e["loc"])
+        got = f" (got {e.get('input')!r})" if field else ""
+        problems.append(f"{prefix}{field or '(top level)'}: {e['msg']}{got}")
+    return ValueError("; ".join(problems))
 
 
 def check_scene_weights(scenes: Mapping[str, float], what: str, known: tuple[str, ...]) -> None:

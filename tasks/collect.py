@@ -23,7 +23,7 @@ from parallelcbf_core.data.shards import shard_path, write_shard
 from parallelcbf_core.envs.factory import environment
 from parallelcbf_core.envs.scenes import SCENES
 from parallelcbf_core.ops.prereg import PreRegistration
-from parallelcbf_core.ops.safety_spec import build_filter, safety_record, safety_section
+from parallelcbf_core.ops.safety_spec import build_filter, safety_section
 from parallelcbf_core.seeding import derive_seed
 from parallelcbf_core.settings import plain
 from tasks import progress
@@ -40,7 +40,7 @@ class ShardPlan:
     first_episode_id: int
     #: path relative to the runs directory
     path: str
-    #: the spec's ``safety`` section as plain JSON (``safety_record``): the filter in the loop
+    #: the spec's ``safety`` section as plain JSON (``settings.plain``): the filter in the loop
     safety: dict[str, Any]
     #: the spec's ``environment`` section as plain JSON: the simulator and its settings
     environment: dict[str, Any]
@@ -79,7 +79,7 @@ def plan_shards(spec: PreRegistration, prereg_sha256: str) -> list[ShardPlan]:
                     seed=shard_seed(spec.seed, bucket, index),
                     first_episode_id=first_id,
                     path=str(shard_path(root, bucket, f"shard-{index:05d}")),
-                    safety=safety_record(spec.safety),
+                    safety=plain(spec.safety),
                     environment=plain(spec.environment),
                 )
             )

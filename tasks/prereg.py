@@ -7,8 +7,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from ledger import Ledger
-from parallelcbf_core.ops.prereg import PreRegistration
-from parallelcbf_core.ops.safety_spec import safety_record
+from parallelcbf_core.ops.prereg import PreRegistration, SpecMismatchError
 from parallelcbf_core.settings import plain
 
 
@@ -52,6 +51,23 @@ def commit_spec(
             target, "prereg", sha256=sha, stage="prereg",
             metadata={"campaign": spec.name, "source": str(spec_path),
                       "environment": plain(spec.environment),
-                      "safety": safety_record(spec.safety)},
+                      "safety": plain(spec.safety)},
         )
     return CommittedSpec(spec, sha, target)
+
+
+def refuse_changed_spec(ledger: Ledger, spec: PreRegistration, campaign: str) -> None:
+    """``SpecMismatchError`` naming every changed field when ``spec`` is a campaign that was
+    committed and collected under other settings (the spec was edited after collection)."""
+    rows = ledger.query(
+        "SELECT p.path, p.sha256 FROM artifacts AS p WHERE p.kind = 'prereg' "
+        "AND p.metadata->>'$.campaign' = ? AND EXISTS (SELECT 1 FROM artifacts AS s "
+        "WHERE s.kind = 'shard' AND s.metadata->>'$.prereg_sha256' = p.sha256) "
+        "ORDER BY p.seq DESC LIMIT 1", [spec.name]).to_pylist()
+    if rows:
+        committed = PreRegistration.verify(ledger.resolve_path(rows[0]["path"]), rows[0]["sha256"])
+        raise SpecMismatchError(
+            f"{campaign}: campaign {spec.name!r} was collected under the spec committed as "
+            f"{rows[0]['sha256'][:12]}, and its settings changed since: "
+            f"{'; '.join(spec.changes(committed))}; restore them, or give the changed campaign "
+            "a new name and collect it")

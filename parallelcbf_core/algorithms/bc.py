@@ -36,10 +36,11 @@ from torch import Tensor
 from parallelcbf_core.algorithms.callbacks import Callback, training_callbacks
 from parallelcbf_core.algorithms.policies import PolicyAlgorithm
 from parallelcbf_core.data.loader import ShardWindowLoader, WindowBatch
+from parallelcbf_core.limits import MAX_BATCH, MAX_EPOCHS
 from parallelcbf_core.ops.checkpoint import AtomicCheckpoint
 from parallelcbf_core.ops.forensics import FailureForensics
 from parallelcbf_core.seeding import derive_seed
-from parallelcbf_core.settings import MAX_BATCH, MAX_EPOCHS, Settings
+from parallelcbf_core.settings import Settings
 
 if TYPE_CHECKING:
     from parallelcbf_core.ops.watchdog import DefaultWatchdogRegistry

@@ -49,18 +49,11 @@ from parallelcbf_core.algorithms.rollout import (
 )
 from parallelcbf_core.envs.factory import EnvFactory, toy2d_factory
 from parallelcbf_core.envs.scenes import SCENES
+from parallelcbf_core.limits import MAX_BATCH, MAX_ENVS, MAX_EPOCHS, MAX_ITERATIONS, MAX_STEPS
 from parallelcbf_core.rollouts import filtered_env
 from parallelcbf_core.safety import SafetyFilter
 from parallelcbf_core.seeding import derive_seed
-from parallelcbf_core.settings import (
-    MAX_BATCH,
-    MAX_ENVS,
-    MAX_EPOCHS,
-    MAX_ITERATIONS,
-    MAX_STEPS,
-    Settings,
-    check_scene_weights,
-)
+from parallelcbf_core.settings import Settings, check_scene_weights
 
 
 class CriticConfig(Settings):

@@ -75,12 +75,13 @@ from parallelcbf_core.data.integrity import (
 from parallelcbf_core.data.shards import ShardInfo, shard_path, write_shard
 from parallelcbf_core.envs.factory import EnvFactory, nominal_dim, toy2d_factory
 from parallelcbf_core.envs.scenes import SCENES
+from parallelcbf_core.limits import MAX_EPOCHS, MAX_ITERATIONS
 from parallelcbf_core.ops.forensics import FailureForensics
 from parallelcbf_core.rollouts import Act, Step, episode_horizon, filtered_env, run_episodes
 from parallelcbf_core.safety.base import SafetyFilter
 from parallelcbf_core.safety.dual_barrier import DualBarrierCBF
 from parallelcbf_core.seeding import derive_seed
-from parallelcbf_core.settings import MAX_EPOCHS, MAX_ITERATIONS, Settings, check_scene_weights
+from parallelcbf_core.settings import Settings, check_scene_weights
 
 if TYPE_CHECKING:
     from parallelcbf_core.ops.watchdog import DefaultWatchdogRegistry

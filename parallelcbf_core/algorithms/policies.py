@@ -42,8 +42,14 @@ from pydantic import BeforeValidator, Field, ValidationError, model_validator
 from torch import Tensor, nn
 
 from parallelcbf_core.algorithms.base import Algorithm
-from parallelcbf_core.limits import MAX_PARAMETERS, parameter_estimate
-from parallelcbf_core.settings import MAX_LAYERS, MAX_STEPS, MAX_WIDTH, Settings, settings_error
+from parallelcbf_core.limits import (
+    MAX_LAYERS,
+    MAX_PARAMETERS,
+    MAX_STEPS,
+    MAX_WIDTH,
+    parameter_estimate,
+)
+from parallelcbf_core.settings import Settings, settings_error
 
 BACKBONES = ("mlp", "gru", "transformer")
 
@@ -449,7 +455,7 @@ class PolicyAlgorithm(Algorithm):
         try:
             self.settings = PolicyConfig(**config_fields)
         except ValidationError as err:
-            raise settings_error(PolicyConfig, err) from None
+            raise settings_error(err, PolicyConfig) from None
         self.network = PolicyNetwork(self.settings)
 
     @staticmethod

@@ -32,16 +32,16 @@ from parallelcbf_core.data.integrity import atomic_write_text, canonical_json, s
 from parallelcbf_core.envs.scenes import SCENES
 from parallelcbf_core.envs.settings import ENVIRONMENTS, EnvironmentSpec
 from parallelcbf_core.evaluation import Stage0Config
-from parallelcbf_core.ops.safety_spec import SafetySpec, describe_error
-from parallelcbf_core.settings import (
+from parallelcbf_core.limits import (
     MAX_ATTEMPTS,
     MAX_EPISODES,
     MAX_EPOCHS,
     MAX_SEED,
     MAX_SHARD_ATTEMPTS,
     MAX_STEPS,
-    Settings,
 )
+from parallelcbf_core.ops.safety_spec import SafetySpec, describe_error
+from parallelcbf_core.settings import Settings
 
 Op = Literal["<=", ">=", "<", ">", "=="]
 #: the training stages whose settings the spec's ``stages`` holds, in pipeline order
@@ -449,15 +449,6 @@ class PreRegistration(_Section):
     policy: NetworkSettings = NetworkSettings()
     stages: Stages
     gates: Gates
-
-    @model_validator(mode="before")
-    @classmethod
-    def _layout(cls, data: Any) -> Any:
-        if isinstance(data, Mapping):
-            moved = old_layout(data)
-            if moved:
-                raise ValueError(f"{LAYOUT_HINT}: {moved}")
-        return data
 
     @model_validator(mode="after")
     def _check(self) -> PreRegistration:

@@ -18,8 +18,8 @@ keeps its one definition, bound and default there; nothing here repeats a field:
       sigma: 0.02
 
 ``build_filter(spec.safety)`` is the one place a pipeline turns the section into a filter;
-``filter_settings`` gives the settings object it is built from. ``safety_record`` is the
-section as plain JSON (what a task takes across processes and the ledger records) and
+``filter_settings`` gives the settings object it is built from. ``settings.plain(section)`` is
+the section as plain JSON (what a task takes across processes and the ledger records) and
 ``safety_section`` validates it back. Settings the YAML leaves out
 take the settings model's defaults, and the committed canonical JSON holds every one of them
 (``model_dump``), so the hash commits the values that ran.
@@ -88,7 +88,7 @@ _ADAPTER: TypeAdapter[SafetySection] = TypeAdapter(SafetySpec)
 
 
 def safety_section(data: Mapping[str, Any] | SafetySection) -> SafetySection:
-    """A ``safety`` section from its plain form (``safety_record``, e.g. a task's input that
+    """A ``safety`` section from its plain form (``settings.plain``, e.g. a task's input that
     crossed a process boundary); ``ValueError`` naming the setting when it is not valid."""
     plain = data.model_dump() if isinstance(data, BaseModel) else dict(data)
     try:
@@ -100,11 +100,6 @@ def safety_section(data: Mapping[str, Any] | SafetySection) -> SafetySection:
             for e in err.errors()
         )
         raise ValueError(problems) from None
-
-
-def safety_record(section: SafetySection) -> dict[str, Any]:
-    """The section as plain JSON (every setting, ``filter`` included): what a run records."""
-    return section.model_dump(mode="json")
 
 
 def describe_error(loc: tuple[Any, ...], kind: str, message: str,

@@ -10,17 +10,16 @@ from __future__ import annotations
 
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import Field, ValidationError
 
 from parallelcbf_core.safety.backup import DODGE_STEPS, HORIZON, MAX_DODGE_STEPS, MAX_HORIZON
+from parallelcbf_core.settings import Settings, settings_error
 
 Backend = Literal["torch", "osqp"]
 
 
-class DualBarrierSettings(BaseModel):
+class DualBarrierSettings(Settings):
     """Every setting of ``DualBarrierCBF``."""
-
-    model_config = ConfigDict(extra="forbid", frozen=True, allow_inf_nan=False)
 
     gamma: float = Field(
         default=0.25, gt=0, le=1,
@@ -57,13 +56,6 @@ class DualBarrierSettings(BaseModel):
         description="backup: the backup gate's guarantee; relative: the earlier filter (moving "
                     "obstacles as relative-velocity barriers, no guarantee), kept as a baseline",
     )
-
-
-def settings_error(exc: ValidationError) -> ValueError:
-    """One line naming the first bad setting and what it must be."""
-    first = exc.errors()[0]
-    field = ".".join(str(part) for part in first["loc"]) or "settings"
-    return ValueError(f"{field}: {first['msg']} (got {first.get('input')!r})")
 
 
 def resolve_settings(model: type[DualBarrierSettings], settings: DualBarrierSettings | None,

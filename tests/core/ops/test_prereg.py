@@ -19,7 +19,7 @@ from parallelcbf_core.algorithms.ppo import PPOConfig
 from parallelcbf_core.data.integrity import sha256_file
 from parallelcbf_core.envs.scenes import SceneConfig
 from parallelcbf_core.evaluation import Stage0Config
-from parallelcbf_core.limits import MAX_PARAMETERS
+from parallelcbf_core.limits import MAX_ATTEMPTS, MAX_PARAMETERS, MAX_SEED
 from parallelcbf_core.ops.prereg import (
     STAGES,
     PreRegistration,
@@ -27,7 +27,6 @@ from parallelcbf_core.ops.prereg import (
     SpecMismatchError,
     migrate_layout,
 )
-from parallelcbf_core.settings import MAX_ATTEMPTS, MAX_SEED
 
 CAMPAIGNS = Path(__file__).resolve().parents[3] / "campaigns"
 

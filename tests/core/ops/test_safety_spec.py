@@ -15,11 +15,11 @@ from parallelcbf_core.ops.safety_spec import (
     DualBarrierSpec,
     build_filter,
     filter_settings,
-    safety_record,
     safety_section,
 )
 from parallelcbf_core.safety import ChanceConstrainedDualBarrierCBF, DualBarrierCBF
 from parallelcbf_core.safety.config import ChanceConstrainedSettings, DualBarrierSettings
+from parallelcbf_core.settings import plain
 
 CAMPAIGNS = Path(__file__).resolve().parents[3] / "campaigns"
 
@@ -50,7 +50,7 @@ def test_every_campaign_writes_its_filter_settings_out(campaign: str) -> None:
     assert raw["filter"] == spec.safety.filter == "DualBarrierCBF"
     # every setting of the filter's own model is written out, none implied by a default
     assert set(raw) == set(type(spec.safety).model_fields)
-    assert safety_record(spec.safety) == raw
+    assert plain(spec.safety) == raw
 
 
 @pytest.mark.parametrize(("branch", "settings"), [(DualBarrierSpec, DualBarrierSettings),
@@ -124,14 +124,14 @@ def test_implied_settings_are_the_models_defaults_and_are_committed() -> None:
     short = _spec(filter="DualBarrierCBF")
     assert filter_settings(short.safety) == DualBarrierSettings()
     committed = PreRegistration.model_validate_json(short.canonical_json())
-    assert safety_record(committed.safety) == DualBarrierSpec(filter="DualBarrierCBF").model_dump()
+    assert plain(committed.safety) == DualBarrierSpec(filter="DualBarrierCBF").model_dump()
     assert short.sha256() == PreRegistration.from_yaml(CAMPAIGNS / "smoke.yaml").sha256()
     assert _spec(filter="DualBarrierCBF", gamma=0.2).sha256() != short.sha256()
 
 
 def test_the_plain_record_round_trips_and_is_checked() -> None:
     section = _spec(filter="DualBarrierCBF", gamma=0.4).safety
-    record = safety_record(section)
+    record = plain(section)
     assert record["filter"] == "DualBarrierCBF" and record["gamma"] == 0.4
     assert safety_section(record) == section
     with pytest.raises(ValueError, match=r"^safety\.refinements: Input should be"):
@@ -151,7 +151,7 @@ def test_the_chance_constrained_branch_builds_the_chance_filter() -> None:
                                          sigma_velocity=0.1, bound="gaussian")
     assert shield.settings == expected
     assert type(shield.settings) is ChanceConstrainedSettings
-    record = safety_record(spec.safety)
+    record = plain(spec.safety)
     assert record["filter"] == "ChanceConstrainedDualBarrierCBF" and record["delta"] == 0.05
     assert safety_section(record) == spec.safety
     # the committed JSON round-trips to the same branch
