@@ -21,6 +21,7 @@ from rich.table import Table
 from rich.text import Text
 
 from ledger import Ledger, LedgerError, VerifyReport
+from ledger.witness import WITNESS_ENV, Witnessed, parse_pinned
 
 ledger_app = typer.Typer(
     help="The hash-chained run ledger (runs/ledger.duckdb): verify it, query it, trace lineage.",
@@ -64,6 +65,13 @@ def _print_report(report: VerifyReport, rehashed: bool) -> None:
         else "files not re-hashed"
     )
     typer.echo(f"ledger {report.ledger}: {report.entries} entries, {files}, head {head}")
+    if report.witnessed:
+        typer.echo(f"witnessed: {report.witnessed} heads checked against "
+                   f"{'; '.join(report.witness_sources)}")
+    else:
+        typer.echo("witnessed: no outside witness holds a head of this ledger, so a consistent "
+                   "rewrite of the database and its head file would go unnoticed (pin one with "
+                   "--expect-head, or check --prefect)")
     if report.ok:
         typer.echo(f"intact (verified in {report.elapsed_s:.2f} s)")
         return
@@ -78,18 +86,61 @@ def verify(
     rehash_files: Annotated[
         bool, typer.Option("--rehash-files/--no-rehash-files", help="Re-hash recorded files.")
     ] = True,
+    expect_head: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--expect-head", metavar="SEQ:SHA256",
+            help="A head you kept from an earlier verify: the ledger must still hold it "
+            "(repeatable).",
+        ),
+    ] = None,
+    witness: Annotated[
+        Path | None,
+        typer.Option(
+            "--witness", dir_okay=False,
+            help=f"Witness file to check (default: ${WITNESS_ENV}, else "
+            "~/.local/state/parallelcbf/witness.jsonl; every commit appends its head there).",
+        ),
+    ] = None,
+    prefect: Annotated[
+        bool,
+        typer.Option(
+            "--prefect/--no-prefect",
+            help="Also check the ledger-head artifacts every run published to Prefect (the "
+            "server at PREFECT_API_URL, else the local Prefect database).",
+        ),
+    ] = False,
 ) -> None:
-    """Check the chain, the head file and every recorded file.
+    """Check the chain, the head file, the catalog, the lineage, every recorded file, and the
+    head against outside witnesses.
 
-    Exit 0 when intact, 1 naming each mismatch on its own line, 2 when there is no ledger.
+    Exit 0 when intact, 1 naming each mismatch on its own line, 2 when there is no ledger or an
+    option is malformed.
     """
+    if witness is not None and not witness.is_file():
+        _fail(f"no witness file at {witness} (--witness)")
     try:
-        report = Ledger.in_runs_dir(runs_dir).verify(rehash_files=rehash_files)
+        witnesses = [parse_pinned(text) for text in expect_head or ()]
+        if prefect:
+            witnesses += _published_heads()
+        ledger = Ledger.in_runs_dir(runs_dir, witness=witness or "default")
+        report = ledger.verify(rehash_files=rehash_files, witnesses=witnesses)
     except LedgerError as exc:
         _fail(str(exc))
     _print_report(report, rehash_files)
     if not report.ok:
         raise typer.Exit(1)
+
+
+def _published_heads() -> list[Witnessed]:
+    from tasks.summary import published_heads
+
+    try:
+        return published_heads()
+    except Exception as exc:  # an unreachable or refusing API: one line, whatever httpx raised
+        message = str(exc).strip().splitlines()
+        _fail(f"cannot read the ledger-head artifacts from Prefect: "
+              f"{message[0] if message else type(exc).__name__}")
 
 
 def _cell(value: Any) -> str:

@@ -13,6 +13,7 @@ from typing import Any
 
 import duckdb
 
+from ledger import catalog
 from ledger.errors import LedgerIntegrityError
 
 #: bump when the table or a view changes shape; stored in the ``ledger_meta`` view
@@ -108,11 +109,7 @@ def _create(con: Any) -> None:
 
 def view_definitions(con: Any) -> dict[str, str]:
     """The SQL DuckDB stores for each non-internal view of the main schema."""
-    rows = con.execute(
-        "SELECT view_name, sql FROM duckdb_views() "
-        "WHERE NOT internal AND schema_name = 'main' AND database_name = current_database()"
-    ).fetchall()
-    return {str(name): str(sql) for name, sql in rows}
+    return catalog.view_sql(con)
 
 
 @functools.cache
@@ -128,16 +125,14 @@ def expected_view_definitions() -> dict[str, str]:
 
 
 def has_entries_table(con: Any) -> bool:
-    row = con.execute(
-        "SELECT count(*) FROM duckdb_tables() WHERE table_name = 'ledger_entries' "
-        "AND schema_name = 'main' AND database_name = current_database()"
-    ).fetchall()
-    return bool(row[0][0])
+    return catalog.table_sql(con) is not None
 
 
-def ensure_schema(con: Any) -> None:
+def ensure_schema(con: Any, path: object) -> None:
     """Create the table if needed and (re)create any view that is missing or differs; run
-    inside the writer's transaction so a failed batch leaves no schema change behind either."""
+    inside the writer's transaction so a failed batch leaves no schema change behind either.
+    Refuses a database holding objects the ledger did not create (``ledger.catalog``)."""
+    catalog.refuse_foreign(con, path, "append to")
     current = view_definitions(con)
     if "ledger_meta" in current:
         version = int(con.execute("SELECT schema_version FROM ledger_meta").fetchall()[0][0])

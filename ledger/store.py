@@ -14,12 +14,12 @@ import time
 from collections.abc import Iterable, Iterator, Mapping, Sequence
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import duckdb
 import pyarrow as pa
 
-from ledger import lock, payloads
+from ledger import catalog, lock, payloads
 from ledger.chain import GENESIS_HASH, entry_hash, utc_now
 from ledger.db import connect, db_head, first_line
 from ledger.errors import LedgerError, LedgerInputError, LedgerIntegrityError, LedgerNotFoundError
@@ -33,8 +33,17 @@ from ledger.verify import (
     VerifyReport,
     check_chain,
     check_files,
+    check_lineage,
     default_workers,
     recorded_artifacts,
+)
+from ledger.witness import (
+    WitnessAppender,
+    Witnessed,
+    check_witnesses,
+    default_witness_path,
+    first_hashes,
+    read_witness_file,
 )
 from parallelcbf_core.data.integrity import sha256_file
 
@@ -54,18 +63,29 @@ _BATCH_SCHEMA = pa.schema(
 _COLUMNS = ", ".join(_BATCH_SCHEMA.names)
 
 
+WitnessOption = str | os.PathLike[str] | None | Literal["default"]
+
+
 class Ledger:
-    """A ledger file (``runs/ledger.duckdb``) with its sibling ``.lock`` and ``.head`` files.
+    """A ledger file (``runs/ledger.duckdb``) with its sibling ``.lock`` and ``.head`` files,
+    and its witness file outside the runs directory (``ledger.witness``: ``witness`` is a path,
+    None for none, or ``"default"``: ``$PARALLELCBF_WITNESS`` or the user's state directory).
     Constructing one opens nothing; each method takes the lock for as long as it needs."""
 
-    def __init__(self, path: str | os.PathLike[str]) -> None:
+    def __init__(self, path: str | os.PathLike[str], *, witness: WitnessOption = "default") -> None:
         self.path = Path(path).absolute()
         self.lock_path = self.path.with_name(self.path.name + ".lock")
         self.head_path = self.path.with_name(self.path.name + ".head")
+        self.witness_path: Path | None = (
+            default_witness_path() if witness == "default"
+            else None if witness is None else Path(witness).absolute()
+        )
 
     @classmethod
-    def in_runs_dir(cls, runs_dir: str | os.PathLike[str]) -> Ledger:
-        return cls(Path(runs_dir) / LEDGER_FILENAME)
+    def in_runs_dir(
+        cls, runs_dir: str | os.PathLike[str], *, witness: WitnessOption = "default"
+    ) -> Ledger:
+        return cls(Path(runs_dir) / LEDGER_FILENAME, witness=witness)
 
     def __repr__(self) -> str:
         return f"Ledger({str(self.path)!r})"
@@ -114,11 +134,24 @@ class Ledger:
     def _commit(self, pending: Sequence[tuple[str, str, str]], timeout: float) -> None:
         if not pending:
             return
+        witness = None if self.witness_path is None else WitnessAppender(self.witness_path)
+        try:
+            genesis, last = self._commit_batch(pending, timeout)
+            if witness is not None:
+                witness.write(self.path, genesis, last)
+        finally:
+            if witness is not None:
+                witness.close()
+
+    def _commit_batch(
+        self, pending: Sequence[tuple[str, str, str]], timeout: float
+    ) -> tuple[str, Head]:
+        """Append the batch; its ledger's first entry hash and the new head."""
         con = connect(self.path, read_only=False, timeout=timeout)
         try:
             con.begin()
             try:
-                ensure_schema(con)
+                ensure_schema(con, self.path)
                 current = db_head(con)
                 problem = head_problem(current, read_head_file(self.head_path), self.head_path)
                 if problem is not None:
@@ -128,6 +161,10 @@ class Ledger:
                     )
                 committed: Head = current or (0, GENESIS_HASH)
                 batch, last = _chain(committed, pending)
+                genesis = (
+                    str(batch.column("entry_hash")[0]) if committed[0] == 0
+                    else _genesis(con) or GENESIS_HASH
+                )
                 con.register("_ledger_batch", batch)
                 con.execute(
                     f"INSERT INTO ledger_entries ({_COLUMNS}) SELECT {_COLUMNS} FROM _ledger_batch"
@@ -144,17 +181,21 @@ class Ledger:
         finally:
             con.close()
         write_head_file(self.head_path, last)
+        return genesis, last
 
     # -- reading -----------------------------------------------------------------------------
 
     @contextmanager
-    def _reading(self, lock_timeout: float) -> Iterator[Any]:
-        """A read-only connection under the shared lock."""
+    def _reading(self, lock_timeout: float, *, guard: bool = True) -> Iterator[Any]:
+        """A read-only connection under the shared lock; ``guard``: refuse a database with
+        objects the ledger did not create (``verify`` lists them instead)."""
         if not self.path.exists():
             raise LedgerNotFoundError(f"no ledger at {self.path} (run a flow first)")
         with lock.hold(self.lock_path, self.path, exclusive=False, timeout=lock_timeout):
             con = connect(self.path, read_only=True, timeout=lock_timeout)
             try:
+                if guard:
+                    catalog.refuse_foreign(con, self.path, "read")
                 yield con
             finally:
                 con.close()
@@ -188,24 +229,38 @@ class Ledger:
         with self._reading(lock_timeout) as con:
             return db_head(con) if has_entries_table(con) else None
 
+    def genesis(self, *, lock_timeout: float = DEFAULT_LOCK_TIMEOUT_S) -> str | None:
+        """The entry hash of the first entry: the ledger's identity for its witnesses."""
+        if not self.path.exists():
+            return None
+        with self._reading(lock_timeout) as con:
+            return _genesis(con) if has_entries_table(con) else None
+
     def verify(
         self,
         rehash_files: bool = True,
         *,
         lock_timeout: float = DEFAULT_LOCK_TIMEOUT_S,
         workers: int | None = None,
+        witnesses: Sequence[Witnessed] = (),
     ) -> VerifyReport:
-        """Recompute the chain, compare the head with the head file and the views with their
-        definitions, and (``rehash_files``) re-hash every recorded artifact file. The lock is
-        held only while reading the database, not while hashing files."""
+        """Recompute the chain, compare the head with the head file, the views with their
+        definitions and the catalog with the objects the ledger creates, check every lineage
+        parent is recorded, check the head against the outside witnesses (the witness file,
+        and ``witnesses``: pinned or Prefect-published heads), and (``rehash_files``) re-hash
+        every recorded artifact file. The lock is held only while reading the database, not
+        while hashing files."""
         started = time.perf_counter()
         found: list[Mismatch] = []
+        witnessed = 0
+        sources: list[str] = []
 
         def report(
             entries: int = 0, head: Head | None = None, files: int = 0, size: int = 0
         ) -> VerifyReport:
             elapsed = time.perf_counter() - started
-            return VerifyReport(self.path, entries, head, files, size, elapsed, found)
+            return VerifyReport(self.path, entries, head, files, size, elapsed, found,
+                                witnessed, tuple(sources))
 
         if not self.path.exists():
             if not self.head_path.exists():
@@ -213,7 +268,8 @@ class Ledger:
             found.append(Mismatch("database", str(self.path), "missing, but its head file exists"))
             return report()
         try:
-            with self._reading(lock_timeout) as con:
+            with self._reading(lock_timeout, guard=False) as con:
+                planted = catalog.foreign_objects(con)
                 entries = _read_entries(con)
                 views = stored_views(con)
                 head = (entries.seq[-1], entries.entry_hash[-1]) if entries.seq else None
@@ -222,15 +278,31 @@ class Ledger:
             found.append(Mismatch("database", str(self.path), f"unreadable: {first_line(exc)}"))
             return report()
         found[:0] = check_chain(entries)
+        all_witnessed = list(witnesses)
+        if self.witness_path is not None and self.witness_path.exists():
+            from_file, malformed = read_witness_file(self.witness_path)
+            all_witnessed += from_file
+            found.extend(malformed)
+        witness_problems, witnessed = check_witnesses(
+            first_hashes(entries.seq, entries.entry_hash), self.path, all_witnessed
+        )
+        sources = sorted({w.source for w in all_witnessed})
+        found.extend(witness_problems)
         if entries.seq or views:
             for name, sql in expected_view_definitions().items():
                 if views.get(name) != sql:
                     state = "missing" if name not in views else "its definition was changed"
                     found.append(Mismatch("view", name, state))
-        if not rehash_files:
-            return report(len(entries.seq), head)
+        found.extend(
+            Mismatch("catalog", thing, "not created by the ledger (planted in the database)")
+            for thing in planted
+        )
         records, unreadable = recorded_artifacts(entries)
         found.extend(unreadable)
+        complete = not unreadable and None not in entries.payload
+        found.extend(check_lineage(records, complete))
+        if not rehash_files:
+            return report(len(entries.seq), head)
         file_problems, files, size = check_files(
             records, self.resolve_path, workers or default_workers()
         )
@@ -252,6 +324,11 @@ def _stored_path(path: str | os.PathLike[str], real_root: str) -> str:
     if real.startswith(real_root + os.sep):
         return Path(os.path.relpath(real, real_root)).as_posix()
     return real
+
+
+def _genesis(con: Any) -> str | None:
+    rows = con.execute("SELECT entry_hash FROM ledger_entries WHERE seq = 1 LIMIT 1").fetchall()
+    return str(rows[0][0]) if rows else None
 
 
 def _read_entries(con: Any) -> Entries:

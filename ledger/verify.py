@@ -21,8 +21,9 @@ from parallelcbf_core.data.integrity import sha256_file
 
 @dataclass(frozen=True)
 class Mismatch:
-    """One thing that differs. ``kind``: seq, chain, entry, head, view, database, payload or
-    file; ``where``: the seq, view, head file or file path it concerns."""
+    """One thing that differs. ``kind``: seq, chain, entry, head, witness, view, catalog,
+    database, payload, lineage or file; ``where``: the seq, view, object, head file or file path
+    it concerns."""
 
     kind: str
     where: str
@@ -41,6 +42,9 @@ class VerifyReport:
     bytes_hashed: int
     elapsed_s: float
     mismatches: list[Mismatch] = field(default_factory=list)
+    #: witnessed heads of this ledger that were checked, and where they came from
+    witnessed: int = 0
+    witness_sources: tuple[str, ...] = ()
 
     @property
     def ok(self) -> bool:
@@ -116,6 +120,7 @@ class Recorded:
     seq: int
     path: str
     sha256: str
+    parents: tuple[str, ...] = ()
 
 
 def recorded_artifacts(entries: Entries) -> tuple[list[Recorded], list[Mismatch]]:
@@ -123,14 +128,43 @@ def recorded_artifacts(entries: Entries) -> tuple[list[Recorded], list[Mismatch]
     records: list[Recorded] = []
     problems: list[Mismatch] = []
     for seq, kind, payload in zip(entries.seq, entries.kind, entries.payload, strict=True):
-        if kind != "artifact":
+        if kind != "artifact" or payload is None:  # a NULL column is the chain's finding
             continue
         try:
             document = json.loads(payload)
-            records.append(Recorded(seq, str(document["path"]), str(document["sha256"])))
+            parents = tuple(str(p) for p in document.get("parents") or ())
+            records.append(
+                Recorded(seq, str(document["path"]), str(document["sha256"]), parents)
+            )
         except (ValueError, TypeError, KeyError) as exc:
             problems.append(Mismatch("payload", f"seq {seq}", f"unreadable artifact entry: {exc}"))
     return records, problems
+
+
+def check_lineage(records: Sequence[Recorded], complete: bool = True) -> list[Mismatch]:
+    """Every lineage parent that names no artifact recorded before its child (the flows
+    record a parent before anything made from it). Not ``complete`` (some artifact entries
+    could not be read): a parent found nowhere may be one of them, and is not reported."""
+    first_seq: dict[str, int] = {}
+    for record in records:
+        first_seq.setdefault(record.sha256, record.seq)
+    found: list[Mismatch] = []
+    for record in records:
+        for parent in record.parents:
+            seen = first_seq.get(parent)
+            if seen is None:
+                if not complete:
+                    continue
+                why = "names no artifact in the ledger"
+            elif seen >= record.seq:
+                why = f"is recorded only after it (seq {seen})"
+            else:
+                continue
+            found.append(Mismatch(
+                "lineage", f"seq {record.seq}",
+                f"parent {parent[:12]} of artifact {record.sha256[:12]} {why}",
+            ))
+    return found
 
 
 def _hash(path: Path) -> tuple[str | None, int, str | None]:

@@ -8,12 +8,15 @@ A halted run leads with the gate that halted it and why. Published under a stabl
 
 from __future__ import annotations
 
+import datetime as dt
 import json
 import math
+import re
 from collections.abc import Mapping, Sequence
 from typing import Any
 
 from ledger import Ledger
+from ledger.witness import Witnessed
 from parallelcbf_core.data.integrity import sha256_file
 from parallelcbf_core.ops.audit import AuditReport
 from tasks.artifacts import publish_markdown
@@ -149,15 +152,65 @@ def publish_pipeline_summary(ledger: Ledger, pipeline_run_id: str) -> str:
     return markdown
 
 
+_HEAD_PATH = re.compile(r"^`(?P<path>[^`]+)`$", re.MULTILINE)
+_HEAD_ROW = re.compile(
+    r"^\| (?P<seq>[0-9]+) \| `(?P<entry_hash>[0-9a-f]{64})` \| `(?P<genesis>[0-9a-f]{64})` \|$",
+    re.MULTILINE,
+)
+HEAD_KEY = "ledger-head"
+
+
+def head_markdown(path: str, seq: int, entry_hash: str, genesis: str) -> str:
+    """The ``ledger-head`` artifact: the ledger's path, its head, and its first entry's hash
+    (which ledger at that path it is); ``parse_head_markdown`` reads it back."""
+    return (
+        f"# Ledger head\n\n`{path}`\n\n| seq | entry_hash | first entry |\n|---:|---|---|\n"
+        f"| {seq} | `{entry_hash}` | `{genesis}` |\n"
+    )
+
+
+def parse_head_markdown(markdown: str) -> tuple[str, int, str, str] | None:
+    """(path, seq, entry_hash, genesis) of a ``ledger-head`` artifact; None for one published
+    before it named the first entry (it cannot say which ledger it witnessed)."""
+    path, row = _HEAD_PATH.search(markdown), _HEAD_ROW.search(markdown)
+    if path is None or row is None:
+        return None
+    return path["path"], int(row["seq"]), row["entry_hash"], row["genesis"]
+
+
 def publish_ledger_head(ledger: Ledger) -> None:
-    """The chain head as a Prefect artifact too: a copy outside the database and its head
-    file, so a rewritten ledger contradicts the dashboard's history."""
-    head = ledger.head()
-    if head is not None:
+    """The chain head as a Prefect artifact too: a witness outside the database, its head
+    file and the runs directory, so a rewritten ledger contradicts the dashboard's history
+    (``parallelcbf ledger verify --prefect``)."""
+    head, genesis = ledger.head(), ledger.genesis()
+    if head is not None and genesis is not None:
         seq, entry_hash = head
-        publish_markdown(
-            "ledger-head",
-            f"# Ledger head\n\n`{ledger.path}`\n\n| seq | entry_hash |\n|---:|---|\n"
-            f"| {seq} | `{entry_hash}` |\n",
-            f"Ledger head after this run: seq {seq}",
-        )
+        publish_markdown(HEAD_KEY, head_markdown(str(ledger.path), seq, entry_hash, genesis),
+                         f"Ledger head after this run: seq {seq}")
+
+
+def published_heads(page: int = 200) -> list[Witnessed]:
+    """Every ``ledger-head`` artifact the Prefect API holds (the server at
+    ``PREFECT_API_URL``, else this profile's local database), as witnesses."""
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterKey
+
+    found: list[Witnessed] = []
+    wanted = ArtifactFilter(key=ArtifactFilterKey(any_=[HEAD_KEY]))
+    with get_client(sync_client=True) as client:
+        offset = 0
+        while True:
+            batch = client.read_artifacts(artifact_filter=wanted, limit=page, offset=offset)
+            for artifact in batch:
+                parsed = parse_head_markdown(str(artifact.data or ""))
+                if parsed is None:
+                    continue
+                path, seq, entry_hash, genesis = parsed
+                created = artifact.created.astimezone(dt.UTC).isoformat(
+                    timespec="microseconds") if artifact.created else None
+                found.append(Witnessed(
+                    f"the Prefect artifacts {HEAD_KEY}", seq, entry_hash, genesis, path,
+                    created, f"flow run {artifact.flow_run_id}"))
+            if len(batch) < page:
+                return found
+            offset += page

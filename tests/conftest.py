@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import os
+import tempfile
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 import torch
@@ -27,6 +29,11 @@ os.environ.setdefault("PREFECT_LOGGING_LEVEL", "WARNING")
 # subprocesses that start their own ephemeral API (the kill-and-resume test) on a loaded 2-core
 # machine can take longer than Prefect's default 20 s
 os.environ.setdefault("PREFECT_SERVER_EPHEMERAL_STARTUP_TIMEOUT_SECONDS", "120")
+# every ledger commit appends its head to the witness file (ledger.witness): in tests one file
+# per session, never the user's own
+os.environ["PARALLELCBF_WITNESS"] = str(
+    Path(tempfile.mkdtemp(prefix="parallelcbf-witness-")) / "witness.jsonl"
+)
 
 
 @pytest.fixture(scope="session")

@@ -91,9 +91,11 @@ def test_record_plots_records_each_png_in_one_block(tmp_path: Path) -> None:
 
     paths = [plot_bc([{"epoch": 1, "bc/train_loss": 1.0, "bc/val_loss": 1.0}],
                      tmp_path / f"{name}.png") for name in ("a", "b")]
-    parent = "0" * 64
-    shas = record_plots(tmp_path, "run-1", "bc", paths, [parent])
     ledger = Ledger.in_runs_dir(tmp_path)
+    (tmp_path / "bc.pt").write_bytes(b"weights")
+    with ledger.writer() as w:
+        parent = w.record_artifact(tmp_path / "bc.pt", "checkpoint", stage="bc")
+    shas = record_plots(tmp_path, "run-1", "bc", paths, [parent])
     rows = ledger.query("SELECT sha256, stage, run_id, seq FROM artifacts WHERE kind = 'plot' "
                         "ORDER BY seq").to_pylist()
     assert [r["sha256"] for r in rows] == shas

@@ -102,15 +102,19 @@ def test_nulled_column_is_caught_without_cascading(populated: Populated) -> None
     with raw(populated.ledger) as con:
         con.execute("ALTER TABLE ledger_entries ALTER COLUMN payload DROP NOT NULL")
         con.execute("UPDATE ledger_entries SET payload = NULL WHERE seq = 3")
-    assert kinds(populated.ledger, rehash_files=False) == {("entry", "seq 3")}
+    assert kinds(populated.ledger, rehash_files=False) == {
+        ("entry", "seq 3"),
+        ("catalog", "table main.ledger_entries (its definition was altered)"),
+    }
 
 
 def test_deleted_last_row_is_caught_by_the_head_file(populated: Populated) -> None:
     with raw(populated.ledger) as con:
         con.execute("DELETE FROM ledger_entries WHERE seq = 8")
     report = populated.ledger.verify()
-    assert [m.kind for m in report.mismatches] == ["head"]
+    assert [m.kind for m in report.mismatches] == ["head", "witness"]
     assert "after seq 7 were deleted" in report.mismatches[0].detail
+    assert "ends at seq 7: entries were deleted" in report.mismatches[1].detail
 
 
 def test_reordered_rows_are_caught(populated: Populated) -> None:
@@ -123,7 +127,7 @@ def test_reordered_rows_are_caught(populated: Populated) -> None:
     assert ("chain", "seq 3") in found
 
 
-def test_rewritten_database_with_a_valid_chain_is_caught_only_by_the_head(
+def test_rewritten_database_with_a_valid_chain_is_caught_by_the_head_and_the_witness(
     populated: Populated, tmp_path: Path
 ) -> None:
     forger = Ledger(tmp_path / "forged" / "ledger.duckdb")
@@ -133,8 +137,9 @@ def test_rewritten_database_with_a_valid_chain_is_caught_only_by_the_head(
     assert forger.verify().ok
     shutil.copyfile(forger.path, populated.ledger.path)
     report = populated.ledger.verify()
-    assert [m.kind for m in report.mismatches] == ["head"], report.mismatches
+    assert [m.kind for m in report.mismatches] == ["head", "witness"], report.mismatches
     assert "rewritten" in report.mismatches[0].detail
+    assert "replaced it" in report.mismatches[1].detail
 
 
 def test_missing_head_file_is_a_mismatch(populated: Populated) -> None:
