@@ -4,8 +4,8 @@ not in each simulator.
 A *world* (``Toy2DWorld``, ``UAVWorld``) holds N episodes as tensors and knows only physics,
 scenes and termination: ``advance`` one step, ``respawn`` some envs, ``observation`` (of all
 envs, or of some rows), ``record`` finished episodes. ``WorldVecEnv`` turns one into a
-``gymnasium.vector.VectorEnv`` with same-step autoreset, and ``WorldEnv`` into the single-env
-view (the batch of one).
+``gymnasium.vector.VectorEnv`` with any of gymnasium's autoreset modes (same-step by default),
+and ``WorldEnv`` into the single-env view (the batch of one).
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ class World(Protocol):
     def seed(self, seed: int) -> None: ...
     def respawn(self, idx: Tensor | None = None) -> None: ...
     def observation(self, idx: Tensor | None = None) -> Tensor: ...
-    def advance(self, action: Tensor) -> tuple[Tensor, Tensor]: ...
+    def advance(self, action: Tensor, idle: Tensor | None = None) -> tuple[Tensor, Tensor]: ...
     def record(self, reason: Tensor) -> None: ...
     def safety_state(self) -> SafetyState: ...
     def safety_metrics(self) -> dict[str, float]: ...
@@ -111,6 +111,21 @@ def as_action(action: Any, world: World) -> Tensor:
     return torch.nan_to_num(tensor, nan=0.0, posinf=0.0, neginf=0.0)
 
 
+def autoreset_mode(value: AutoresetMode | str) -> AutoresetMode:
+    """``value`` as an ``AutoresetMode``: a member, or its name or value in any case
+    (``"next_step"``, ``"NextStep"``); anything else raises ``ValueError`` naming the field."""
+    if isinstance(value, AutoresetMode):
+        return value
+    if isinstance(value, str):
+        key = value.replace("_", "").replace("-", "").lower()
+        for mode in AutoresetMode:
+            if key in (mode.name.replace("_", "").lower(), mode.value.lower()):
+                return mode
+    names = ", ".join(mode.name for mode in AutoresetMode)
+    raise ValueError(f"autoreset_mode must be one of {names} (gymnasium.vector.AutoresetMode), "
+                     f"got {value!r}")
+
+
 def single_spaces(world: World, accel_limit: float) -> tuple[spaces.Box, spaces.Box]:
     """One env's observation and action spaces: real vectors, the action in the actuator box."""
     return (spaces.Box(-np.inf, np.inf, shape=(world.obs_dim,), dtype=np.float32),
@@ -140,12 +155,29 @@ class WorldSafety(SafetyAPI):
 
 
 class WorldVecEnv(WorldSafety, SafeVectorEnv):
-    """N episodes of a world stepped as one batch, with same-step autoreset.
+    """N episodes of a world stepped as one batch.
 
     ``step`` returns torch tensors; ``info["termination_reason"]`` is (N,) ``TerminationReason``
-    codes, ``info["scene"]`` the (N,) scene ids of the step's episodes, and where an episode
-    ended ``info["final_obs"]`` holds its last observation (``info["_final_obs"]`` the mask).
+    codes and ``info["scene"]`` the (N,) scene ids of the step's episodes (of the new ones in a
+    ``NEXT_STEP`` restart).
     Subclasses build the world and may add to ``info`` in ``step_info``.
+
+    ``autoreset_mode`` (``metadata["autoreset_mode"]``, gymnasium's names,
+    https://farama.org/Vector-Autoreset-Mode):
+
+    * ``SAME_STEP`` (default; what the pipeline runs): an episode that ends is respawned in the
+      same step; ``obs`` holds the new episode's first observation and
+      ``info["final_obs"]`` the last one of the episode that ended (``info["_final_obs"]``
+      the mask).
+    * ``NEXT_STEP`` (what ``NormalizeObservation`` and most gymnasium wrappers expect): the step
+      an episode ends returns its last observation; the next ``step`` respawns it, ignores its
+      action, and returns the first observation, reward 0 and neither flag. The envs in that
+      step are left out of the world's running counts and margins.
+    * ``DISABLED``: an ended env stays ended until ``reset(options={"reset_mask": mask})``;
+      stepping it first raises ``ValueError``.
+
+    ``reset(options={"reset_mask": mask})`` ((N,) bool) respawns only the masked envs, in any
+    mode.
     """
 
     metadata: dict[str, Any] = {  # noqa: RUF012 (gymnasium declares it per instance)
@@ -153,10 +185,15 @@ class WorldVecEnv(WorldSafety, SafeVectorEnv):
         "render_modes": [],
     }
 
-    def __init__(self, world: World, scene: Any, accel_limit: float, max_episode_steps: int):
+    def __init__(self, world: World, scene: Any, accel_limit: float, max_episode_steps: int,
+                 autoreset: AutoresetMode | str = AutoresetMode.SAME_STEP):
         self.world = world
         self.num_envs = world.num_envs
         self.device = world.device
+        self.autoreset_mode = autoreset_mode(autoreset)
+        self.metadata = {**type(self).metadata, "autoreset_mode": self.autoreset_mode}
+        #: envs whose episode ended and that are not respawned yet (NEXT_STEP, DISABLED)
+        self._ended = torch.zeros(world.num_envs, dtype=torch.bool, device=world.device)
         self.scene = scene
         #: every episode ends (timeout) after at most this many steps
         self.max_episode_steps = max_episode_steps
@@ -173,13 +210,44 @@ class WorldVecEnv(WorldSafety, SafeVectorEnv):
             if not isinstance(seed, (int, np.integer)) or isinstance(seed, bool):
                 raise ValueError(f"seed must be an int or None, got {type(seed).__name__}")
             self.world.seed(int(seed))
-        self.world.respawn()
+        mask = (options or {}).get("reset_mask")
+        if mask is None:
+            self.world.respawn()
+            self._ended.zero_()
+        else:
+            chosen = self._reset_mask(mask)
+            self.world.respawn(chosen.nonzero().squeeze(-1))
+            self._ended &= ~chosen
         return self.world.observation(), {"scene": self.world.scene_id.clone()}
+
+    def _reset_mask(self, mask: Any) -> Tensor:
+        chosen = torch.as_tensor(np.asarray(mask) if not isinstance(mask, Tensor) else mask,
+                                 device=self.device)
+        if chosen.dtype != torch.bool or tuple(chosen.shape) != (self.num_envs,):
+            raise ValueError(f"options['reset_mask'] must be a bool array of shape "
+                             f"({self.num_envs},), got {chosen.dtype} {tuple(chosen.shape)}")
+        return chosen
 
     def step(self, actions: Any) -> tuple[Tensor, Tensor, Tensor, Tensor, dict[str, Any]]:
         world = self.world
+        mode = self.autoreset_mode
+        idle = self._ended if mode is AutoresetMode.NEXT_STEP and bool(self._ended.any()) \
+            else None
+        if mode is AutoresetMode.DISABLED and bool(self._ended.any()):
+            ended_envs = self._ended.nonzero().squeeze(-1).tolist()
+            more = "..." if len(ended_envs) > 8 else ""
+            raise ValueError(
+                f"autoreset_mode DISABLED: envs {ended_envs[:8]}{more} ended; reset them with "
+                "reset(options={'reset_mask': mask}) before stepping")
         scene = world.scene_id.clone()
-        reward, reason = world.advance(as_action(actions, world))
+        reward, reason = world.advance(as_action(actions, world), idle=idle)
+        if idle is not None:  # the envs that ended last step: this step restarts them
+            reason = reason.masked_fill(idle, int(TerminationReason.RUNNING))
+            reward = reward.masked_fill(idle, 0.0)
+            violations = world.last_violations
+            world.last_violations = ConstraintViolations(
+                collision=violations.collision & ~idle,
+                out_of_arena=violations.out_of_arena & ~idle)
         done = reason != TerminationReason.RUNNING  # every other reason ends the episode
         truncated = reason == TerminationReason.TIMEOUT
         terminated = done & ~truncated
@@ -187,14 +255,24 @@ class WorldVecEnv(WorldSafety, SafeVectorEnv):
         obs = world.observation()
         ended = done.nonzero().squeeze(-1)
         if ended.numel():
-            # One full observation per step: the ended episodes' rows are observed again
-            # after their respawn, into a copy (the original is their final observation).
-            info["final_obs"] = obs
-            info["_final_obs"] = done
             world.record(reason)
-            world.respawn(ended)
+        if mode is AutoresetMode.SAME_STEP:
+            if ended.numel():
+                # One full observation per step: the ended episodes' rows are observed again
+                # after their respawn, into a copy (the original is their final observation).
+                info["final_obs"] = obs
+                info["_final_obs"] = done
+                world.respawn(ended)
+                obs = obs.clone()
+                obs[ended] = world.observation(ended)
+            return obs, reward, terminated, truncated, info
+        if idle is not None:
+            restart = idle.nonzero().squeeze(-1)
+            world.respawn(restart)
             obs = obs.clone()
-            obs[ended] = world.observation(ended)
+            obs[restart] = world.observation(restart)
+            scene[restart] = world.scene_id[restart]
+        self._ended = done
         return obs, reward, terminated, truncated, info
 
     def step_info(self) -> dict[str, Any]:

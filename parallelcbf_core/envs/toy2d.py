@@ -26,6 +26,7 @@ from typing import Any
 
 import torch
 import torch.nn.functional as F
+from gymnasium.vector import AutoresetMode
 from torch import Tensor
 
 from parallelcbf_core.dynamics import double_integrator_step, reflect_obstacles
@@ -78,8 +79,8 @@ def physics_step(
 
     Returns ``(position, velocity, obstacle_position, obstacle_velocity, t, reward, reason,
     collision, out_of_arena, h_hard_min)``: the next state, the (N,) reward and
-    ``TerminationReason`` codes, the step's hard violations and the batch's smallest
-    ``h_hard`` (a 0-d tensor, +inf without obstacle slots).
+    ``TerminationReason`` codes, the step's hard violations and each env's smallest
+    ``h_hard`` ((N,), +inf without obstacle slots).
     """
     action = torch.clamp(action, -ACCEL_LIMIT, ACCEL_LIMIT)
     dist_before = torch.linalg.vector_norm(goal - position, dim=-1)
@@ -99,7 +100,8 @@ def physics_step(
     dist = torch.linalg.vector_norm(goal - position, dim=-1)
     success = dist <= GOAL_RADIUS
     reason = termination_reason(t >= MAX_STEPS, success, out, collision)
-    h_min = h_hard.amin() if h_hard.numel() else torch.full((), torch.inf, device=t.device)
+    h_min = (h_hard.amin(-1) if h_hard.shape[-1] else
+             torch.full(t.shape, torch.inf, dtype=position.dtype, device=t.device))
     reward = (dist_before - dist) + success.to(position.dtype) - (collision | out).to(
         position.dtype
     )
@@ -320,8 +322,10 @@ class Toy2DWorld:
             ok[has] = certify(sub, dodge_steps=self.spawn_dodge_steps)
         return ok
 
-    def advance(self, action: Tensor) -> tuple[Tensor, Tensor]:
-        """One physics step of every env; returns ``(reward, termination_reason)``, each (N,)."""
+    def advance(self, action: Tensor, idle: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """One physics step of every env; returns ``(reward, termination_reason)``, each (N,).
+        ``idle`` (N,) bool: envs whose step is discarded (they ended and are respawned next),
+        left out of the running barrier minimum."""
         (self.position, self.velocity, self.obstacle_position, self.obstacle_velocity, self.t,
          reward, reason, collision, out, h_min) = self._physics(
             self.position, self.velocity, self.goal, self.obstacle_position,
@@ -329,7 +333,9 @@ class Toy2DWorld:
             self.arena_low, self.arena_high, self.config.robot_radius,
         )
         self.last_violations = ConstraintViolations(collision=collision, out_of_arena=out)
-        self.h_hard_min = min(self.h_hard_min, float(h_min))
+        kept = h_min if idle is None else h_min[~idle]
+        if kept.numel():
+            self.h_hard_min = min(self.h_hard_min, float(kept.amin()))
         if self.perception.active:
             self.perception.observe(self.obstacle_position, self.obstacle_velocity,
                                     self.obstacle_mask)
@@ -425,7 +431,7 @@ class Toy2DWorld:
 
 
 class Toy2DAvoidanceVecEnv(WorldVecEnv):
-    """N Toy2D episodes stepped as one batch, with same-step autoreset (``WorldVecEnv``).
+    """N Toy2D episodes stepped as one batch (``WorldVecEnv``).
 
     Args:
         num_envs: batch size N.
@@ -440,6 +446,9 @@ class Toy2DAvoidanceVecEnv(WorldVecEnv):
             the observation and ``safety_state()`` (``envs.perception``); 0: exact.
         perception_noise_velocity: std (m/s) of the noise on moving obstacles' velocities;
             None: the same number as ``perception_noise``.
+        autoreset_mode: ``SAME_STEP`` (default), ``NEXT_STEP`` (for gymnasium's stateful
+            vector wrappers) or ``DISABLED``; an ``AutoresetMode`` or its name
+            (``WorldVecEnv``).
     """
 
     world: Toy2DWorld
@@ -454,11 +463,13 @@ class Toy2DAvoidanceVecEnv(WorldVecEnv):
         config: SceneConfig | None = None,
         perception_noise: float = 0.0,
         perception_noise_velocity: float | None = None,
+        autoreset_mode: AutoresetMode | str = AutoresetMode.SAME_STEP,
     ):
         world = Toy2DWorld(num_envs, scene=scene, seed=seed, device=device, config=config,
                            compile=compile, perception_noise=perception_noise,
                            perception_noise_velocity=perception_noise_velocity)
-        super().__init__(world, scene, accel_limit=ACCEL_LIMIT, max_episode_steps=MAX_STEPS)
+        super().__init__(world, scene, accel_limit=ACCEL_LIMIT, max_episode_steps=MAX_STEPS,
+                         autoreset=autoreset_mode)
 
 
 class Toy2DAvoidanceEnv(WorldEnv):

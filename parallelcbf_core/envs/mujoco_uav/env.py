@@ -23,6 +23,7 @@ from __future__ import annotations
 from collections.abc import Mapping
 from typing import Any
 
+from gymnasium.vector import AutoresetMode
 from torch import Tensor
 
 from parallelcbf_core.envs.batched import WorldEnv, WorldVecEnv
@@ -50,8 +51,7 @@ class _GroundTruth:
 
 
 class MuJoCoUAVVecEnv(_GroundTruth, WorldVecEnv):
-    """N quadrotors in 3-D scenes, stepped as one ``mujoco.batch.Batch``, same-step autoreset
-    (``WorldVecEnv``).
+    """N quadrotors in 3-D scenes, stepped as one ``mujoco.batch.Batch`` (``WorldVecEnv``).
 
     Args:
         num_envs: batch size N.
@@ -65,6 +65,8 @@ class MuJoCoUAVVecEnv(_GroundTruth, WorldVecEnv):
         scene_settings: ``SceneConfig`` fields for the spawn sampler (obstacle radii and
             speeds, clearances, spawn box: ``envs.scenes.SpawnSettings``); the plane, the
             arena, the slots and the drone's radius are the MJCF model's.
+        autoreset_mode: ``SAME_STEP`` (default), ``NEXT_STEP`` or ``DISABLED``
+            (``WorldVecEnv``).
 
     ``step`` takes the commanded acceleration (N, 3) in ``[-1, 1]^3`` m/s^2 and returns torch
     tensors; besides ``WorldVecEnv``'s, ``info["contacts"]`` holds the step's contact flags per
@@ -82,12 +84,14 @@ class MuJoCoUAVVecEnv(_GroundTruth, WorldVecEnv):
         perception_noise: float = 0.0,
         perception_noise_velocity: float | None = None,
         scene_settings: Mapping[str, Any] | None = None,
+        autoreset_mode: AutoresetMode | str = AutoresetMode.SAME_STEP,
     ):
         world = UAVWorld(num_envs, scene=scene, seed=seed, nthread=nthread,
                          perception_noise=perception_noise,
                          perception_noise_velocity=perception_noise_velocity,
                          scene_settings=scene_settings)
-        super().__init__(world, scene, accel_limit=ACCEL_LIMIT, max_episode_steps=MAX_STEPS)
+        super().__init__(world, scene, accel_limit=ACCEL_LIMIT, max_episode_steps=MAX_STEPS,
+                         autoreset=autoreset_mode)
 
     def step_info(self) -> dict[str, Any]:
         flags = self.world.last_contacts

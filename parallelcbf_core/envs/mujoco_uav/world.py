@@ -369,8 +369,10 @@ class UAVWorld:
         self._geom_aabb[rows, cols, 5] = half
         self._geom_rbound[rows, cols] = np.hypot(r, half) if pillar else r
 
-    def advance(self, action: Tensor) -> tuple[Tensor, Tensor]:
-        """One env step of every env; returns ``(reward, termination_reason)``, each (N,)."""
+    def advance(self, action: Tensor, idle: Tensor | None = None) -> tuple[Tensor, Tensor]:
+        """One env step of every env; returns ``(reward, termination_reason)``, each (N,).
+        ``idle`` (N,) bool: envs whose step is discarded (they ended and are respawned next),
+        left out of the contact counts and the running margins."""
         action = torch.clamp(action, -ACCEL_LIMIT, ACCEL_LIMIT)
         dist_before = torch.linalg.vector_norm(self.goal - self.position(), dim=-1)
         a = action.double().numpy()
@@ -409,7 +411,7 @@ class UAVWorld:
         if self.perception.active:
             self.perception.observe(self.obstacle_position, self.obstacle_velocity,
                                     self.obstacle_mask)
-        return self._judge(hits, dist_before)
+        return self._judge(hits, dist_before, idle)
 
     def _contacts(self) -> np.ndarray:
         """(N, 3) bool: the drone touches an obstacle, the floor, the walls or ceiling."""
@@ -418,11 +420,13 @@ class UAVWorld:
         obstacle = self._ncon - floor - walls
         return np.stack([obstacle, floor, walls], axis=1) > 0
 
-    def _judge(self, hits: np.ndarray, dist_before: Tensor) -> tuple[Tensor, Tensor]:
+    def _judge(self, hits: np.ndarray, dist_before: Tensor, idle: Tensor | None
+               ) -> tuple[Tensor, Tensor]:
         flags = torch.from_numpy(hits > 0)
         self.last_contacts = ContactFlags(flags[:, 0], flags[:, 1], flags[:, 2])
+        counted = hits if idle is None else hits[~idle.numpy()]
         for k, name in enumerate(("obstacle", "floor", "walls")):
-            self.contact_counts[name] += int(hits[:, k].sum())
+            self.contact_counts[name] += int(counted[:, k].sum())
         qpos = self._qpos[:, 0:3]
         outside = ((qpos < self._box_low) | (qpos > self._box_high)).any(1)
         position = self.position()
@@ -433,12 +437,16 @@ class UAVWorld:
         timeout = self.t >= MAX_STEPS
         reason = termination_reason(timeout, success, out, collision)
         self.last_violations = ConstraintViolations(collision=collision, out_of_arena=out)
-        self._record_margins(position)
+        self._record_margins(position, idle)
         reward = (dist_before - dist) + success.to(self.dtype) - (collision | out).to(self.dtype)
         return reward, reason
 
-    def _record_margins(self, position: Tensor) -> None:
-        """Running minima of the physical barriers and maximum of the tracking error."""
+    def _record_margins(self, position: Tensor, idle: Tensor | None = None) -> None:
+        """Running minima of the physical barriers and maximum of the tracking error (over the
+        envs not ``idle``)."""
+        keep = slice(None) if idle is None else ~idle
+        if idle is not None and bool(idle.all()):
+            return
         rel = self._relative(position)
         dist = torch.linalg.vector_norm(rel, dim=-1)
         reach = self.obstacle_radius + self.robot_radius
@@ -447,10 +455,12 @@ class UAVWorld:
         lo = torch.from_numpy(self._box_low).to(self.dtype)
         hi = torch.from_numpy(self._box_high).to(self.dtype)
         walls = torch.cat([position - lo, hi - position], dim=1).amin(1) - self.robot_radius
-        self.clearance_min = min(self.clearance_min, float(torch.minimum(gap, walls).min()))
+        clearance = torch.minimum(gap, walls)[keep]
+        self.clearance_min = min(self.clearance_min, float(clearance.min()))
         if h_hard.numel():
-            self.h_hard_min = min(self.h_hard_min, float(h_hard.min()))
-        self.tracking_error_max = max(self.tracking_error_max, float(self.tracking_error().max()))
+            self.h_hard_min = min(self.h_hard_min, float(h_hard[keep].min()))
+        tracking = self.tracking_error()[keep]
+        self.tracking_error_max = max(self.tracking_error_max, float(tracking.max()))
 
     def _move_obstacles(self) -> None:
         """Spheres: constant velocity, reflecting specularly off the walls, floor and ceiling
