@@ -1,8 +1,18 @@
 """``parallelcbf ledger ...``: verify, query and walk the lineage of the run ledger.
 
-Exit codes: 0 success (an intact ledger for ``verify``), 1 a ledger that failed verification,
-2 bad input (no ledger, a refused or failing query, an unknown sha256, a lock timeout). Errors
-are one line on stderr, never a traceback.
+Exit codes:
+
+- 0 success: an intact ledger for ``verify``; rows for ``query`` (also when ``--max-rows``
+  cut them short: the table says so, csv and json add a note on stderr);
+- 1 integrity failure: ``verify`` found mismatches (each on its own line), or the database is
+  not a readable DuckDB file (a corrupt header or block): ``verify`` names it as a mismatch,
+  ``query`` and ``lineage`` fail with one line;
+- 2 bad input, or the command could not run: no ledger, a file the operating system will not
+  open, a refused or failing query, a query past its ``--timeout`` or ``--memory-limit``, an
+  unknown sha256, a lock timeout.
+
+Errors are one line on stderr (``error: ...``), never a traceback. Reading needs no write
+access: the commands work on a read-only mount.
 """
 
 from __future__ import annotations
@@ -10,9 +20,11 @@ from __future__ import annotations
 import csv
 import json
 import math
+import shutil
 import sys
+import tempfile
 from pathlib import Path
-from typing import Annotated, Any, NoReturn
+from typing import IO, Annotated, Any, NoReturn
 
 import pyarrow as pa
 import typer
@@ -20,7 +32,16 @@ from rich.console import Console
 from rich.table import Table
 from rich.text import Text
 
-from ledger import Ledger, LedgerError, VerifyReport
+from ledger import (
+    DEFAULT_LOCK_TIMEOUT_S,
+    DEFAULT_QUERY_TIMEOUT_S,
+    DEFAULT_READER_MEMORY_LIMIT,
+    Ledger,
+    LedgerError,
+    LedgerIntegrityError,
+    VerifyReport,
+)
+from ledger.queries import QueryRows
 
 ledger_app = typer.Typer(
     help="The hash-chained run ledger (runs/ledger.duckdb): verify it, query it, trace lineage.",
@@ -47,6 +68,11 @@ def _console() -> Console:
 def _fail(message: str, code: int = 2) -> NoReturn:
     typer.echo(f"error: {message}", err=True)
     raise typer.Exit(code)
+
+
+def _fail_with(exc: LedgerError) -> NoReturn:
+    """Exit 1 for a database that is not a readable ledger, 2 for everything else."""
+    _fail(str(exc), 1 if isinstance(exc, LedgerIntegrityError) else 2)
 
 
 def _size(n: int) -> str:
@@ -104,24 +130,51 @@ def _jsonable(value: Any) -> Any:
     return value
 
 
-def _print_table(table: pa.Table, fmt: str) -> None:
-    rows = table.to_pylist()
-    if fmt == "json":
-        document = [{k: _jsonable(v) for k, v in row.items()} for row in rows]
-        typer.echo(json.dumps(document, default=str, ensure_ascii=False, allow_nan=False))
-    elif fmt == "csv":
-        out = csv.writer(sys.stdout, lineterminator="\n")
-        out.writerow(table.column_names)
-        out.writerows([_cell(v) for v in row.values()] for row in rows)
-    else:
-        shown = Table(show_lines=False)
-        for name in table.column_names:
-            shown.add_column(name, overflow="fold")
-        for row in rows:
-            shown.add_row(*(Text(_cell(v)) for v in row.values()))
-        console = _console()
-        console.print(shown)
-        console.print(f"{len(rows)} row{'' if len(rows) == 1 else 's'}")
+#: rows the table format prints unless --max-rows says otherwise
+TABLE_MAX_ROWS = 10_000
+#: csv and json output is buffered in memory up to this size, then in a temporary file
+_SPOOL_BYTES = 32 << 20
+_NARROW = "use LIMIT, or a smaller --max-rows"
+
+
+def _more_rows(shown: int) -> str:
+    return (
+        f"showing the first {shown:,} row{'' if shown == 1 else 's'}; the query returned more "
+        "(use LIMIT, or --max-rows N, 0 for all)"
+    )
+
+
+def _print_table(table: pa.Table, truncated: bool) -> None:
+    shown = Table(show_lines=False)
+    for name in table.column_names:
+        shown.add_column(name, overflow="fold")
+    for row in table.to_pylist():
+        shown.add_row(*(Text(_cell(v)) for v in row.values()))
+    console = _console()
+    console.print(shown)
+    n = table.num_rows
+    console.print(_more_rows(n) if truncated else f"{n} row{'' if n == 1 else 's'}")
+
+
+def _write_rows(rows: QueryRows, fmt: str, out: IO[str], max_rows: int | None) -> int:
+    """Write the rows as csv or as a json array of objects, batch by batch; their number."""
+    count = 0
+    if fmt == "csv":
+        writer = csv.writer(out, lineterminator="\n")
+        writer.writerow(rows.column_names)
+        for batch in rows.capped(max_rows):
+            writer.writerows([_cell(v) for v in row.values()] for row in batch.to_pylist())
+            count += batch.num_rows
+        return count
+    out.write("[")
+    for batch in rows.capped(max_rows):
+        for row in batch.to_pylist():
+            document = {k: _jsonable(v) for k, v in row.items()}
+            out.write(", " if count else "")
+            out.write(json.dumps(document, default=str, ensure_ascii=False, allow_nan=False))
+            count += 1
+    out.write("]\n")
+    return count
 
 
 @ledger_app.command()
@@ -132,19 +185,71 @@ def query(
         str,
         typer.Option("--format", help="table, csv or json (an array of row objects)."),
     ] = "table",
+    timeout: Annotated[
+        float,
+        typer.Option(
+            "--timeout",
+            metavar="SECONDS",
+            help="Interrupt the query after this long (exit 2); 0 for no limit. The default "
+            f"stays below the writers' lock timeout ({DEFAULT_LOCK_TIMEOUT_S:g} s), so a query "
+            "never makes a flow's writer give up.",
+        ),
+    ] = DEFAULT_QUERY_TIMEOUT_S,
+    max_rows: Annotated[
+        int | None,
+        typer.Option(
+            "--max-rows",
+            metavar="N",
+            help=f"Print at most N rows (default {TABLE_MAX_ROWS:,} for table, every row for "
+            "csv and json); 0 for no cap.",
+        ),
+    ] = None,
+    memory_limit: Annotated[
+        str,
+        typer.Option("--memory-limit", help="DuckDB's memory limit for the query, e.g. 4GB."),
+    ] = DEFAULT_READER_MEMORY_LIMIT,
 ) -> None:
     """Run one read-only SQL query.
 
     The views: runs, artifacts, lineage, gates, evaluations, entries. Anything that would
-    write (INSERT, DELETE, COPY, ATTACH, SET, ...) is refused with exit 2.
+    write (INSERT, DELETE, COPY, ATTACH, SET, ...) is refused with exit 2; EXPLAIN, with or
+    without options such as (FORMAT JSON), runs. The ledger is locked only while the query
+    runs: rows are read into memory (table, at most --max-rows) or a buffer (csv, json)
+    and printed after.
     """
     if fmt not in ("table", "csv", "json"):
         _fail(f"--format must be table, csv or json, not {fmt!r}")
-    try:
-        table = Ledger.in_runs_dir(runs_dir).query(sql)
-    except LedgerError as exc:
-        _fail(str(exc))
-    _print_table(table, fmt)
+    if not (math.isfinite(timeout) and timeout >= 0):
+        _fail(f"--timeout must be 0 (no limit) or a positive number of seconds, not {timeout}")
+    if max_rows is not None and max_rows < 0:
+        _fail(f"--max-rows must be 0 (no cap) or more, not {max_rows}")
+    cap = (TABLE_MAX_ROWS if fmt == "table" else None) if max_rows is None else max_rows or None
+    ledger = Ledger.in_runs_dir(runs_dir)
+    with tempfile.SpooledTemporaryFile(_SPOOL_BYTES, "w+", encoding="utf-8", newline="") as spool:
+        try:
+            with ledger.query_stream(
+                sql, timeout=timeout or None, memory_limit=memory_limit
+            ) as rows:
+                if fmt == "table":
+                    table = rows.read_all(cap)
+                else:
+                    count = _write_rows(rows, fmt, spool, cap)
+        except LedgerError as exc:
+            _fail_with(exc)
+        except OSError as exc:  # the buffer's temporary file
+            _fail(f"cannot buffer the query's output: {exc}")
+        except MemoryError:
+            _fail(f"out of memory holding the query's rows: {_NARROW}")
+        if fmt == "table":
+            try:
+                _print_table(table, rows.truncated)
+            except MemoryError:
+                _fail(f"out of memory printing the query's rows: {_NARROW}")
+            return
+        spool.seek(0)
+        shutil.copyfileobj(spool, sys.stdout)
+    if rows.truncated:
+        typer.echo(f"note: {_more_rows(count)}", err=True)
 
 
 @ledger_app.command()
@@ -156,7 +261,7 @@ def lineage(
     try:
         rows = Ledger.in_runs_dir(runs_dir).lineage(sha256.strip().lower())
     except LedgerError as exc:
-        _fail(str(exc))
+        _fail_with(exc)
     shown = Table(title=f"lineage of {sha256}")
     for name in ("depth", "sha256", "kind", "path", "run_id", "stage", "bytes", "rows"):
         shown.add_column(name, overflow="fold", justify="right" if name == "depth" else "left")

@@ -8,22 +8,32 @@ Depends on ``parallelcbf_core.data`` only, never on Prefect.
 """
 
 from ledger.chain import GENESIS_HASH, entry_hash
+from ledger.db import DEFAULT_READER_MEMORY_LIMIT
 from ledger.errors import (
     LedgerError,
     LedgerInputError,
     LedgerIntegrityError,
     LedgerLockTimeout,
     LedgerNotFoundError,
+    LedgerQueryTimeout,
     LedgerReadOnlyError,
 )
 from ledger.payloads import ARTIFACT_KINDS
 from ledger.schema import SCHEMA_VERSION
-from ledger.store import DEFAULT_LOCK_TIMEOUT_S, LEDGER_FILENAME, Ledger, LedgerWriter
+from ledger.store import (
+    DEFAULT_LOCK_TIMEOUT_S,
+    DEFAULT_QUERY_TIMEOUT_S,
+    LEDGER_FILENAME,
+    Ledger,
+    LedgerWriter,
+)
 from ledger.verify import Mismatch, VerifyReport
 
 __all__ = [
     "ARTIFACT_KINDS",
     "DEFAULT_LOCK_TIMEOUT_S",
+    "DEFAULT_QUERY_TIMEOUT_S",
+    "DEFAULT_READER_MEMORY_LIMIT",
     "GENESIS_HASH",
     "LEDGER_FILENAME",
     "SCHEMA_VERSION",
@@ -33,6 +43,7 @@ __all__ = [
     "LedgerIntegrityError",
     "LedgerLockTimeout",
     "LedgerNotFoundError",
+    "LedgerQueryTimeout",
     "LedgerReadOnlyError",
     "LedgerWriter",
     "Mismatch",

@@ -5,6 +5,12 @@ file open; the lock turns that refusal into a wait with a timeout and a message 
 holder. Writers take it exclusively and record their pid in the lock file; readers (query,
 verify, lineage) take it shared, so they run side by side and wait only for a writer.
 ``flock`` is released by the kernel when its holder dies, so a crash never leaves it stuck.
+
+Readers need no write access: they open the lock file read-only (``flock`` works on any
+descriptor), and where it does not exist and cannot be created (a read-only mount, a runs
+directory they may not write) they read without it: no writer can exist there either, since a
+writer must create the lock file before it opens the database, and DuckDB's own file lock
+still keeps a reader out while a writer has the database open.
 """
 
 from __future__ import annotations
@@ -19,7 +25,7 @@ from contextlib import contextmanager
 from pathlib import Path
 
 from ledger.chain import utc_now
-from ledger.errors import LedgerError, LedgerLockTimeout
+from ledger.errors import LedgerError, LedgerLockTimeout, os_reason
 
 _POLL_S = 0.02
 #: (lock file, thread id) of every exclusive lock this process holds: a same-thread request
@@ -38,6 +44,28 @@ def _holder(fd: int) -> str:
     return "held by a reader (query, verify or lineage)"
 
 
+def _open(lock_path: Path, ledger_path: Path, *, exclusive: bool) -> int | None:
+    """A descriptor on the lock file; None for a reader that can neither open nor create it."""
+    if exclusive:
+        try:
+            return os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+        except OSError as exc:
+            raise LedgerError(
+                f"cannot write ledger {ledger_path}: cannot open its lock file "
+                f"{lock_path}: {os_reason(exc)}"
+            ) from None
+    try:
+        return os.open(lock_path, os.O_RDONLY)
+    except FileNotFoundError:
+        pass
+    except OSError:
+        return None  # there but unreadable (another user's): DuckDB's own lock still holds
+    try:
+        return os.open(lock_path, os.O_RDONLY | os.O_CREAT, 0o644)
+    except OSError:
+        return None  # an unwritable directory: no writer can create the lock file there either
+
+
 @contextmanager
 def hold(lock_path: Path, ledger_path: Path, *, exclusive: bool, timeout: float) -> Iterator[None]:
     """Hold the ledger's lock for the ``with`` block, polling for up to ``timeout`` seconds."""
@@ -48,7 +76,10 @@ def hold(lock_path: Path, ledger_path: Path, *, exclusive: bool, timeout: float)
                 f"ledger {ledger_path} is already being written by this thread: read or write "
                 "it after the writer block ends, not inside it"
             )
-    fd = os.open(lock_path, os.O_RDWR | os.O_CREAT, 0o644)
+    fd = _open(lock_path, ledger_path, exclusive=exclusive)
+    if fd is None:
+        yield
+        return
     try:
         started = time.monotonic()
         operation = fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH
@@ -67,8 +98,14 @@ def hold(lock_path: Path, ledger_path: Path, *, exclusive: bool, timeout: float)
                 time.sleep(min(_POLL_S, max(timeout - waited, 0.0)))
         if exclusive:
             record = json.dumps({"pid": os.getpid(), "since": utc_now()}).encode()
-            os.ftruncate(fd, 0)
-            os.pwrite(fd, record, 0)
+            try:
+                os.ftruncate(fd, 0)
+                os.pwrite(fd, record, 0)
+            except OSError as exc:
+                raise LedgerError(
+                    f"cannot write ledger {ledger_path}: cannot record this writer in its lock "
+                    f"file {lock_path}: {os_reason(exc)}"
+                ) from None
             with _writers_guard:
                 _writers.add(key)
         try:

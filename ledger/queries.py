@@ -2,21 +2,41 @@
 
 Queries are screened by DuckDB's own parser (statement types, not keyword matching), and
 the connection they run on is read-only with file access disabled, so a statement the screen
-misjudged still cannot modify the ledger or write a file.
+misjudged still cannot modify the ledger or write a file. A query's rows come as a stream of
+Arrow record batches (``QueryRows``), under a deadline that interrupts DuckDB when it passes.
 """
 
 from __future__ import annotations
 
 import re
+import threading
+from collections.abc import Callable, Iterator
+from pathlib import Path
 from typing import Any
 
 import duckdb
+import pyarrow as pa
 
 from ledger.db import first_line
-from ledger.errors import LedgerInputError, LedgerReadOnlyError
+from ledger.errors import (
+    LedgerError,
+    LedgerInputError,
+    LedgerIntegrityError,
+    LedgerQueryTimeout,
+    LedgerReadOnlyError,
+)
 from ledger.payloads import is_sha256
 
-_EXPLAIN = re.compile(r"\s*explain\s+(?:analyze\s+)?(?P<inner>.*)", re.IGNORECASE | re.DOTALL)
+#: one EXPLAIN option, ``FORMAT JSON`` or ``ANALYZE``: words only, so that no quoted string
+#: can hide a parenthesis and make the statement after the options look like another
+_OPTION = r"\w+(?:\s+(?:\w+|'\w*'))?"
+#: EXPLAIN, EXPLAIN ANALYZE or EXPLAIN (option, ...), then the statement it explains
+_OPTIONS = rf"\(\s*{_OPTION}(?:\s*,\s*{_OPTION})*\s*\)"
+_EXPLAIN = re.compile(
+    rf"\s*explain(?:\s*{_OPTIONS}|\s+analy[sz]e\b)?\s*(?P<inner>.*)", re.IGNORECASE | re.DOTALL
+)
+#: rows per Arrow record batch a query's result is read in
+BATCH_ROWS = 10_000
 
 
 def _statement_type(con: Any, statement: Any) -> str:
@@ -26,7 +46,10 @@ def _statement_type(con: Any, statement: Any) -> str:
     if name != "EXPLAIN":
         return name
     match = _EXPLAIN.match(statement.query)
-    inner = con.extract_statements(match["inner"]) if match else []
+    try:
+        inner = con.extract_statements(match["inner"]) if match else []
+    except duckdb.Error:
+        inner = []
     if len(inner) != 1:
         return "EXPLAIN of an unrecognised statement"
     explained = _statement_type(con, inner[0])
@@ -51,14 +74,123 @@ def check_read_only(con: Any, sql: str) -> None:
         raise LedgerInputError(f"one SQL statement per query, got {len(statements)}")
 
 
-def run_query(con: Any, sql: str, params: Any) -> Any:
-    """The query's result as a pyarrow Table."""
+class Deadline:
+    """Interrupts ``con`` (``con.interrupt()`` from a timer thread) once ``seconds`` have
+    passed, unless cancelled first; ``seconds`` None: never."""
+
+    def __init__(self, con: Any, seconds: float | None) -> None:
+        self.seconds = seconds
+        self.fired = False
+        self._con = con
+        self._guard = threading.Lock()
+        self._timer: threading.Timer | None = None
+        if seconds is not None:
+            self._timer = threading.Timer(seconds, self._fire)
+            self._timer.daemon = True
+            self._timer.start()
+
+    def _fire(self) -> None:
+        with self._guard:  # never after cancel() returned: the connection may be closed by then
+            if self._timer is None:
+                return
+            self.fired = True
+            self._con.interrupt()
+
+    def cancel(self) -> None:
+        with self._guard:
+            timer, self._timer = self._timer, None
+        if timer is not None:
+            timer.cancel()
+
+
+def query_error(
+    exc: BaseException, deadline: Deadline, ledger: Path, memory_limit: str
+) -> LedgerError:
+    """The one-line error for a query that failed while it ran or while its rows were read
+    (DuckDB's exception, or the OSError pyarrow's stream reader turns it into)."""
+    message = first_line(exc)
+    interrupted = isinstance(exc, duckdb.InterruptException) or message.startswith("INTERRUPT")
+    if deadline.fired and interrupted:
+        return LedgerQueryTimeout(
+            f"query interrupted at its time limit of {deadline.seconds:g} s "
+            "(narrow the query, or raise the limit with --timeout SECONDS)"
+        )
+    if isinstance(exc, duckdb.PermissionException) or message.startswith("Permission Error"):
+        return LedgerReadOnlyError(f"query refused: {message}")
+    if isinstance(exc, duckdb.OutOfMemoryException) or message.startswith("Out of Memory"):
+        return LedgerInputError(
+            f"query needs more memory than a reader's limit of {memory_limit} "
+            f"(narrow the query, or raise the limit with --memory-limit): {message}"
+        )
+    if "corrupt database file" in message.lower():
+        return LedgerIntegrityError(f"cannot read ledger {ledger}: {message}")
+    return LedgerInputError(f"query failed: {message}")
+
+
+_READ_ERRORS = (duckdb.Error, pa.ArrowException, OSError)
+
+
+class QueryRows:
+    """A running query's rows as Arrow record batches, computed as they are read; valid only
+    inside the ``with`` block that made it (``Ledger.query_stream``)."""
+
+    def __init__(self, reader: Any, translate: Callable[[BaseException], LedgerError]) -> None:
+        self.schema: pa.Schema = reader.schema
+        self.truncated = False
+        self._reader = reader
+        self._translate = translate
+
+    @property
+    def column_names(self) -> list[str]:
+        return list(self.schema.names)
+
+    def __iter__(self) -> Iterator[pa.RecordBatch]:
+        while True:
+            try:
+                batch = self._reader.read_next_batch()
+            except StopIteration:
+                return
+            except _READ_ERRORS as exc:
+                raise self._translate(exc) from None
+            if batch.num_rows:
+                yield batch
+
+    def capped(self, max_rows: int | None) -> Iterator[pa.RecordBatch]:
+        """The batches up to ``max_rows`` rows in all (None: every row); ``truncated`` says
+        afterwards whether the query had more (it is not run further)."""
+        if max_rows is None:
+            yield from self
+            return
+        count = 0
+        batches = iter(self)
+        for batch in batches:
+            if count + batch.num_rows > max_rows:
+                self.truncated = True
+                if max_rows > count:
+                    yield batch.slice(0, max_rows - count)
+                return
+            count += batch.num_rows
+            yield batch
+            if count == max_rows:
+                self.truncated = next(batches, None) is not None
+                return
+
+    def read_all(self, max_rows: int | None = None) -> pa.Table:
+        """Every row, or the first ``max_rows`` (then see ``truncated``)."""
+        return pa.Table.from_batches(list(self.capped(max_rows)), schema=self.schema)
+
+
+def open_rows(
+    con: Any, sql: str, params: Any, translate: Callable[[BaseException], LedgerError]
+) -> QueryRows:
+    """Start the (screened) query and return its rows."""
     try:
-        return con.sql(sql, params=params).to_arrow_table()
-    except duckdb.PermissionException as exc:
-        raise LedgerReadOnlyError(f"query refused: {first_line(exc)}") from None
-    except duckdb.Error as exc:
-        raise LedgerInputError(f"query failed: {first_line(exc)}") from None
+        relation = con.sql(sql, params=params)
+        if relation is None:
+            raise LedgerInputError("query failed: the statement returns no rows")
+        return QueryRows(relation.to_arrow_reader(BATCH_ROWS), translate)
+    except _READ_ERRORS as exc:
+        raise translate(exc) from None
 
 
 _ARTIFACT_FIELDS = ("kind", "path", "bytes", "rows", "run_id", "stage", "created_at")

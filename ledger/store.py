@@ -3,12 +3,15 @@
 Writes follow DuckDB's rule of one read-write process per file: a writer block takes the
 exclusive lock, buffers entries in memory and, on a clean exit, appends them all in one
 transaction (one Arrow bulk insert) and advances the head file. A block that raises writes
-nothing. Readers take the lock shared and open the file read-only.
+nothing. Readers take the lock shared (where they can: see ``lock``) and open the file
+read-only; a query also runs under a memory limit and a time limit below the writers' lock
+timeout, so a writer waiting for the lock outlasts any one query.
 """
 
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 import time
 from collections.abc import Iterable, Iterator, Mapping, Sequence
@@ -21,10 +24,23 @@ import pyarrow as pa
 
 from ledger import lock, payloads
 from ledger.chain import GENESIS_HASH, entry_hash, utc_now
-from ledger.db import connect, db_head, first_line
-from ledger.errors import LedgerError, LedgerInputError, LedgerIntegrityError, LedgerNotFoundError
+from ledger.db import (
+    DEFAULT_READER_MEMORY_LIMIT,
+    check_memory_limit,
+    connect,
+    db_head,
+    first_line,
+    set_memory_limit,
+)
+from ledger.errors import (
+    LedgerError,
+    LedgerInputError,
+    LedgerIntegrityError,
+    LedgerNotFoundError,
+    os_reason,
+)
 from ledger.headfile import Head, head_problem, read_head_file, write_head_file
-from ledger.queries import check_read_only, lineage, run_query
+from ledger.queries import Deadline, QueryRows, check_read_only, lineage, open_rows, query_error
 from ledger.schema import ensure_schema, expected_view_definitions, has_entries_table
 from ledger.schema import view_definitions as stored_views
 from ledger.verify import (
@@ -39,6 +55,9 @@ from ledger.verify import (
 from parallelcbf_core.data.integrity import sha256_file
 
 DEFAULT_LOCK_TIMEOUT_S = 30.0
+#: a query's time limit: below DEFAULT_LOCK_TIMEOUT_S, with room for opening the database and
+#: for DuckDB noticing the interrupt, so a writer waiting for the lock outlasts the query
+DEFAULT_QUERY_TIMEOUT_S = 20.0
 LEDGER_FILENAME = "ledger.duckdb"
 
 _BATCH_SCHEMA = pa.schema(
@@ -92,7 +111,13 @@ class Ledger:
     def writer(self, lock_timeout: float = DEFAULT_LOCK_TIMEOUT_S) -> Iterator[LedgerWriter]:
         """A writer block; creates the ledger's directory. Raises LedgerLockTimeout when
         another process keeps the ledger for ``lock_timeout`` seconds."""
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+        try:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+        except OSError as exc:
+            raise LedgerError(
+                f"cannot write ledger {self.path}: cannot create {self.path.parent}: "
+                f"{os_reason(exc)}"
+            ) from None
         with lock.hold(self.lock_path, self.path, exclusive=True, timeout=lock_timeout):
             batch = LedgerWriter(self)
             try:
@@ -112,6 +137,9 @@ class Ledger:
                 w.append(kind, payload)
 
     def _commit(self, pending: Sequence[tuple[str, str, str]], timeout: float) -> None:
+        """Append ``pending`` in one transaction. The head file names the batch as pending
+        before the commit (failing to write it aborts the transaction: nothing is appended)
+        and as committed after it; every failure is a LedgerError naming the file."""
         if not pending:
             return
         con = connect(self.path, read_only=False, timeout=timeout)
@@ -133,7 +161,13 @@ class Ledger:
                     f"INSERT INTO ledger_entries ({_COLUMNS}) SELECT {_COLUMNS} FROM _ledger_batch"
                 )
                 con.unregister("_ledger_batch")
-                write_head_file(self.head_path, committed, pending=last)
+                try:
+                    write_head_file(self.head_path, committed, pending=last)
+                except OSError as exc:
+                    raise LedgerError(
+                        f"cannot append to ledger {self.path}: cannot write its head file "
+                        f"{self.head_path}: {os_reason(exc)}; nothing was appended"
+                    ) from None
                 con.commit()
             except BaseException:
                 with contextlib.suppress(duckdb.Error):
@@ -143,35 +177,95 @@ class Ledger:
             raise LedgerError(f"cannot append to ledger {self.path}: {first_line(exc)}") from exc
         finally:
             con.close()
-        write_head_file(self.head_path, last)
+        try:
+            write_head_file(self.head_path, last)
+        except OSError as exc:
+            raise LedgerError(
+                f"ledger {self.path}: {_entries(committed[0] + 1, last[0])} committed, but its "
+                f"head file {self.head_path} could not be updated ({os_reason(exc)}); the head "
+                "file names the batch as pending, which verify accepts and the next writer "
+                "block completes"
+            ) from None
 
     # -- reading -----------------------------------------------------------------------------
 
     @contextmanager
-    def _reading(self, lock_timeout: float) -> Iterator[Any]:
-        """A read-only connection under the shared lock."""
+    def _reading(self, lock_timeout: float, memory_limit: str | None = None) -> Iterator[Any]:
+        """A read-only connection under the shared lock (without it where the lock file can
+        neither be opened nor created: see ``lock``); ``memory_limit`` (None:
+        DEFAULT_READER_MEMORY_LIMIT) for as long as it is open."""
+        if memory_limit == DEFAULT_READER_MEMORY_LIMIT:
+            memory_limit = None
+        if memory_limit is not None:
+            check_memory_limit(memory_limit)
         if not self.path.exists():
             raise LedgerNotFoundError(f"no ledger at {self.path} (run a flow first)")
         with lock.hold(self.lock_path, self.path, exclusive=False, timeout=lock_timeout):
             con = connect(self.path, read_only=True, timeout=lock_timeout)
             try:
+                if memory_limit is not None:
+                    set_memory_limit(con, memory_limit)
                 yield con
             finally:
+                if memory_limit is not None:  # for the readers that share the instance
+                    with contextlib.suppress(duckdb.Error):
+                        set_memory_limit(con, DEFAULT_READER_MEMORY_LIMIT)
                 con.close()
+
+    @contextmanager
+    def query_stream(
+        self,
+        sql: str,
+        params: Sequence[Any] | Mapping[str, Any] | None = None,
+        *,
+        timeout: float | None = DEFAULT_QUERY_TIMEOUT_S,
+        memory_limit: str = DEFAULT_READER_MEMORY_LIMIT,
+        lock_timeout: float = DEFAULT_LOCK_TIMEOUT_S,
+    ) -> Iterator[QueryRows]:
+        """Run one read-only statement (SELECT or EXPLAIN) and yield its rows, computed as
+        they are read (Arrow record batches); anything but a read raises LedgerReadOnlyError
+        naming the statement type. The ledger stays locked for the ``with`` block: ``timeout``
+        seconds (None: no limit) after the database was opened DuckDB is interrupted and the
+        next read raises LedgerQueryTimeout, so read the rows and leave the block; don't wait
+        on anything slow (a pipe to a pager) inside it. DuckDB may use ``memory_limit`` (see
+        ``set_memory_limit``) and never spills to disk."""
+        seconds = _time_limit(timeout)
+        with self._reading(lock_timeout, memory_limit) as con:
+            deadline = Deadline(con, seconds)
+            try:
+
+                def translate(exc: BaseException) -> LedgerError:
+                    return query_error(exc, deadline, self.path, memory_limit)
+
+                check_read_only(con, sql)
+                yield open_rows(con, sql, params, translate)
+            finally:
+                deadline.cancel()
 
     def query(
         self,
         sql: str,
         params: Sequence[Any] | Mapping[str, Any] | None = None,
         *,
+        timeout: float | None = DEFAULT_QUERY_TIMEOUT_S,
+        memory_limit: str = DEFAULT_READER_MEMORY_LIMIT,
+        max_rows: int | None = None,
         lock_timeout: float = DEFAULT_LOCK_TIMEOUT_S,
     ) -> pa.Table:
-        """Run one read-only statement (SELECT or EXPLAIN); anything else raises
-        LedgerReadOnlyError naming the statement type."""
-        with self._reading(lock_timeout) as con:
-            check_read_only(con, sql)
-            table: pa.Table = run_query(con, sql, params)
-            return table
+        """Run one read-only statement (SELECT or EXPLAIN) and return all its rows; see
+        ``query_stream``. More than ``max_rows`` rows (None: no cap) raises LedgerInputError
+        without reading the rest."""
+        if max_rows is not None and max_rows < 0:
+            raise LedgerInputError(f"max_rows must be 0 or more, not {max_rows}")
+        with self.query_stream(
+            sql, params, timeout=timeout, memory_limit=memory_limit, lock_timeout=lock_timeout
+        ) as rows:
+            table = rows.read_all(max_rows)
+        if rows.truncated:
+            raise LedgerInputError(
+                f"query returned more than {max_rows} rows (add a LIMIT, or raise max_rows)"
+            )
+        return table
 
     def lineage(
         self, sha256: str, *, lock_timeout: float = DEFAULT_LOCK_TIMEOUT_S
@@ -243,6 +337,18 @@ class Ledger:
         except LedgerIntegrityError as exc:
             problem = str(exc)
         return [] if problem is None else [Mismatch("head", self.head_path.name, problem)]
+
+
+def _entries(first: int, last: int) -> str:
+    return f"entry {first} was" if first == last else f"entries {first} to {last} were"
+
+
+def _time_limit(timeout: float | None) -> float | None:
+    if timeout is None:
+        return None
+    if not (isinstance(timeout, int | float) and math.isfinite(timeout) and timeout > 0):
+        raise LedgerInputError(f"a query's timeout must be positive seconds, not {timeout!r}")
+    return float(timeout)
 
 
 def _stored_path(path: str | os.PathLike[str], real_root: str) -> str:
