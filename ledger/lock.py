@@ -6,6 +6,12 @@ holder. Writers take it exclusively and record their pid in the lock file; reade
 verify, lineage) take it shared, so they run side by side and wait only for a writer.
 ``flock`` is released by the kernel when its holder dies, so a crash never leaves it stuck.
 
+Writers go first: ``flock`` alone lets a stream of overlapping readers keep a writer out for
+ever, so a writer that has to wait writes ``{"waiting": pid}`` into the empty lock file, and a
+reader that sees a live waiting writer waits behind it instead of joining the readers. The
+writer then gets the lock as soon as the readers already in finish (each within its query
+timeout, below the writer's lock timeout).
+
 Readers need no write access: they open the lock file read-only (``flock`` works on any
 descriptor), and where it does not exist and cannot be created (a read-only mount, a runs
 directory they may not write) they read without it: no writer can exist there either, since a
@@ -21,13 +27,15 @@ import os
 import threading
 import time
 from collections.abc import Iterator
-from contextlib import contextmanager
+from contextlib import contextmanager, suppress
 from pathlib import Path
 
 from ledger.chain import utc_now
 from ledger.errors import LedgerError, LedgerLockTimeout, os_reason
 
 _POLL_S = 0.02
+#: a waiting writer's mark older than this is stale (its process was killed while waiting)
+_WAITING_STALE_S = 600.0
 #: (lock file, thread id) of every exclusive lock this process holds: a same-thread request
 #: for the same ledger could only deadlock, so it fails at once instead
 _writers: set[tuple[str, int]] = set()
@@ -41,7 +49,55 @@ def _holder(fd: int) -> str:
         info = None
     if isinstance(info, dict) and "pid" in info:
         return f"held by pid {info['pid']} (writing since {info.get('since', '?')})"
+    if isinstance(info, dict) and "waiting" in info:
+        return f"pid {info['waiting']} is waiting to write, behind a reader"
     return "held by a reader (query, verify or lineage)"
+
+
+def _record(fd: int) -> dict[str, object]:
+    try:
+        info = json.loads(os.pread(fd, 4096, 0) or b"null")
+    except (OSError, ValueError):
+        return {}
+    return info if isinstance(info, dict) else {}
+
+
+def _alive(pid: object) -> bool:
+    if not isinstance(pid, int) or pid <= 0:
+        return False
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:
+        return True
+    return True
+
+
+def _writer_waiting(fd: int) -> bool:
+    """A live writer has marked that it waits for the readers to finish."""
+    info = _record(fd)
+    since = info.get("waiting_since")
+    fresh = isinstance(since, (int, float)) and time.time() - since < _WAITING_STALE_S
+    return fresh and _alive(info.get("waiting"))
+
+
+def _mark_waiting(fd: int) -> bool:
+    """Mark this writer as waiting, when no one else is recorded; whether it did."""
+    try:
+        if os.fstat(fd).st_size:
+            return False
+        os.pwrite(fd, json.dumps({"waiting": os.getpid(), "waiting_since": time.time()}).encode(),
+                  0)
+    except OSError:
+        return False
+    return True
+
+
+def _clear_mark(fd: int) -> None:
+    if _record(fd).get("waiting") == os.getpid():
+        with suppress(OSError):
+            os.ftruncate(fd, 0)
 
 
 def _open(lock_path: Path, ledger_path: Path, *, exclusive: bool) -> int | None:
@@ -83,13 +139,20 @@ def hold(lock_path: Path, ledger_path: Path, *, exclusive: bool, timeout: float)
     try:
         started = time.monotonic()
         operation = fcntl.LOCK_EX if exclusive else fcntl.LOCK_SH
+        marked = False
         while True:
             try:
+                if not exclusive and _writer_waiting(fd):
+                    raise BlockingIOError  # behind the waiting writer, not beside the readers
                 fcntl.flock(fd, operation | fcntl.LOCK_NB)
                 break
             except BlockingIOError:
+                if exclusive and not marked:
+                    marked = _mark_waiting(fd)
                 waited = time.monotonic() - started
                 if waited >= timeout:
+                    if marked:
+                        _clear_mark(fd)
                     raise LedgerLockTimeout(
                         f"ledger {ledger_path} is locked, {_holder(fd)}; gave up after "
                         f"{waited:.1f} s: only one process (the flow) may write to the ledger at "

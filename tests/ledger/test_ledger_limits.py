@@ -27,6 +27,7 @@ from ledger import (
     LedgerError,
     LedgerInputError,
     LedgerIntegrityError,
+    LedgerLockTimeout,
     LedgerQueryTimeout,
     LedgerReadOnlyError,
     headfile,
@@ -233,6 +234,43 @@ def test_a_long_reader_does_not_make_a_waiting_writer_give_up(populated: Populat
     assert isinstance(outcome.get("error"), LedgerQueryTimeout), outcome
     assert 0.5 < waited < 10
     assert count(ledger) == 9 and ledger.verify().ok
+
+
+def test_overlapping_readers_do_not_keep_a_waiting_writer_out(populated: Populated) -> None:
+    """flock alone lets readers that overlap one another hold the shared lock for ever: here
+    relays of readers, each holding it 0.6 s and taking it before the last one lets go, for
+    8 s; the writer (lock timeout 4 s) gets in once the readers already in have finished."""
+    from ledger import lock
+
+    ledger = populated.ledger
+    stop = time.monotonic() + 8.0
+    refused: list[BaseException] = []
+
+    def relay() -> None:
+        while time.monotonic() < stop:
+            try:
+                with lock.hold(ledger.lock_path, ledger.path, exclusive=False, timeout=0.05):
+                    time.sleep(0.6)
+            except LedgerLockTimeout as exc:  # behind the writer: what the writer relies on
+                refused.append(exc)
+                time.sleep(0.05)
+
+    relays = [threading.Thread(target=relay) for _ in range(3)]
+    for k, thread in enumerate(relays):
+        thread.start()
+        time.sleep(0.2 * (k + 1))  # staggered, so at every moment some reader holds the lock
+    try:
+        started = time.monotonic()
+        ledger.append_many([("note", {"past": "the readers"})], lock_timeout=4)
+        waited = time.monotonic() - started
+    finally:
+        for thread in relays:
+            thread.join(30)
+    assert waited < 2.0
+    assert refused, "no reader ever waited behind the writer"
+    assert "waiting to write" in str(refused[0]) or "held by pid" in str(refused[0])
+    assert count(ledger) == 9 and ledger.verify().ok
+    assert ledger.lock_path.read_bytes() == b""  # no mark left behind
 
 
 def test_readers_have_a_memory_limit_and_never_spill(populated: Populated) -> None:
