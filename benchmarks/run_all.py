@@ -1,8 +1,8 @@
 """Run every benchmark (filter, moving obstacles, chance-constrained filter, env, ledger, audit,
-campaign, training, rollout-state filter); ``--quick`` for a smoke test.
+campaign, training, SB3 through the adapter, rollout-state filter); ``--quick`` for a smoke test.
 
 Run: ``python benchmarks/run_all.py [--quick]`` (or ``make bench``); results land in
-``benchmarks/results/{filter,moving,chance,env,mujoco_env,ledger,audit,campaign,training,
+``benchmarks/results/{filter,moving,chance,env,mujoco_env,ledger,audit,campaign,training,sb3,
 rollout_filter}.json``.
 """
 
@@ -26,6 +26,7 @@ import bench_ledger
 import bench_moving
 import bench_mujoco_env
 import bench_rollout_filter
+import bench_sb3
 import bench_training
 
 
@@ -46,6 +47,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         ("audit", bench_audit),
         ("campaign", bench_campaign),
         ("training", bench_training),
+        ("sb3", bench_sb3),
     )
     for name, bench in benches:
         print(f"=== {name} ===", flush=True)
