@@ -53,7 +53,8 @@ def main(
         "--debug", help="Show the full traceback of an error instead of one line.")] = False,
 ) -> None:
     """ParallelCBF command line. Exit codes: 0 done, 1 a check failed (a gate halted, a hash
-    differs), 2 bad input. Errors are one line; --debug shows the traceback."""
+    differs), 2 bad input, 130 / 143 a run stopped by Ctrl-C (SIGINT) / SIGTERM (recorded as
+    interrupted; rerun to resume). Errors are one line; --debug shows the traceback."""
     set_debug(debug)
 
 

@@ -1,6 +1,7 @@
 """How the CLI reports failure: one readable line on stderr and an exit code that means
-something (0 done, 1 a check failed or a gate halted, 2 bad input). ``parallelcbf --debug``
-(or ``PARALLELCBF_DEBUG=1``) re-raises with the full traceback instead."""
+something (0 done, 1 a check failed or a gate halted, 2 bad input, 130 / 143 a run stopped by
+SIGINT (Ctrl-C) / SIGTERM: 128 + the signal's number, as shells report it). ``parallelcbf
+--debug`` (or ``PARALLELCBF_DEBUG=1``) re-raises with the full traceback instead."""
 
 from __future__ import annotations
 
@@ -15,6 +16,10 @@ from rich.markup import escape
 EXIT_OK = 0
 EXIT_HALTED = 1
 EXIT_BAD_INPUT = 2
+#: ``parallelcbf run ...`` stopped by SIGINT (Ctrl-C) or SIGTERM: the run is recorded as
+#: ``interrupted`` and rerunning the same command resumes it (see ``flows.interrupts``)
+EXIT_SIGINT = 130
+EXIT_SIGTERM = 143
 
 DEBUG_ENV = "PARALLELCBF_DEBUG"
 

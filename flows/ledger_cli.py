@@ -21,6 +21,7 @@ from rich.table import Table
 from rich.text import Text
 
 from ledger import Ledger, LedgerError, VerifyReport
+from ledger.liveness import running_runs
 
 ledger_app = typer.Typer(
     help="The hash-chained run ledger (runs/ledger.duckdb): verify it, query it, trace lineage.",
@@ -72,6 +73,17 @@ def _print_report(report: VerifyReport, rehashed: bool) -> None:
         typer.echo(f"  {mismatch}")
 
 
+def _print_stale_runs(ledger: Ledger) -> None:
+    """One line per run recorded running whose process is gone (``ledger.liveness``)."""
+    try:
+        runs = running_runs(ledger)
+    except LedgerError:
+        return  # an unreadable ledger: verify has said so
+    for run in runs:
+        if run.stale:
+            typer.echo(run.warning)
+
+
 @ledger_app.command()
 def verify(
     runs_dir: RunsDir = Path("runs"),
@@ -81,13 +93,17 @@ def verify(
 ) -> None:
     """Check the chain, the head file and every recorded file.
 
-    Exit 0 when intact, 1 naming each mismatch on its own line, 2 when there is no ledger.
+    Exit 0 when intact, 1 naming each mismatch on its own line, 2 when there is no ledger. A
+    run recorded running whose process is gone (killed without recording its end) is named
+    on a line of its own: a warning, not a mismatch.
     """
+    ledger = Ledger.in_runs_dir(runs_dir)
     try:
-        report = Ledger.in_runs_dir(runs_dir).verify(rehash_files=rehash_files)
+        report = ledger.verify(rehash_files=rehash_files)
     except LedgerError as exc:
         _fail(str(exc))
     _print_report(report, rehash_files)
+    _print_stale_runs(ledger)
     if not report.ok:
         raise typer.Exit(1)
 

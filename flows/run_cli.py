@@ -1,7 +1,9 @@
-"""``parallelcbf run collect|pipeline``: run a campaign's flow with progress bars.
+"""``parallelcbf run collect|train|pipeline``: run a campaign's flow with progress bars.
 
 Runs on Prefect's embedded (ephemeral) mode by default; with ``PREFECT_API_URL`` set the same
-command shows up in the server's dashboard.
+command shows up in the server's dashboard. Ctrl-C (SIGINT) or SIGTERM stops a run within
+10 s: recorded as ``interrupted``, no child process left, exit 130 / 143, and rerunning the
+same command resumes it (``flows.interrupts``).
 """
 
 from __future__ import annotations
@@ -18,12 +20,15 @@ from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, T
 from rich.table import Table
 
 from flows.errors import EXIT_HALTED, cli_errors, debugging, err_console
+from flows.interrupts import SignalGuard
 
 if TYPE_CHECKING:
     from tasks.train import StageResult
 
 run_app = typer.Typer(
-    help="Run a campaign's flows: collect (and audit), train (and evaluate), or both.",
+    help="Run a campaign's flows: collect (and audit), train (and evaluate), or both. "
+    "Ctrl-C or SIGTERM stops a run within 10 s, recorded as interrupted (exit 130 for "
+    "SIGINT, 143 for SIGTERM); rerun the same command to resume from the recorded shards.",
     no_args_is_help=True,
 )
 
@@ -140,6 +145,14 @@ def _stages_table(stages: Mapping[str, StageResult]) -> Table:
 
 def _run(flow_name: str, campaign: Path, runs_dir: Path, runner: str, workers: int | None,
          dask_address: str | None) -> None:
+    """Run the flow; SIGINT / SIGTERM stop it within 10 s, recorded as interrupted, exit 130 /
+    143 (``flows.interrupts``)."""
+    with SignalGuard() as guard:
+        _run_flow(guard, flow_name, campaign, runs_dir, runner, workers, dask_address)
+
+
+def _run_flow(guard: SignalGuard, flow_name: str, campaign: Path, runs_dir: Path, runner: str,
+              workers: int | None, dask_address: str | None) -> None:
     _quiet_prefect_defaults()
     from flows.runners import make_task_runner
     from ledger import Ledger
@@ -162,6 +175,7 @@ def _run(flow_name: str, campaign: Path, runs_dir: Path, runner: str, workers: i
     trained: Mapping[str, Any] | None = None
     with cli_errors(), Progress(*columns, console=console, transient=False) as bars, \
             progress_hooks.listening(RunProgressBars(bars)):
+        guard.before_exit(bars.stop)
         try:
             if flow_name == "collect":
                 from flows.collect import collect_flow

@@ -28,6 +28,9 @@ ARTIFACT_KINDS = frozenset(
         "report",
     }
 )
+#: how a run can end (``run_finished``); a run without one shows as ``running`` in the runs view.
+#: interrupted: stopped by SIGINT or SIGTERM (``parallelcbf run``), resumable by rerunning
+RUN_STATUSES = ("completed", "halted", "failed", "interrupted")
 #: how a gate's non-finite value is spelled in JSON (which has no NaN); DuckDB casts it back
 NON_FINITE = {"NaN": math.nan, "Infinity": math.inf, "-Infinity": -math.inf}
 
@@ -62,6 +65,16 @@ def _artifact_kind(v: object) -> bool:
     return isinstance(v, str) and v in ARTIFACT_KINDS
 
 
+def _process(v: object) -> bool:
+    """The writer process of a run (``ledger.liveness.this_process``)."""
+    if not isinstance(v, dict) or not _text(v.get("host")):
+        return False
+    pid, ticks = v.get("pid"), v.get("start_ticks")
+    texts = (v.get("boot_id"), v.get("pid_namespace"))
+    return (_count(pid) and pid != 0 and (ticks is None or _count(ticks))
+            and all(t is None or _text(t) for t in texts))
+
+
 Field = tuple[str, Callable[[object], bool], str, bool]  # name, check, what it must be, required
 
 _TEXT, _SHA, _COUNT = "a non-empty string", "a lowercase hex sha256", "an integer >= 0"
@@ -75,10 +88,13 @@ _SCHEMAS: dict[str, tuple[Field, ...]] = {
         ("code_version", _text, _TEXT, False),
         ("environment", lambda v: isinstance(v, dict), "an object", False),
         ("safety", lambda v: isinstance(v, dict), "an object", False),
+        ("process", _process, "an object with a pid > 0 and a host",
+         False),
     ),
     "run_finished": (
         ("run_id", _text, _TEXT, True),
-        ("status", lambda v: _text(v) and v != "running", "a final status (not 'running')", True),
+        ("status", lambda v: v in RUN_STATUSES,
+         "a final status (one of " + ", ".join(RUN_STATUSES) + ")", True),
     ),
     "artifact": (
         ("sha256", is_sha256, _SHA, True),

@@ -19,7 +19,7 @@ from typing import Any
 import duckdb
 import pyarrow as pa
 
-from ledger import lock, payloads
+from ledger import liveness, lock, payloads
 from ledger.chain import GENESIS_HASH, entry_hash, utc_now
 from ledger.db import connect, db_head, first_line
 from ledger.errors import LedgerError, LedgerInputError, LedgerIntegrityError, LedgerNotFoundError
@@ -322,10 +322,12 @@ class LedgerWriter:
         *,
         environment: Mapping[str, Any] | None = None,
         safety: Mapping[str, Any] | None = None,
+        process: Mapping[str, Any] | None = None,
     ) -> None:
         """Record a run's start; ``environment`` and ``safety`` are the committed spec's
         sections the run executes with (``ledger query``: which filter and scene settings
-        produced what)."""
+        produced what). ``process`` is the run's writer (pid, host, start time; default this
+        process): a run left ``running`` whose process is gone is stale (``ledger.liveness``)."""
         payload: dict[str, Any] = {
             "run_id": run_id,
             "flow": flow,
@@ -338,6 +340,7 @@ class LedgerWriter:
             payload["environment"] = dict(environment)
         if safety is not None:
             payload["safety"] = dict(safety)
+        payload["process"] = dict(process) if process is not None else liveness.this_process()
         self.append("run_started", payload)
 
     def record_run_finished(self, run_id: str, status: str) -> None:

@@ -22,6 +22,7 @@ from pathlib import Path
 from typing import Any
 
 from ledger import Ledger
+from ledger.liveness import running_runs
 from parallelcbf_core.data.integrity import atomic_write_text, sha256_file
 
 _SAFE_RUN_ID = re.compile(r"[A-Za-z0-9][A-Za-z0-9._-]*")
@@ -37,6 +38,7 @@ code { font-size: 0.9em; }
 img { max-width: 100%; border: 1px solid #ddd; margin: 0.5em 0; }
 .status-halted, .status-failed { color: #b00; font-weight: bold; }
 .status-completed { color: #070; font-weight: bold; }
+.status-interrupted, .status-running { color: #a60; font-weight: bold; }
 """
 
 
@@ -106,10 +108,14 @@ class RunRecord:
     yields: list[dict[str, Any]]
     #: the collection run the yields come from, when it is not this run
     yields_from: str | None
+    #: for a run recorded ``running``: its status with its writer process's state
+    #: (``running (stale: process gone)``, ...; ``ledger.liveness``)
+    running_status: str | None = None
 
     @property
     def status(self) -> str:
-        return str(self.run["status"])
+        """The recorded status; for a ``running`` run, whether its process is still alive."""
+        return self.running_status or str(self.run["status"])
 
     @property
     def halted_by(self) -> str | None:
@@ -143,7 +149,9 @@ def load_run(ledger: Ledger, run_id: str) -> RunRecord:
         "SELECT kind, stage, path, bytes, rows, sha256, created_at FROM artifacts "
         "WHERE run_id = ? ORDER BY seq", [run_id]).to_pylist()
     yields, yields_from = _yields(ledger, run)
-    return RunRecord(run, gates, evaluations, artifacts, yields, yields_from)
+    running = running_runs(ledger, run_id) if run["status"] == "running" else []
+    return RunRecord(run, gates, evaluations, artifacts, yields, yields_from,
+                     running[-1].status if running else None)
 
 
 def render_report(ledger: Ledger, run_id: str) -> str:
@@ -164,7 +172,7 @@ def render_report(ledger: Ledger, run_id: str) -> str:
             return None
         return "halt" if halted else "fail"
 
-    run_row = dict(run)
+    run_row = {**run, "status": status}
     for column in ("parameters", "environment", "safety"):  # JSON: one canonical line each
         value = run.get(column)
         if isinstance(value, str):
@@ -175,7 +183,8 @@ def render_report(ledger: Ledger, run_id: str) -> str:
         "<!DOCTYPE html>\n<html lang=\"en\"><head><meta charset=\"utf-8\">",
         f"<title>{escape(title)}</title><style>{_STYLE}</style></head><body>",
         f"<h1>{escape(title)}</h1>",
-        f"<p>Status: <span class=\"status-{escape(status)}\">{escape(status)}</span></p>",
+        f"<p>Status: <span class=\"status-{escape(str(run['status']))}\">{escape(status)}"
+        "</span></p>",
         *[f"<p class=\"status-halted\">Halted by gate {escape(record.halted_by or '?')} "
           f"({escape(str(g['stage']))} criterion): "
           f"<code>{escape(str(g['metric']))}</code> = {escape(_text(g['value']))}, needs "

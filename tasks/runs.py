@@ -50,10 +50,23 @@ def code_version() -> str | None:
     return f"{commit}-dirty" if dirty else commit
 
 
+#: run_id -> "running" or its final status, for every run this process recorded the start
+#: of (in order): the CLI's signal handling reads it to tell when an interrupted run is
+#: safely recorded, and to say so
+_recorded: dict[str, str] = {}
+
+
+def recorded_runs() -> dict[str, str]:
+    """run_id -> ``running`` or the final status recorded, for each run this process has
+    recorded, in start order."""
+    return dict(_recorded)
+
+
 def run_finished(ledger: Ledger, run_id: str, status: str) -> None:
     """Record a run's final status."""
     with ledger.writer() as writer:
         writer.record_run_finished(run_id, status)
+    _recorded[run_id] = status
 
 
 def parent_run_id() -> str | None:
@@ -68,10 +81,14 @@ def parent_run_id() -> str | None:
 @contextmanager
 def recording_run(ledger: Ledger, run_id: str, flow: str, spec: PreRegistration,
                   prereg_sha256: str, parameters: Mapping[str, Any]) -> Iterator[None]:
-    """Record the run's start (with its code version, parent run, and the committed spec's
-    ``environment`` and ``safety`` sections: what the run executes with), and however the block
-    ends its status (completed; halted by a gate; failed), then publish the ledger head and
-    the run's summary to the dashboard."""
+    """Record the run's start (with its code version, parent run, writer process, and the
+    committed spec's ``environment`` and ``safety`` sections: what the run executes with), and
+    however the block ends its status (completed; halted by a gate; interrupted by SIGINT,
+    i.e. KeyboardInterrupt, or SIGTERM, Prefect's TerminationSignal; failed), then publish the
+    ledger head and the run's summary to the dashboard (not after an interruption: the
+    process is stopping, and its Prefect API may be gone with it)."""
+    from prefect.exceptions import TerminationSignal
+
     from tasks.gate import GateHalted
     from tasks.summary import publish_ledger_head, publish_run_summary
 
@@ -80,6 +97,7 @@ def recording_run(ledger: Ledger, run_id: str, flow: str, spec: PreRegistration,
                                   {**parameters, "parent_run_id": parent_run_id()},
                                   code_version(), environment=plain(spec.environment),
                                   safety=plain(spec.safety))
+    _recorded[run_id] = "running"
     status = "failed"
     try:
         yield
@@ -87,7 +105,11 @@ def recording_run(ledger: Ledger, run_id: str, flow: str, spec: PreRegistration,
     except GateHalted:
         status = "halted"
         raise
+    except (KeyboardInterrupt, TerminationSignal):
+        status = "interrupted"
+        raise
     finally:
         run_finished(ledger, run_id, status)
-        publish_ledger_head(ledger)
-        publish_run_summary(ledger, run_id)
+        if status != "interrupted":
+            publish_ledger_head(ledger)
+            publish_run_summary(ledger, run_id)
