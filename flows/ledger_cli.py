@@ -41,6 +41,7 @@ from ledger import (
     LedgerIntegrityError,
     VerifyReport,
 )
+from ledger.liveness import running_runs
 from ledger.queries import QueryRows
 from ledger.witness import WITNESS_ENV, Witnessed, parse_pinned
 
@@ -106,6 +107,17 @@ def _print_report(report: VerifyReport, rehashed: bool) -> None:
         typer.echo(f"  {mismatch}")
 
 
+def _print_stale_runs(ledger: Ledger) -> None:
+    """One line per run recorded running whose process is gone (``ledger.liveness``)."""
+    try:
+        runs = running_runs(ledger)
+    except LedgerError:
+        return  # an unreadable ledger: verify has said so
+    for run in runs:
+        if run.stale:
+            typer.echo(run.warning)
+
+
 @ledger_app.command()
 def verify(
     runs_dir: RunsDir = Path("runs"),
@@ -141,19 +153,21 @@ def verify(
     head against outside witnesses.
 
     Exit 0 when intact, 1 naming each mismatch on its own line, 2 when there is no ledger or an
-    option is malformed.
+    option is malformed. A run recorded running whose process is gone (killed without recording
+    its end) is named on a line of its own: a warning, not a mismatch.
     """
     if witness is not None and not witness.is_file():
         _fail(f"no witness file at {witness} (--witness)")
+    ledger = Ledger.in_runs_dir(runs_dir, witness=witness or "default")
     try:
         witnesses = [parse_pinned(text) for text in expect_head or ()]
         if prefect:
             witnesses += _published_heads()
-        ledger = Ledger.in_runs_dir(runs_dir, witness=witness or "default")
         report = ledger.verify(rehash_files=rehash_files, witnesses=witnesses)
     except LedgerError as exc:
         _fail_with(exc)
     _print_report(report, rehash_files)
+    _print_stale_runs(ledger)
     if not report.ok:
         raise typer.Exit(1)
 

@@ -22,7 +22,7 @@ from typing import Any, Literal
 import duckdb
 import pyarrow as pa
 
-from ledger import catalog, lock, payloads
+from ledger import catalog, liveness, lock, payloads
 from ledger.chain import GENESIS_HASH, entry_hash, utc_now
 from ledger.db import (
     DEFAULT_READER_MEMORY_LIMIT,
@@ -507,10 +507,12 @@ class LedgerWriter:
         *,
         environment: Mapping[str, Any] | None = None,
         safety: Mapping[str, Any] | None = None,
+        process: Mapping[str, Any] | None = None,
     ) -> None:
         """Record a run's start; ``environment`` and ``safety`` are the committed spec's
         sections the run executes with (``ledger query``: which filter and scene settings
-        produced what)."""
+        produced what). ``process`` is the run's writer (pid, host, start time; default this
+        process): a run left ``running`` whose process is gone is stale (``ledger.liveness``)."""
         payload: dict[str, Any] = {
             "run_id": run_id,
             "flow": flow,
@@ -523,6 +525,7 @@ class LedgerWriter:
             payload["environment"] = dict(environment)
         if safety is not None:
             payload["safety"] = dict(safety)
+        payload["process"] = dict(process) if process is not None else liveness.this_process()
         self.append("run_started", payload)
 
     def record_run_finished(self, run_id: str, status: str) -> None:
