@@ -15,10 +15,13 @@ Witnesses come from three places:
   ledger verify --prefect``; the flows layer reads them, this package never imports Prefect);
 * **a head the user pinned**, ``--expect-head SEQ:SHA``, copied from an earlier verify.
 
-A ledger is identified by the hash of its first entry (its ``genesis``), so a runs directory
-deleted and started again, or moved, keeps only its own witnesses. A database whose first entry
-no witness knows, at a path whose earlier ledger a witness does know, was replaced by one the
-writer never wrote: that is reported too.
+A witnessed head belongs to one ledger at one path: the hash of its first entry (its
+``genesis``) and the database's absolute path. So a runs directory deleted and started again
+keeps only its own witnesses, and a copy (a backup, a branch of experiments) written to at
+another path is witnessed apart from the original: neither contradicts the other. A ledger
+moved to a new path has no witnesses there until its next commit. A database at a path whose
+latest witnessed head belongs to another ledger was replaced by one the writer never wrote
+there (a forgery copied in, or a backup restored over newer entries): that is reported too.
 """
 
 from __future__ import annotations
@@ -159,7 +162,9 @@ def check_witnesses(
     genesis = hashes.get(1)
     last = max(hashes, default=0)
     witnessed = list(witnessed)
-    mine = [w for w in witnessed if w.genesis is None or w.genesis == genesis]
+    here_path = str(ledger)
+    mine = [w for w in witnessed if w.genesis is None
+            or (w.genesis == genesis and w.ledger in (None, here_path))]
     found: list[Mismatch] = []
     reported: set[str] = set()
     for w in sorted(mine, key=lambda w: w.seq):
@@ -178,7 +183,7 @@ def check_witnesses(
             continue
         reported.add(w.source)
         found.append(Mismatch("witness", f"seq {w.seq}", detail))
-    here = [w for w in witnessed if w.ledger == str(ledger)]
+    here = [w for w in witnessed if w.ledger == here_path]
     for source in sorted({w.source for w in here} - reported):
         latest = max((w for w in here if w.source == source), key=lambda w: (w.at or "", w.seq))
         if latest.genesis != genesis:

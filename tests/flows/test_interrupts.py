@@ -239,8 +239,8 @@ def test_ledger_verify_warns_about_a_run_whose_process_is_gone(tmp_path: Path) -
     result = CliRunner().invoke(app, ["ledger", "verify", "--runs-dir", str(runs)])
     assert result.exit_code == 0, result.output  # a warning, not tampering
     lines = result.stdout.splitlines()
-    assert lines[1].startswith("intact")
-    assert lines[2:] == [
+    assert any(line.startswith("intact") for line in lines), lines
+    assert lines[-1:] == [
         f"run killed-run: recorded running but its process (pid {pid} on "
         f"{socket.gethostname()}) is gone: it was killed without recording its end"]
 

@@ -130,6 +130,31 @@ def test_a_runs_dir_started_again_keeps_only_its_own_witnesses(populated: Popula
     assert report.witnessed == 1
 
 
+def test_a_copy_written_to_at_another_path_is_witnessed_apart(
+    populated: Populated, tmp_path: Path
+) -> None:
+    """A backup or a branch of experiments: both evolve, neither contradicts the other."""
+    copy = tmp_path / "branch"
+    shutil.copytree(populated.runs, copy)
+    branch = Ledger.in_runs_dir(copy)
+    branch.append_many([("note", {"branch": True})])
+    populated.ledger.append_many([("note", {"main": True})])
+    assert branch.genesis() == populated.ledger.genesis()
+    assert branch.verify().ok and populated.ledger.verify().ok
+
+
+def test_a_backup_restored_over_newer_entries_is_caught(populated: Populated,
+                                                        tmp_path: Path) -> None:
+    backup = tmp_path / "backup"
+    shutil.copytree(populated.runs, backup)
+    populated.ledger.append_many([("note", {"after": "the backup"})])
+    for name in ("ledger.duckdb", "ledger.duckdb.head"):
+        shutil.copyfile(backup / name, populated.runs / name)
+    report = populated.ledger.verify(rehash_files=False)
+    assert [m.kind for m in report.mismatches] == ["witness"]
+    assert "entries were deleted" in report.mismatches[0].detail
+
+
 def test_an_unwritable_witness_file_stops_the_batch_before_it_commits(tmp_path: Path) -> None:
     blocker = tmp_path / "not-a-dir"
     blocker.write_text("")
