@@ -1,7 +1,8 @@
 """The dashboard in a real browser: a local Prefect server, the smoke collection run against it
 from the command line (one run that completes, one that a gate halts), and headless Chromium
-(Debian's ``chromium``, driven by Playwright) checking what a user would look for. Screenshots
-go to ``test-artifacts/dashboard/``.
+(Debian's ``chromium``, driven by Playwright) checking what a user would look for, in both of
+Prefect 3.9's UIs: V1 (at ``/``, which says it "will be removed in Prefect 3.10") and V2 (at
+``/v2``, the default from 3.10). Screenshots go to ``test-artifacts/dashboard/``.
 
 ``.ci/run`` installs chromium and sets ``PARALLELCBF_REQUIRE_BROWSER=1``, so there a missing
 browser fails the test instead of skipping it.
@@ -109,6 +110,10 @@ def _collect(env: dict[str, str], campaign: Path, runs: Path) -> tuple[int, str]
     return done.returncode, str(rows[0]["run_id"])
 
 
+#: the UIs a Prefect 3.9 server serves: name -> path prefix
+UIS = {"v1": "", "v2": "/v2"}
+
+
 def _open_run(page: Any, base: str, run_id: str) -> None:
     page.goto(f"{base}/runs/flow-run/{run_id}")
     page.get_by_text("collect", exact=True).first.wait_for(timeout=60_000)
@@ -117,24 +122,37 @@ def _open_run(page: Any, base: str, run_id: str) -> None:
         skip.first.click()
 
 
-def _open_artifact(page: Any, key: str) -> None:
-    page.locator("li#artifacts").click()
+def _open_artifact(page: Any, ui: str, key: str) -> None:
+    if ui == "v1":
+        page.locator("li#artifacts").click()
+    else:  # V2: the run page's tabs are ARIA tabs
+        page.get_by_role("tab", name="Artifacts").click()
     page.get_by_text(key, exact=True).first.click()
 
 
-def _open_summary(page: Any) -> str:
-    _open_artifact(page, "collect-summary")
-    page.get_by_text("Ledger head", exact=True).wait_for(timeout=60_000)
-    return str(page.inner_text("body"))
+def _body_with(page: Any, *needles: str) -> str:
+    """The page's text once it holds every needle, read in the same moment as the check: a UI
+    may render the page before the markdown is in, or render it again as its route settles."""
+    handle = page.wait_for_function(
+        "needles => { const text = document.body.innerText;"
+        " return needles.every(n => text.includes(n)) ? text : null; }",
+        arg=list(needles), timeout=60_000)
+    return str(handle.json_value())
 
 
-def _run_state_and_summary(page: Any, base: str, run_id: str, state: str, name: str) -> str:
+def _open_summary(page: Any, ui: str, heading: str) -> str:
+    _open_artifact(page, ui, "collect-summary")
+    return _body_with(page, heading, "Ledger head")
+
+
+def _run_state_and_summary(page: Any, base: str, ui: str, run_id: str, state: str,
+                           name: str, heading: str) -> str:
     """Open the run, wait for its state, open its summary; screenshots of both."""
     _open_run(page, base, run_id)
     page.get_by_text(state, exact=True).first.wait_for(timeout=60_000)
-    page.screenshot(path=str(SCREENSHOTS / f"{name}-run.png"), full_page=True)
-    text = _open_summary(page)
-    page.screenshot(path=str(SCREENSHOTS / f"{name}-summary.png"), full_page=True)
+    page.screenshot(path=str(SCREENSHOTS / f"{ui}-{name}-run.png"), full_page=True)
+    text = _open_summary(page, ui, heading)
+    page.screenshot(path=str(SCREENSHOTS / f"{ui}-{name}-summary.png"), full_page=True)
     return text
 
 
@@ -151,7 +169,7 @@ def test_dashboard_shows_runs_states_and_summaries(server_env: dict[str, str],
     code, halted = _collect(server_env, halting, runs)
     assert code == 1  # halted by a gate
 
-    base = server_env["PREFECT_API_URL"].removesuffix("/api")
+    server = server_env["PREFECT_API_URL"].removesuffix("/api")
     if SCREENSHOTS.exists():
         shutil.rmtree(SCREENSHOTS)
     SCREENSHOTS.mkdir(parents=True)
@@ -161,30 +179,38 @@ def test_dashboard_shows_runs_states_and_summaries(server_env: dict[str, str],
             args=["--headless", "--no-sandbox", "--disable-gpu",
                   "--disable-background-networking"],
         )
-        page = browser.new_page(viewport={"width": 1400, "height": 1000})
-
-        text = _run_state_and_summary(page, base, completed, "Completed", "completed")
-        assert "collect run of smoke: completed" in text
-        for bucket in ("open", "single", "multi", "dynamic"):
-            assert f"{bucket}\t" in text  # a row of the yield table
-        assert "observed_yield" in text and "Dataset audit: PASSED" in text
-        assert "yield/multi" in text and "audit/failed_checks" in text  # gate verdicts
-        assert "Halted by" not in text
-
-        _open_run(page, base, completed)
-        _open_artifact(page, "plots")
-        page.locator("img[alt=trajectories]").wait_for(timeout=60_000)
-        widths = page.evaluate(
-            "Array.from(document.images).filter(i => i.src.startsWith('data:image/png'))"
-            ".map(i => [i.alt, i.naturalWidth])")
-        assert sorted(alt for alt, _ in widths) == ["barriers", "trajectories", "yields"]
-        assert all(width > 100 for _, width in widths)  # decoded, not broken images
-        page.screenshot(path=str(SCREENSHOTS / "completed-plots.png"), full_page=True)
-
-        text = _run_state_and_summary(page, base, halted, "Failed", "halted")
-        assert "collect run of halting: halted" in text
-        assert "Halted by gate audit (collection criterion): yield/open = 1, needs <= 0.6" in text
+        for ui, prefix in UIS.items():  # a context each: no UI preference carried over
+            context = browser.new_context(viewport={"width": 1400, "height": 1000})
+            _check_ui(context.new_page(), server + prefix, ui, completed, halted)
+            context.close()
         browser.close()
-    assert all((SCREENSHOTS / f"{n}.png").stat().st_size > 10_000 for n in
+    assert all((SCREENSHOTS / f"{ui}-{n}.png").stat().st_size > 10_000 for ui in UIS for n in
                ("completed-run", "completed-summary", "completed-plots", "halted-run",
                 "halted-summary"))
+
+
+def _check_ui(page: Any, base: str, ui: str, completed: str, halted: str) -> None:
+    """What a user looks for, in one UI: both runs' states, the completed run's summary and
+    plots, the halted run's summary leading with the gate that halted it."""
+    text = _run_state_and_summary(page, base, ui, completed, "Completed", "completed",
+                                  "collect run of smoke: completed")
+    for bucket in ("open", "single", "multi", "dynamic"):
+        assert f"{bucket}\t" in text  # a row of the yield table
+    assert "observed_yield" in text and "Dataset audit: PASSED" in text
+    assert "yield/multi" in text and "audit/failed_checks" in text  # gate verdicts
+    assert "Halted by" not in text
+
+    _open_run(page, base, completed)
+    _open_artifact(page, ui, "plots")
+    widths = page.wait_for_function(  # read in the same moment as the check (see _body_with)
+        "() => { const shown = Array.from(document.images)"
+        ".filter(i => i.src.startsWith('data:image/png') && i.complete)"
+        ".map(i => [i.alt, i.naturalWidth]); return shown.length >= 3 ? shown : null; }",
+        timeout=60_000).json_value()
+    assert sorted(alt for alt, _ in widths) == ["barriers", "trajectories", "yields"]
+    assert all(width > 100 for _, width in widths)  # decoded, not broken images
+    page.screenshot(path=str(SCREENSHOTS / f"{ui}-completed-plots.png"), full_page=True)
+
+    text = _run_state_and_summary(page, base, ui, halted, "Failed", "halted",
+                                  "collect run of halting: halted")
+    assert "Halted by gate audit (collection criterion): yield/open = 1, needs <= 0.6" in text
