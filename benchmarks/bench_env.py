@@ -14,6 +14,17 @@ The variants of one scene, N and thread count are timed interleaved, a few steps
 Reported: env-steps/s (N / seconds per step), the episodes ended and, for the wrapper, the
 intervention and fallback fractions and the collision count over the measured steps.
 
+Then, side by side in the same process (``public_side_by_side`` in the JSON): the safe step of
+the public ``parallelcbf==0.1.1`` package (``public_package.py``: its NumPy vec env and its
+``DualBarrierCBF`` called on the env's state before every step, since its ``SafetyWrapper``
+cannot wrap its own vec env) against ours, ``SafetyWrapper(Toy2DAvoidanceVecEnv(N),
+DualBarrierCBF())`` as constructed by default (the env's step in its C kernel), the same
+with ``native=False`` (the eager torch env this default replaced), with ``compile=True``,
+and with ``compile=True, native=False`` (the compiled path as it was), at N = 4096 and
+65,536 on one thread, interleaved, with the time of each one's first step after
+construction. Targets: the default at >= 3x the public package at both N; the compiled path
+at >= 0.95x the compiled path as it was (the machine's noise is about +-5 %).
+
 Run: ``python benchmarks/bench_env.py [--quick]``; writes ``benchmarks/results/env.json``.
 """
 
@@ -44,6 +55,8 @@ from common import (
     time_interleaved,
     write_result,
 )
+from public_package import SafeStep
+from public_package import load as load_public
 
 from parallelcbf_core.algorithms.nominal import random_actions
 from parallelcbf_core.envs.toy2d import MAX_STEPS, Toy2DAvoidanceVecEnv
@@ -79,6 +92,17 @@ TIMED_ROUNDS = 4
 BURN_IN_STEPS = 50
 TIMED_STEPS = 24
 SEED = 0
+
+#: The side-by-side comparison with the public package (one thread, scene ``single``: the
+#: default construction)
+PUBLIC_NS: tuple[int, ...] = (4096, 65536)
+PUBLIC_THREADS = 1
+PUBLIC_VARIANTS: tuple[str, ...] = ("public", "ours_default", "ours_torch_eager",
+                                    "ours_compiled", "ours_compiled_before")
+PUBLIC_TARGET_RATIO = 3.0
+COMPILED_TARGET_RATIO = 0.95
+PUBLIC_ROUNDS = 10
+PUBLIC_PER_ROUND = 4
 
 TARGET_N = 65536
 TARGET_STEPS_PER_S = 5e6
@@ -178,6 +202,126 @@ def measure(variants: Sequence[str], start: StartState, threads: int) -> list[di
             )
         records.append(record)
     return records
+
+
+def _ours(variant: str, n: int) -> tuple[Any, float]:
+    """Our safe step for ``variant``, burned in like ``start_state`` (clocks spread over the
+    horizon, then ``BURN_IN_STEPS`` steps), and the seconds its first step took."""
+    options = {"ours_default": {}, "ours_torch_eager": {"native": False},
+               "ours_compiled": {"compile": True},
+               "ours_compiled_before": {"compile": True, "native": False}}[variant]
+    env = Toy2DAvoidanceVecEnv(n, seed=SEED, **options)
+    env.reset(seed=SEED)
+    generator = torch.Generator().manual_seed(SEED + n)
+    env.world.t = torch.randint(0, MAX_STEPS, (n,), generator=generator, dtype=env.world.t.dtype)
+    wrapper: Any = SafetyWrapper(env, DualBarrierCBF())
+    start = time.perf_counter()
+    wrapper.step(torch.zeros(n, 2))
+    first = time.perf_counter() - start
+    for _ in range(BURN_IN_STEPS):
+        wrapper.step(random_actions(env.safety_state(), generator))
+    return wrapper, first
+
+
+def public_side_by_side(ns: Sequence[int], started: float) -> dict[str, Any]:
+    """The public package's safe step and ours, interleaved, one thread (module doc)."""
+    package = load_public()
+    cases: list[dict[str, Any]] = []
+    previous = set_threads(PUBLIC_THREADS)
+    try:
+        for n in ns:
+            generator = torch.Generator().manual_seed(SEED + 7 * n)
+            pool = [torch.rand(n, 2, generator=generator) * 2 - 1 for _ in range(ACTION_POOL)]
+            steppers: dict[str, Callable[[], None]] = {}
+            first: dict[str, float] = {}
+            for variant in PUBLIC_VARIANTS:
+                actions = itertools.cycle(pool)
+                if variant == "public":
+                    start = time.perf_counter()
+                    public = SafeStep(n)
+                    public.step(pool[0])
+                    first[variant] = time.perf_counter() - start
+
+                    def step(public: SafeStep = public, actions: Any = actions) -> None:
+                        public.step(next(actions))
+                else:
+                    wrapper, first[variant] = _ours(variant, n)
+
+                    def step(wrapper: Any = wrapper, actions: Any = actions) -> None:
+                        wrapper.step(next(actions))
+                steppers[variant] = step
+            timings = time_interleaved(steppers, warmup=WARMUP_STEPS, rounds=PUBLIC_ROUNDS,
+                                       per_round=PUBLIC_PER_ROUND)
+            public_rate = n / timings["public"].median_s
+            for variant, timing in timings.items():
+                rate = n / timing.median_s
+                cases.append({
+                    "n": n, "threads": PUBLIC_THREADS, "variant": variant,
+                    "env_steps_per_s": rate, "us_per_step": timing.median_s * 1e6,
+                    "ratio_vs_public": rate / public_rate,
+                    "first_step_s": first[variant], "timing": timing.as_dict(),
+                    "load_average_1min": load1(),
+                })
+                log(started, f"public side by side N={n:<6d} {variant:20s} "
+                    f"{si(rate, ' steps/s'):>14s} {rate / public_rate:5.2f}x public, "
+                    f"first step {first[variant]:.3f} s")
+    finally:
+        set_threads(previous)
+    return {
+        "package": package,
+        "how": (
+            "public: its Toy2DAvoidanceVecEnv(num_envs=N) (NumPy, one obstacle) and its "
+            "DualBarrierCBF().filter_action called on a SafetyState built from the env's "
+            "arrays (torch.from_numpy, zero-copy) before every step; its SafetyWrapper cannot "
+            "wrap its own vec env. ours: SafetyWrapper(Toy2DAvoidanceVecEnv(N, **options), "
+            "DualBarrierCBF()), scene single, episode clocks spread over the horizon and "
+            f"{BURN_IN_STEPS} steps of burn-in; uniform random nominal actions from a pool "
+            f"of {ACTION_POOL} batches shared by all; {WARMUP_STEPS} warm-up steps each, then "
+            f"the median of {PUBLIC_ROUNDS} interleaved rounds of {PUBLIC_PER_ROUND} steps; "
+            f"{PUBLIC_THREADS} torch thread"
+        ),
+        "variants": {
+            "public": "parallelcbf==0.1.1 safe step",
+            "ours_default": "Toy2DAvoidanceVecEnv(N) as constructed by default (C kernel)",
+            "ours_torch_eager": "native=False: the eager torch env (the default before)",
+            "ours_compiled": "compile=True (compiled physics and observation, respawns in "
+                             "the C kernel)",
+            "ours_compiled_before": "compile=True, native=False: the compiled path before",
+        },
+        "cases": cases,
+    }
+
+
+def public_targets(side: dict[str, Any] | None) -> list[dict[str, Any]]:
+    """The default's ratio to the public package at each N; the compiled path against the
+    compiled path as it was."""
+    if side is None:
+        return []
+    by = {(c["n"], c["variant"]): c for c in side["cases"]}
+    checked = []
+    for n in sorted({c["n"] for c in side["cases"]}):
+        ratio = by[(n, "ours_default")]["ratio_vs_public"]
+        checked.append({
+            "name": f"default_safe_step_vs_public_at_{n}", "n": n, "threads": PUBLIC_THREADS,
+            "metric": "ratio_vs_public", "op": ">=", "threshold": PUBLIC_TARGET_RATIO,
+            "value": ratio, "passed": ratio >= PUBLIC_TARGET_RATIO,
+            "status": "pass" if ratio >= PUBLIC_TARGET_RATIO else "fail",
+            "description": (f"default SafetyWrapper(Toy2DAvoidanceVecEnv({n}), DualBarrierCBF())"
+                            f" >= {PUBLIC_TARGET_RATIO:g}x parallelcbf 0.1.1's safe step, "
+                            "1 thread"),
+        })
+        compiled = (by[(n, "ours_compiled")]["env_steps_per_s"]
+                    / by[(n, "ours_compiled_before")]["env_steps_per_s"])
+        checked.append({
+            "name": f"compiled_no_slower_at_{n}", "n": n, "threads": PUBLIC_THREADS,
+            "metric": "compiled / compiled_before", "op": ">=",
+            "threshold": COMPILED_TARGET_RATIO, "value": compiled,
+            "passed": compiled >= COMPILED_TARGET_RATIO,
+            "status": "pass" if compiled >= COMPILED_TARGET_RATIO else "fail",
+            "description": f"compile=True at >= {COMPILED_TARGET_RATIO:g}x the compiled path "
+                           "before the kernel (compile=True, native=False)",
+        })
+    return checked
 
 
 def check_targets(cases: list[dict[str, Any]]) -> list[dict[str, Any]]:
@@ -284,6 +428,7 @@ def build_payload(
     cases: list[dict[str, Any]],
     started: float,
     complete: bool,
+    side: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """The JSON document; ``complete=False`` for the partial results written along the way."""
     payload: dict[str, Any] = {
@@ -317,8 +462,9 @@ def build_payload(
         },
         "public_baseline": PUBLIC_BASELINE,
         "public_baseline_comparison": baseline_comparison(cases),
+        "public_side_by_side": side,
         "cases": cases,
-        "targets": check_targets(cases),
+        "targets": check_targets(cases) + public_targets(side),
         "wall_time_s": time.perf_counter() - started,
     }
     return payload
@@ -340,6 +486,10 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument("--variants", nargs="+", choices=VARIANTS, default=list(VARIANTS))
     parser.add_argument("--scenes", nargs="+", choices=SCENES, default=list(SCENES))
     parser.add_argument("--no-write", action="store_true", help="do not write the JSON")
+    parser.add_argument("--public-only", action="store_true",
+                        help="only the side-by-side comparison with the public package")
+    parser.add_argument("--no-public", action="store_true",
+                        help="skip the side-by-side comparison with the public package")
     return parser.parse_args(argv)
 
 
@@ -351,7 +501,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     started = time.perf_counter()
     cases: list[dict[str, Any]] = []
     starts: dict[tuple[str, int], StartState] = {}
-    for threads in thread_list:
+    for threads in () if args.public_only else thread_list:
         set_threads(threads)
         for scene in args.scenes:
             for n in ns:
@@ -383,14 +533,17 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                         RESULT_NAME,
                         build_payload(args, ns, thread_list, cases, started, complete=False),
                     )
-    payload = build_payload(args, ns, thread_list, cases, started, complete=True)
+    side = None if args.no_public else public_side_by_side(
+        tuple(args.ns) if args.ns and args.public_only else PUBLIC_NS, started)
+    payload = build_payload(args, ns, thread_list, cases, started, complete=True, side=side)
     targets = payload["targets"]
     print()
     print_cases(cases)
     print("\nTargets:")
     for t in targets:
         shown = "-" if t["value"] is None else si(t["value"])
-        where = f" [{t['best_variant']}, {t['best_threads']} thr]" if t["value"] is not None else ""
+        where = (f" [{t['best_variant']}, {t['best_threads']} thr]"
+                 if t["value"] is not None and "best_variant" in t else "")
         print(f"  {t['status'].upper():12s} {t['description']}: {shown}{where}")
     if not args.no_write:
         path = write_result(RESULT_NAME, payload)

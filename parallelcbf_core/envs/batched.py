@@ -70,7 +70,12 @@ def new_counts() -> dict[str, int]:
 
 def count_finished(counts: dict[str, int], reason: Tensor) -> None:
     """Add the episodes that ``reason`` (N,) says ended to ``counts``."""
-    per_reason = torch.bincount(reason, minlength=len(TerminationReason)).tolist()
+    count_codes(counts, torch.bincount(reason, minlength=len(TerminationReason)).tolist())
+
+
+def count_codes(counts: dict[str, int], per_reason: list[int]) -> None:
+    """Add to ``counts`` the episodes of ``per_reason``: how many envs have each
+    ``TerminationReason`` code (its index)."""
     counts["episodes"] += sum(per_reason[1:])
     for member in TerminationReason:
         if member is not TerminationReason.RUNNING:
@@ -248,12 +253,18 @@ class WorldVecEnv(WorldSafety, SafeVectorEnv):
             world.last_violations = ConstraintViolations(
                 collision=violations.collision & ~idle,
                 out_of_arena=violations.out_of_arena & ~idle)
-        done = reason != TerminationReason.RUNNING  # every other reason ends the episode
-        truncated = reason == TerminationReason.TIMEOUT
-        terminated = done & ~truncated
+        flags = getattr(world, "step_flags", None)
+        given = None if flags is None else flags(reason)
+        if given is not None:  # computed with the step (Toy2DWorld's kernel)
+            done, terminated, truncated, ended = given
+        else:
+            done = reason != TerminationReason.RUNNING  # every other reason ends the episode
+            truncated = reason == TerminationReason.TIMEOUT
+            terminated = done & ~truncated
         info: dict[str, Any] = {"termination_reason": reason, "scene": scene, **self.step_info()}
         obs = world.observation()
-        ended = done.nonzero().squeeze(-1)
+        if given is None:
+            ended = done.nonzero().squeeze(-1)
         if ended.numel():
             world.record(reason)
         if mode is AutoresetMode.SAME_STEP:
@@ -263,14 +274,14 @@ class WorldVecEnv(WorldSafety, SafeVectorEnv):
                 info["final_obs"] = obs
                 info["_final_obs"] = done
                 world.respawn(ended)
-                obs = obs.clone()
-                obs[ended] = world.observation(ended)
+                obs = _copy_observation(world, obs)
+                _observe_rows(world, obs, ended)
             return obs, reward, terminated, truncated, info
         if idle is not None:
             restart = idle.nonzero().squeeze(-1)
             world.respawn(restart)
-            obs = obs.clone()
-            obs[restart] = world.observation(restart)
+            obs = _copy_observation(world, obs)
+            _observe_rows(world, obs, restart)
             scene[restart] = world.scene_id[restart]
         self._ended = done
         return obs, reward, terminated, truncated, info
@@ -278,6 +289,22 @@ class WorldVecEnv(WorldSafety, SafeVectorEnv):
     def step_info(self) -> dict[str, Any]:
         """Extra ``info`` entries about the step just taken (before any autoreset)."""
         return {}
+
+
+def _copy_observation(world: World, obs: Tensor) -> Tensor:
+    """``obs.clone()``, by the world where it can (``copy_observation``: a reused buffer)."""
+    copy = getattr(world, "copy_observation", None)
+    return obs.clone() if copy is None else copy(obs)
+
+
+def _observe_rows(world: World, obs: Tensor, idx: Tensor) -> None:
+    """``obs[idx] = world.observation(idx)``, in place where the world can
+    (``observe_rows_into``)."""
+    into = getattr(world, "observe_rows_into", None)
+    if into is not None:
+        into(obs, idx)
+    else:
+        obs[idx] = world.observation(idx)
 
 
 class WorldEnv(WorldSafety, SafeEnv):

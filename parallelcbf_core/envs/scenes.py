@@ -10,9 +10,10 @@ that `multi` kept 3-6 obstacles in every one of the tests' 2,048 draws.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from dataclasses import dataclass
-from typing import Annotated, Any
+from typing import Annotated, Any, NamedTuple
 
 import torch
 from pydantic import BeforeValidator, Field, model_validator
@@ -130,21 +131,78 @@ def sample_scene_ids(weights: Tensor, n: int, generator: torch.Generator) -> Ten
     return torch.multinomial(weights.to(device), n, replacement=True, generator=generator)
 
 
+class SpawnDraws(NamedTuple):
+    """The random draws of one ``sample_layouts`` call for n envs, in the order they are
+    drawn: ``uniform`` holds the first seven (uniform in [0, 1)) end to end, flat
+    (``uniforms`` cuts them); ``layouts_from_draws`` maps them to the layouts (and so does the
+    Toy2D env's C kernel, ``envs.native_step``, from the flat tensor)."""
+
+    uniform: Tensor  # start (n, D), goal (n, C, D), along (n, 1), offset (n, 1),
+    #                  static radius (n, M), moving radius (n, M), candidates (n, M, C, D)
+    heading: Tensor  # (n, M, D) standard normal
+    speed: Tensor  # (n, M, 1) uniform
+    multi_count: Tensor  # (n, 1) int64 in [3, M]
+    moving_count: Tensor  # (n, 1) int64 in [1, 3]
+    static_count: Tensor  # (n, 1) int64 in [0, 2]
+
+    def uniforms(self, cfg: SceneConfig) -> list[Tensor]:
+        """The seven uniform draws, shaped (views of ``uniform``)."""
+        shapes = _uniform_shapes(self.heading.shape[0], cfg)
+        sizes = [math.prod(shape) for shape in shapes]
+        offsets = [sum(sizes[:i]) for i in range(len(sizes))]
+        return [self.uniform[offset:offset + size].view(shape)
+                for offset, size, shape in zip(offsets, sizes, shapes, strict=True)]
+
+
+def _uniform_shapes(n: int, cfg: SceneConfig) -> tuple[tuple[int, ...], ...]:
+    d, m = cfg.dim, cfg.max_obstacles
+    return ((n, d), (n, _CANDIDATES, d), (n, 1), (n, 1), (n, m), (n, m), (n, m, _CANDIDATES, d))
+
+
+def draw_spawns(n: int, cfg: SceneConfig, generator: torch.Generator, dtype: torch.dtype,
+                device: torch.device) -> SpawnDraws:
+    """The random draws ``sample_layouts`` makes for n envs (the same calls of the generator,
+    in the same order, whatever the scenes)."""
+    d, m = cfg.dim, cfg.max_obstacles
+    shapes = _uniform_shapes(n, cfg)
+    if generator.device.type == "cpu":
+        # Torch's CPU generator fills a float tensor element by element, one draw each, so
+        # consecutive rand calls are one call of their total size: the same numbers, six
+        # calls fewer (a respawn of a few envs is mostly fixed costs)
+        flat = torch.rand(sum(math.prod(shape) for shape in shapes), generator=generator,
+                          device=device, dtype=dtype)
+    else:  # other generators count their calls (CUDA's Philox offsets): one call each
+        flat = torch.cat([torch.rand(*shape, generator=generator, device=device,
+                                     dtype=dtype).flatten() for shape in shapes])
+    heading = torch.randn(n, m, d, generator=generator, device=device, dtype=dtype)
+    speed = torch.rand(n, m, 1, generator=generator, device=device, dtype=dtype)
+    multi_count = torch.randint(3, m + 1, (n, 1), generator=generator, device=device)
+    moving_count = torch.randint(1, 4, (n, 1), generator=generator, device=device)
+    static_count = torch.randint(0, 3, (n, 1), generator=generator, device=device)
+    return SpawnDraws(flat, heading, speed, multi_count, moving_count, static_count)
+
+
 def sample_layouts(
     scene_ids: Tensor, cfg: SceneConfig, generator: torch.Generator, dtype: torch.dtype
 ) -> Layout:
     """Sample one layout per env for the given scene ids; every scene's draws are made for all
     n envs and selected per env, so the random stream does not depend on the scene mix."""
-    n, d, m = scene_ids.shape[0], cfg.dim, cfg.max_obstacles
+    draws = draw_spawns(scene_ids.shape[0], cfg, generator, dtype, scene_ids.device)
+    return layouts_from_draws(scene_ids, cfg, draws)
+
+
+def layouts_from_draws(scene_ids: Tensor, cfg: SceneConfig, draws: SpawnDraws) -> Layout:
+    """The layouts ``sample_layouts`` makes of its draws."""
+    n, m = scene_ids.shape[0], cfg.max_obstacles
     device = scene_ids.device
 
-    def uniform(*shape: int, low: float = 0.0, high: float = 1.0) -> Tensor:
-        u = torch.rand(*shape, generator=generator, device=device, dtype=dtype)
+    def uniform(u: Tensor, low: float = 0.0, high: float = 1.0) -> Tensor:
         return low + (high - low) * u
 
+    u_start, u_goal, u_along, u_offset, u_static_r, u_moving_r, raw_cands = draws.uniforms(cfg)
     half = cfg.spawn_half_width
-    start = uniform(n, d, low=-half, high=half)
-    goal_cands = uniform(n, _CANDIDATES, d, low=-half, high=half)
+    start = uniform(u_start, low=-half, high=half)
+    goal_cands = uniform(u_goal, low=-half, high=half)
     goal_sq = _squared_distance(goal_cands, start.unsqueeze(1))
     goal_ok = goal_sq >= cfg.min_goal_distance**2
     pick = torch.where(goal_ok.any(-1), _first_true(goal_ok), goal_sq.argmax(-1))
@@ -153,26 +211,24 @@ def sample_layouts(
     # Slot 0 of single and multi: near the start-goal line, 40-60 % along, small lateral offset.
     # Along-line distance >= 0.4 * 2.0 m from start and goal exceeds the largest clearance radius.
     line = goal - start
-    along = uniform(n, 1, low=0.4, high=0.6)
+    along = uniform(u_along, low=0.4, high=0.6)
     perp = _perpendicular(line)
-    offset = uniform(n, 1, low=-0.25, high=0.25)
+    offset = uniform(u_offset, low=-0.25, high=0.25)
     near_line = start + along * line + offset * perp
 
-    static_r = uniform(n, m, low=cfg.static_radius[0], high=cfg.static_radius[1])
-    moving_r = uniform(n, m, low=cfg.moving_radius[0], high=cfg.moving_radius[1])
+    static_r = uniform(u_static_r, low=cfg.static_radius[0], high=cfg.static_radius[1])
+    moving_r = uniform(u_moving_r, low=cfg.moving_radius[0], high=cfg.moving_radius[1])
     # Drawn for every env (the stream), scaled to the arena only in the envs that place them.
-    raw_cands = torch.rand(n, m, _CANDIDATES, d, generator=generator, device=device, dtype=dtype)
-    heading = torch.randn(n, m, d, generator=generator, device=device, dtype=dtype)
+    heading = draws.heading
     heading = heading / torch.linalg.vector_norm(heading, dim=-1, keepdim=True).clamp_min(1e-6)
-    unit_speed = torch.rand(n, m, 1, generator=generator, device=device, dtype=dtype)
+    unit_speed = draws.speed
     speed = cfg.moving_speed[0] + (cfg.moving_speed[1] - cfg.moving_speed[0]) * unit_speed
     # dynamic_fast: the same draw mapped to its own range (no draw of its own: adding a scene
     # leaves every other scene's stream as it was)
     fast = cfg.fast_moving_speed[0] + (
         cfg.fast_moving_speed[1] - cfg.fast_moving_speed[0]) * unit_speed
-    multi_count = torch.randint(3, m + 1, (n, 1), generator=generator, device=device)
-    moving_count = torch.randint(1, 4, (n, 1), generator=generator, device=device)
-    static_count = torch.randint(0, 3, (n, 1), generator=generator, device=device)
+    multi_count, moving_count, static_count = (draws.multi_count, draws.moving_count,
+                                               draws.static_count)
 
     slot = torch.arange(m, device=device).unsqueeze(0)
     sid = scene_ids.unsqueeze(1)

@@ -22,7 +22,7 @@ from __future__ import annotations
 
 import secrets
 from collections.abc import Callable, Mapping
-from typing import Any
+from typing import Any, NamedTuple
 
 import torch
 import torch.nn.functional as F
@@ -30,9 +30,11 @@ from gymnasium.vector import AutoresetMode
 from torch import Tensor
 
 from parallelcbf_core.dynamics import double_integrator_step, reflect_obstacles
+from parallelcbf_core.envs import native_step
 from parallelcbf_core.envs.batched import (
     WorldEnv,
     WorldVecEnv,
+    count_codes,
     count_finished,
     episode_rates,
     new_counts,
@@ -43,7 +45,8 @@ from parallelcbf_core.envs.scenes import (
     SCENE_IDS,
     Layout,
     SceneConfig,
-    sample_layouts,
+    draw_spawns,
+    layouts_from_draws,
     sample_scene_ids,
     scene_weights,
 )
@@ -173,6 +176,16 @@ def _compiled(fn: Callable[..., Any], num_envs: int) -> Callable[..., Any]:
     return _COMPILED[key]
 
 
+class _Fused(NamedTuple):
+    """What the kernel computed with a step besides its state (``Toy2DWorld.advance``)."""
+
+    reason: Tensor
+    counts: list[int]
+    flags: tuple[Tensor, Tensor, Tensor, Tensor] | None
+    obs: Tensor | None
+    versions: tuple[int, ...] | None
+
+
 class Toy2DWorld:
     """Batched state and physics of N Toy2D episodes; no gymnasium API, no autoreset policy.
 
@@ -196,6 +209,7 @@ class Toy2DWorld:
         compile: bool = False,
         perception_noise: float = 0.0,
         perception_noise_velocity: float | None = None,
+        native: bool | None = None,
     ):
         if not isinstance(num_envs, int) or num_envs < 1:
             raise ValueError(f"num_envs must be a positive int, got {num_envs!r}")
@@ -204,7 +218,11 @@ class Toy2DWorld:
         self.dim = self.config.dim
         self.device = torch.device(device)
         self.dtype = torch.float32
+        self.native = self._resolve_native(native)
         self.weights = scene_weights(scene)
+        #: the scene of every episode where the weights name one (``sample_scene_ids``'s)
+        self._only_scene = (int(self.weights.argmax()) if int((self.weights > 0).sum()) == 1
+                            else None)
         self.generator = torch.Generator(device=self.device)
         seed = secrets.randbits(63) if seed is None else int(seed)
         self.generator.manual_seed(seed)
@@ -230,19 +248,46 @@ class Toy2DWorld:
         )
         self.counts = new_counts()
         self.h_hard_min = float("inf")
+        self._fused: _Fused | None = None
         self._derived = (self.obstacle_radius, self.obstacle_position, self.obstacle_position)
         self._derived_of: tuple[Tensor, Tensor, tuple[int, int]] | None = None
         #: spawns whose moving obstacles were removed after SPAWN_TRIES uncertified draws
         self.spawns_without_moving = 0
         #: the backup library spawns are certified for (``certify_spawns_for``: the filter's)
         self.spawn_dodge_steps = DODGE_STEPS
+        self._layout_consts = (native_step.layout_consts(self.config, native_step.norm_mode() or 0)
+                               if self.native else None)
+        #: the kernel's output tensors, reused once no one holds them (``native_step``)
+        self._recycler = native_step.Recycler()
         self.set_compiled(compile)
 
+    def _resolve_native(self, native: bool | None) -> bool:
+        """Whether the step runs in the C kernel (``envs.native_step``): on CPU float32 where
+        it is available (``None``), required (``True``: ``RuntimeError`` where it cannot run,
+        ``ValueError`` off the CPU), or never (``False``)."""
+        if native is False:
+            return False
+        fits = native_step.supports(self.config.max_obstacles, self.dim)
+        if native is None:
+            return self.device.type == "cpu" and fits and native_step.available()
+        if self.device.type != "cpu" or not fits:
+            raise ValueError(f"native=True needs a CPU world with 1-{native_step.MAX_SLOTS} "
+                             f"obstacle slots in D = 2 or 3, got {self.device} "
+                             f"M = {self.config.max_obstacles} D = {self.dim}")
+        if not native_step.available():
+            raise RuntimeError(f"native=True, but the env kernel is unavailable: "
+                               f"{native_step.unavailable_reason()}")
+        return True
+
     def set_compiled(self, enabled: bool) -> None:
-        """Run the per-step functions compiled (``torch.compile``) or eager from now on."""
+        """Run the per-step functions compiled (``torch.compile``) or eager from now on (eager:
+        in the C kernel where ``native``; the respawns' arithmetic stays in the kernel
+        either way)."""
         self.compiled = enabled
         self._physics = _compiled(physics_step, self.num_envs) if enabled else physics_step
         self._observe = _compiled(observe, self.num_envs) if enabled else observe
+        self._native_step = self.native and not enabled
+        self._fused = None
 
     def seed(self, seed: int) -> None:
         self.generator.manual_seed(int(seed))
@@ -259,25 +304,53 @@ class Toy2DWorld:
         """
         if idx is None:
             idx = torch.arange(self.num_envs, device=self.device)
-        if int(idx.numel()) == 0:
+        count = int(idx.numel())
+        if count == 0:
             return
-        ids = sample_scene_ids(self.weights, int(idx.numel()), self.generator)
-        self.scene_id[idx] = ids
+        if self._fused is not None:  # the kernel writes behind the version counters
+            self._fused = self._fused._replace(obs=None)
+        ids = (sample_scene_ids(self.weights, count, self.generator) if self._only_scene is None
+               else torch.full((count,), self._only_scene, dtype=torch.long, device=self.device))
+        if not self.native:  # the kernel writes the ids (and zeroes t) with the layouts
+            self.scene_id[idx] = ids
         pending = idx
         for _ in range(SPAWN_TRIES):
-            self._place(pending, sample_layouts(self.scene_id[pending], self.config,
-                                                self.generator, self.dtype))
+            scene_ids = ids if pending is idx else self.scene_id[pending]
+            draws = draw_spawns(int(pending.numel()), self.config, self.generator, self.dtype,
+                                self.device)
+            if self.native:
+                if self._place_native(pending, scene_ids, draws) == 0:
+                    break  # nothing to certify
+            else:
+                self._place(pending, layouts_from_draws(scene_ids, self.config, draws))
             pending = pending[~self._spawn_certified(pending)]
             if pending.numel() == 0:
                 break
         else:
             self.obstacle_mask[pending] &= (self.obstacle_velocity[pending] == 0).all(-1)
             self.spawns_without_moving += int(pending.numel())
-        self.t[idx] = 0
+        if not self.native:
+            self.t[idx] = 0
         if self.perception.active:
             self.perception.observe(self.obstacle_position, self.obstacle_velocity,
                                     self.obstacle_mask, None if idx.numel() == self.num_envs
                                     else idx)
+
+    def _place_native(self, idx: Tensor, scene_ids: Tensor, draws: Any) -> int:
+        """``_place`` of the layouts of ``draws`` in the C kernel (in place, the kept derived
+        tensors too); returns how many of the spawns have moving obstacles to certify."""
+        cached = self._derived_fresh()
+        state = (self.position, self.velocity, self.goal, self.obstacle_position,
+                 self.obstacle_velocity, self.obstacle_radius, self.obstacle_mask)
+        assert self._layout_consts is not None
+        moving = native_step.place_layouts(idx, scene_ids, draws, self._layout_consts, state,
+                                           self._derived if cached else None, self.arena_low,
+                                           self.arena_high, self.scene_id, self.t)
+        # written behind torch's back: the version counters did not move, so the kept derived
+        # tensors are fresh only where the kernel wrote them too
+        self._derived_of = (self.obstacle_radius, self.obstacle_mask, self._versions()) \
+            if cached else None
+        return moving
 
     def _place(self, idx: Tensor, layout: Layout) -> None:
         cached = self._derived_fresh()
@@ -326,12 +399,26 @@ class Toy2DWorld:
         """One physics step of every env; returns ``(reward, termination_reason)``, each (N,).
         ``idle`` (N,) bool: envs whose step is discarded (they ended and are respawned next),
         left out of the running barrier minimum."""
+        state = (self.position, self.velocity, self.goal, self.obstacle_position,
+                 self.obstacle_velocity, self.obstacle_radius, self.obstacle_mask, self.t, action,
+                 self.arena_low, self.arena_high, self.config.robot_radius)
+        fused = None
+        if self._native_step:  # physics, flags and (without noise) the observation at once
+            step = native_step.physics(*state, DT, ACCEL_LIMIT, MAX_STEPS, GOAL_RADIUS,
+                                       empty=self._recycler.empty,
+                                       observe=not self.perception.active, flags=True)
+            outputs = step.outputs
+        else:
+            outputs = self._physics(*state)
         (self.position, self.velocity, self.obstacle_position, self.obstacle_velocity, self.t,
-         reward, reason, collision, out, h_min) = self._physics(
-            self.position, self.velocity, self.goal, self.obstacle_position,
-            self.obstacle_velocity, self.obstacle_radius, self.obstacle_mask, self.t, action,
-            self.arena_low, self.arena_high, self.config.robot_radius,
-        )
+         reward, reason, collision, out, h_min) = outputs
+        if self._native_step:
+            #: the kernel's count and flags of this step's reasons (``record``, ``step_flags``
+            #: of these very reasons) and its observation (``observation``, while the state
+            #: it observed is unchanged)
+            fused = _Fused(reason, step.counts, step.flags, step.obs,
+                           self._observed_versions() if step.obs is not None else None)
+        self._fused = fused
         self.last_violations = ConstraintViolations(collision=collision, out_of_arena=out)
         kept = h_min if idle is None else h_min[~idle]
         if kept.numel():
@@ -343,19 +430,63 @@ class Toy2DWorld:
 
     def record(self, reason: Tensor) -> None:
         """Add finished episodes to the running counts."""
-        count_finished(self.counts, reason)
+        fused = self._fused
+        if fused is not None and fused.reason is reason:  # the kernel counted them
+            count_codes(self.counts, fused.counts)
+        else:
+            count_finished(self.counts, reason)
+
+    def step_flags(self, reason: Tensor) -> tuple[Tensor, Tensor, Tensor, Tensor] | None:
+        """``(done, terminated, truncated, ended envs)`` of the last step's ``reason`` as the
+        kernel wrote them; None for any other tensor (``WorldVecEnv.step`` computes them)."""
+        fused = self._fused
+        return fused.flags if fused is not None and fused.reason is reason else None
+
+    def _observed_versions(self) -> tuple[int, ...]:
+        return tuple(x._version for x in self._observed())
+
+    def _observed(self) -> tuple[Tensor, ...]:
+        return (self.position, self.velocity, self.goal, self.obstacle_position,
+                self.obstacle_velocity, self.obstacle_radius, self.obstacle_mask)
 
     def observation(self, idx: Tensor | None = None) -> Tensor:
         """The (N, obs_dim) observation (layout: module doc), or its rows ``idx`` (eager:
         their number changes from call to call)."""
+        fused = self._fused
+        if idx is None and fused is not None and fused.obs is not None:
+            # the step's own observation, handed out once, while nothing changed the state
+            self._fused = fused._replace(obs=None)
+            if fused.versions == self._observed_versions():
+                return fused.obs
         obstacle_position, obstacle_velocity = self.perceived_obstacles()
         state = (self.position, self.velocity, self.goal, obstacle_position,
                  obstacle_velocity, self.obstacle_radius, self.obstacle_mask)
+        if self._native_step:
+            return native_step.observe(*state, self.config.robot_radius, rows=idx,
+                                       empty=self._recycler.empty if idx is None else None)
         if idx is None:
             full: Tensor = self._observe(*state, self.config.robot_radius)
             return full
         p, v, goal, o, ov, radius, mask = (x[idx] for x in state)
         return observe(p, v, goal, o, ov, radius, mask, self.config.robot_radius)
+
+    def copy_observation(self, obs: Tensor) -> Tensor:
+        """A copy of the observation ``obs`` (a reused buffer where ``native``)."""
+        if not self._native_step:
+            return obs.clone()
+        copy = self._recycler.empty(*obs.shape, dtype=obs.dtype)
+        copy.copy_(obs)
+        return copy
+
+    def observe_rows_into(self, out: Tensor, idx: Tensor) -> None:
+        """``out[idx] = observation(idx)``, in place (in the kernel without the copies)."""
+        if not self._native_step:
+            out[idx] = self.observation(idx)
+            return
+        obstacle_position, obstacle_velocity = self.perceived_obstacles()
+        native_step.observe(self.position, self.velocity, self.goal, obstacle_position,
+                            obstacle_velocity, self.obstacle_radius, self.obstacle_mask,
+                            self.config.robot_radius, rows=idx, out=out, out_rows=idx)
 
     @property
     def obs_dim(self) -> int:
@@ -449,6 +580,12 @@ class Toy2DAvoidanceVecEnv(WorldVecEnv):
         autoreset_mode: ``SAME_STEP`` (default), ``NEXT_STEP`` (for gymnasium's stateful
             vector wrappers) or ``DISABLED``; an ``AutoresetMode`` or its name
             (``WorldVecEnv``).
+        native: run the step (physics, observation, the respawns' arithmetic) in the C kernel
+            (``envs.native_step``): the same results bit for bit, several times faster than
+            eager torch. ``None`` (default): on CPU where it is available, else torch;
+            ``True``: required (an error where it cannot run); ``False``: torch. With
+            ``compile=True`` the physics and observation are the compiled ones and only the
+            respawns run in the kernel.
     """
 
     world: Toy2DWorld
@@ -464,10 +601,11 @@ class Toy2DAvoidanceVecEnv(WorldVecEnv):
         perception_noise: float = 0.0,
         perception_noise_velocity: float | None = None,
         autoreset_mode: AutoresetMode | str = AutoresetMode.SAME_STEP,
+        native: bool | None = None,
     ):
         world = Toy2DWorld(num_envs, scene=scene, seed=seed, device=device, config=config,
                            compile=compile, perception_noise=perception_noise,
-                           perception_noise_velocity=perception_noise_velocity)
+                           perception_noise_velocity=perception_noise_velocity, native=native)
         super().__init__(world, scene, accel_limit=ACCEL_LIMIT, max_episode_steps=MAX_STEPS,
                          autoreset=autoreset_mode)
 
@@ -481,9 +619,10 @@ class Toy2DAvoidanceEnv(WorldEnv):
     def __init__(
         self, scene: Scene = "single", seed: int | None = None,
         device: str | torch.device = "cpu", perception_noise: float = 0.0,
-        perception_noise_velocity: float | None = None,
+        perception_noise_velocity: float | None = None, native: bool | None = None,
     ):
         super().__init__(Toy2DWorld(1, scene=scene, seed=seed, device=device,
                                     perception_noise=perception_noise,
-                                    perception_noise_velocity=perception_noise_velocity),
+                                    perception_noise_velocity=perception_noise_velocity,
+                                    native=native),
                          accel_limit=ACCEL_LIMIT, max_episode_steps=MAX_STEPS)

@@ -42,8 +42,9 @@ from parallelcbf_core.safety.validation import raise_motion_errors
 from parallelcbf_core.types import SafetyState
 
 SOURCE = Path(__file__).with_name("dual_barrier.c")
-#: Every source compiled into the library: the static filter and the backup gate.
-SOURCES = (SOURCE, Path(__file__).with_name("backup.c"))
+#: Every source compiled into the library: the static filter, the backup gate and the Toy2D
+#: env's step (``toy2d.c``, bound in ``envs.native_step``).
+SOURCES = (SOURCE, Path(__file__).with_name("backup.c"), Path(__file__).with_name("toy2d.c"))
 #: No -ffast-math and no FMA contraction: the kernel's float32 barrier values must round as
 #: eager torch's do. (-fno-math-errno and -fno-trapping-math change no result; they let the
 #: obstacle loops vectorise.)
@@ -103,8 +104,9 @@ def _compiler() -> str | None:
 def _cpu_flags() -> tuple[str, ...]:
     """``-mavx2`` where this CPU has AVX2 (the obstacle loops run 8 floats wide and the
     obstacle slots are gathered into lanes with AVX2 gathers: about 30 % fewer instructions,
-    the same results); nothing elsewhere. Part of the cache key, so a cache shared between
-    machines never hands one a library its CPU cannot run."""
+    the same results), with ``-mfma`` where it has FMA too; nothing elsewhere. Part of the
+    cache key, so a cache shared between machines never hands one a library its CPU cannot
+    run."""
     if platform.machine().lower() not in ("x86_64", "amd64"):
         return ()
     try:
@@ -113,7 +115,11 @@ def _cpu_flags() -> tuple[str, ...]:
         return ()
     flags = next((line.split(":", 1)[1].split() for line in cpuinfo.splitlines()
                   if line.startswith("flags")), [])
-    return ("-mavx2",) if "avx2" in flags else ()
+    if "avx2" not in flags:
+        return ()
+    # -mfma for the explicit fmaf() of toy2d.c (a libm call without it); -ffp-contract=off
+    # keeps the compiler from fusing anything else
+    return ("-mavx2", "-mfma") if "fma" in flags else ("-mavx2",)
 
 
 def _build(compiler: str) -> Path:
@@ -182,6 +188,19 @@ def _declare(lib: ctypes.CDLL) -> None:
     qp = lib.dual_barrier_box_qp
     qp.restype = i64
     qp.argtypes = [i64, i32, i32, ptr, ptr, ptr, f64, f64, ptr, ptr]
+    norms = lib.toy2d_norms_f32
+    norms.restype = i64
+    norms.argtypes = [i64, i32, i32, ptr, ptr]
+    physics = lib.toy2d_physics_f32
+    physics.restype = i64
+    physics.argtypes = [i64, i64, i32, i32, i32, i32, *([ptr] * 11), f64, f64, f64, f64, i32,
+                        f64, *([ptr] * 16)]
+    observe = lib.toy2d_observe_f32
+    observe.restype = i64
+    observe.argtypes = [i64, i64, i32, i32, i32, *([ptr] * 9), f64, ptr]
+    layouts = lib.toy2d_layouts_f32
+    layouts.restype = i64
+    layouts.argtypes = [i64, i32, i32, *([ptr] * 29)]
 
 
 def library() -> ctypes.CDLL | None:
@@ -218,6 +237,12 @@ def unavailable_reason() -> str | None:
     """Why ``available()`` is False; None when it is True."""
     library()
     return _reason
+
+
+def openmp_team() -> bool:
+    """Whether a kernel call may run on the OpenMP team (the kernel has OpenMP and this is the
+    process that loaded it, not a forked child)."""
+    return library() is not None and _openmp and os.getpid() == _loaded_pid
 
 
 def _pool(threads: int) -> ThreadPoolExecutor:
