@@ -23,6 +23,11 @@ from parallelcbf_core.envs.base import SafeEnv, SafetyAPI, SafeVectorEnv
 from parallelcbf_core.envs.scenes import SCENES
 from parallelcbf_core.types import ConstraintViolations, SafetyState, TerminationReason
 
+#: From this many envs a same-step vector env asks the world (where it can) for each step's
+#: observation twice, the copy it needs when episodes end: about N / 200 of them end at
+#: every step of a long rollout, so from here on a step without any is rare.
+SAME_STEP_COPY_MIN_ENVS = 1024
+
 _ENDS_EPISODE = (TerminationReason.SUCCESS, TerminationReason.COLLISION,
                  TerminationReason.OUT_OF_ARENA)
 
@@ -206,6 +211,9 @@ class WorldVecEnv(WorldSafety, SafeVectorEnv):
                                                                                 accel_limit)
         self.observation_space = batch_space(self.single_observation_space, world.num_envs)
         self.action_space = batch_space(self.single_action_space, world.num_envs)
+        if self.autoreset_mode is AutoresetMode.SAME_STEP and hasattr(world,
+                                                                     "observation_copies"):
+            world.observation_copies = world.num_envs >= SAME_STEP_COPY_MIN_ENVS
         world.respawn()
 
     def reset(

@@ -201,6 +201,7 @@ class Step(NamedTuple):
     counts: list[int]
     obs: Tensor | None
     flags: tuple[Tensor, Tensor, Tensor, Tensor] | None
+    obs_copy: Tensor | None = None
 
 
 def physics(position: Tensor, velocity: Tensor, goal: Tensor, obstacle_position: Tensor,
@@ -208,11 +209,12 @@ def physics(position: Tensor, velocity: Tensor, goal: Tensor, obstacle_position:
             t: Tensor, action: Tensor, arena_low: Tensor, arena_high: Tensor,
             robot_radius: float, dt: float, accel_limit: float, max_steps: int,
             goal_radius: float, empty: Empty | None = None, observe: bool = False,
-            flags: bool = False) -> Step:
+            flags: bool = False, observe_twice: bool = False) -> Step:
     """``toy2d.physics_step`` in the kernel (same arguments, the module's constants passed in),
     its output tensors from ``empty`` (a ``Recycler``'s; default ``torch.empty``); with
-    ``observe``, also ``toy2d.observe`` of the next state (true obstacles), with ``flags`` the
-    flags of the reasons, in the same pass."""
+    ``observe``, also ``toy2d.observe`` of the next state (true obstacles; with
+    ``observe_twice`` into a second tensor too), with ``flags`` the flags of the reasons, in
+    the same pass."""
     lib = native._loaded()
     mode = norm_mode()
     assert mode is not None
@@ -225,7 +227,9 @@ def physics(position: Tensor, velocity: Tensor, goal: Tensor, obstacle_position:
     outputs = (empty(n, d), empty(n, d), empty(n, m, d), empty(n, m, d),
                empty(n, dtype=torch.int32), empty(n), empty(n, dtype=torch.long),
                empty(n, dtype=torch.bool), empty(n, dtype=torch.bool), empty(n))
-    obs = empty(n, 3 * d + (2 * d + 2) * m) if observe else None
+    width = 3 * d + (2 * d + 2) * m
+    obs = empty(n, width) if observe else None
+    obs_copy = empty(n, width) if observe and observe_twice else None
     flag_tensors = ((empty(n, dtype=torch.bool), empty(n, dtype=torch.bool),
                      empty(n, dtype=torch.bool), torch.empty(n, dtype=torch.long))
                     if flags else None)
@@ -234,14 +238,14 @@ def physics(position: Tensor, velocity: Tensor, goal: Tensor, obstacle_position:
     ended = int(lib.toy2d_physics_f32(
         0, n, threads, m, d, mode, *(x.data_ptr() for x in inputs), robot_radius, dt,
         0.5 * dt * dt, accel_limit, max_steps, goal_radius, *(x.data_ptr() for x in outputs),
-        counts, _ptr(obs), *((None,) * 4 if flag_tensors is None else
+        counts, _ptr(obs), _ptr(obs_copy), *((None,) * 4 if flag_tensors is None else
                              (x.data_ptr() for x in flag_tensors))))
     if ended < 0:
         raise ValueError(f"the env kernel cannot step M = {m} obstacles in D = {d}")
     if flag_tensors is not None:
         done, terminated, truncated, ended_envs = flag_tensors
         flag_tensors = (done, terminated, truncated, ended_envs[:ended])
-    return Step(outputs, [sum(counts[c::5]) for c in range(5)], obs, flag_tensors)
+    return Step(outputs, [sum(counts[c::5]) for c in range(5)], obs, flag_tensors, obs_copy)
 
 
 def observe(position: Tensor, velocity: Tensor, goal: Tensor, obstacle_position: Tensor,

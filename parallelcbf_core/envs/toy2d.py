@@ -2,8 +2,11 @@
 
 ``Toy2DWorld`` holds the batched state and does the physics, termination and respawning as
 tensor operations; its per-step work is two pure functions of the state, ``physics_step`` and
-``observe``, which ``compile=True`` fuses with ``torch.compile``. ``Toy2DAvoidanceVecEnv``
-composes the world with same-step autoreset into a ``gymnasium.vector.VectorEnv``;
+``observe``, which ``compile=True`` fuses with ``torch.compile``. On CPU float32 the default
+(``native=None``) runs them, and the arithmetic of the respawns, in a C kernel instead
+(``envs.native_step``), with the same results bit for bit; they stay the reference.
+``Toy2DAvoidanceVecEnv`` composes the world with same-step autoreset into a
+``gymnasium.vector.VectorEnv``;
 ``Toy2DAvoidanceEnv`` is the one-env view without autoreset.
 
 Observation (float32, length ``3 D + 6 M`` with D = 2, M = 6 obstacle slots)::
@@ -184,6 +187,10 @@ class _Fused(NamedTuple):
     flags: tuple[Tensor, Tensor, Tensor, Tensor] | None
     obs: Tensor | None
     versions: tuple[int, ...] | None
+    obs_copy: Tensor | None = None
+    #: the observation ``observation`` handed out, and its version then
+    handed: Tensor | None = None
+    handed_version: int = -1
 
 
 class Toy2DWorld:
@@ -249,6 +256,9 @@ class Toy2DWorld:
         self.counts = new_counts()
         self.h_hard_min = float("inf")
         self._fused: _Fused | None = None
+        #: write each step's observation twice in the kernel (``copy_observation`` hands
+        #: out the second): set by a same-step-autoreset vector env, which copies it anyway
+        self.observation_copies = False
         self._derived = (self.obstacle_radius, self.obstacle_position, self.obstacle_position)
         self._derived_of: tuple[Tensor, Tensor, tuple[int, int]] | None = None
         #: spawns whose moving obstacles were removed after SPAWN_TRIES uncertified draws
@@ -406,7 +416,8 @@ class Toy2DWorld:
         if self._native_step:  # physics, flags and (without noise) the observation at once
             step = native_step.physics(*state, DT, ACCEL_LIMIT, MAX_STEPS, GOAL_RADIUS,
                                        empty=self._recycler.empty,
-                                       observe=not self.perception.active, flags=True)
+                                       observe=not self.perception.active, flags=True,
+                                       observe_twice=self.observation_copies)
             outputs = step.outputs
         else:
             outputs = self._physics(*state)
@@ -417,7 +428,8 @@ class Toy2DWorld:
             #: of these very reasons) and its observation (``observation``, while the state
             #: it observed is unchanged)
             fused = _Fused(reason, step.counts, step.flags, step.obs,
-                           self._observed_versions() if step.obs is not None else None)
+                           self._observed_versions() if step.obs is not None else None,
+                           step.obs_copy)
         self._fused = fused
         self.last_violations = ConstraintViolations(collision=collision, out_of_arena=out)
         kept = h_min if idle is None else h_min[~idle]
@@ -455,9 +467,11 @@ class Toy2DWorld:
         fused = self._fused
         if idx is None and fused is not None and fused.obs is not None:
             # the step's own observation, handed out once, while nothing changed the state
-            self._fused = fused._replace(obs=None)
             if fused.versions == self._observed_versions():
+                self._fused = fused._replace(obs=None, handed=fused.obs,
+                                             handed_version=fused.obs._version)
                 return fused.obs
+            self._fused = fused._replace(obs=None, obs_copy=None)
         obstacle_position, obstacle_velocity = self.perceived_obstacles()
         state = (self.position, self.velocity, self.goal, obstacle_position,
                  obstacle_velocity, self.obstacle_radius, self.obstacle_mask)
@@ -474,6 +488,12 @@ class Toy2DWorld:
         """A copy of the observation ``obs`` (a reused buffer where ``native``)."""
         if not self._native_step:
             return obs.clone()
+        fused = self._fused
+        if (fused is not None and fused.obs_copy is not None and fused.handed is obs
+                and obs._version == fused.handed_version):
+            # the kernel wrote the step's observation twice; hand the second copy out once
+            self._fused = fused._replace(obs_copy=None)
+            return fused.obs_copy
         copy = self._recycler.empty(*obs.shape, dtype=obs.dtype)
         copy.copy_(obs)
         return copy

@@ -194,7 +194,7 @@ def _declare(lib: ctypes.CDLL) -> None:
     physics = lib.toy2d_physics_f32
     physics.restype = i64
     physics.argtypes = [i64, i64, i32, i32, i32, i32, *([ptr] * 11), f64, f64, f64, f64, i32,
-                        f64, *([ptr] * 16)]
+                        f64, *([ptr] * 17)]
     observe = lib.toy2d_observe_f32
     observe.restype = i64
     observe.argtypes = [i64, i64, i32, i32, i32, *([ptr] * 9), f64, ptr]

@@ -67,7 +67,7 @@ int64_t toy2d_norms_f32(int64_t n, int d, int fused, const float *x, float *out)
  * done and not truncated) and the envs that ended, ascending (ended, with their number in
  * ended_count; per thread, compacted by the caller). */
 typedef struct {
-    float *obs;
+    float *obs, *obs_copy; /* obs_copy: a second copy of the observation (or NULL) */
     uint8_t *done, *terminated, *truncated;
     int64_t *ended;
     int64_t ended_count;
@@ -169,10 +169,13 @@ static inline INLINE void physics_range(int64_t start, int64_t end, int d, int m
         h_min_out[k] = h_min;
         reward[k] = ((dist_before - dist) + (success ? 1.0f : 0.0f)) -
                     ((collision | out) ? 1.0f : 0.0f);
-        if (x->obs)
+        if (x->obs) {
             observe_env(x->obs + k * width, m, d, np_, velocity_out + k * d, g,
                         opos_out + k * m * d, ovel_out + k * m * d, orad + k * m,
                         omask + k * m, robot_radius);
+            if (x->obs_copy)
+                memcpy(x->obs_copy + k * width, x->obs + k * width, sizeof(float) * width);
+        }
         if (x->done) {
             x->done[k] = code != RUNNING;
             x->truncated[k] = code == TIMEOUT;
@@ -220,7 +223,8 @@ int64_t toy2d_physics_f32(int64_t start, int64_t end, int threads, int m, int d,
                           double goal_radius, float *position_out, float *velocity_out,
                           float *opos_out, float *ovel_out, int32_t *t_out, float *reward,
                           int64_t *reason, uint8_t *collision_out, uint8_t *out_out,
-                          float *h_min_out, int64_t *counts, float *obs, uint8_t *done,
+                          float *h_min_out, int64_t *counts, float *obs, float *obs_copy,
+                          uint8_t *done,
                           uint8_t *terminated, uint8_t *truncated, int64_t *ended) {
     if (d < 2 || d > T2D_MAX_DIM || m < 0 || m > T2D_MAX_SLOTS) return -1;
     if (done && (!terminated || !truncated || !ended)) return -1;
@@ -238,7 +242,7 @@ int64_t toy2d_physics_f32(int64_t start, int64_t end, int threads, int m, int d,
     int64_t bounds[T2D_MAX_TEAM + 1];
     int team = 1;
     for (int q = 0; q < T2D_MAX_TEAM; q++)
-        extras[q] = (StepExtras){obs, done, terminated, truncated, ended, 0};
+        extras[q] = (StepExtras){obs, obs_copy, done, terminated, truncated, ended, 0};
     bounds[0] = start;
     bounds[1] = end;
 #ifdef _OPENMP

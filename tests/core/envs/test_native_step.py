@@ -409,3 +409,28 @@ def test_without_the_kernel_the_env_runs_on_torch() -> None:
     result = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True,
                             text=True, timeout=300, check=False)
     assert result.returncode == 0, result.stderr[-2000:]
+
+
+@needs_kernel
+def test_large_same_step_batches_step_alike() -> None:
+    """From ``SAME_STEP_COPY_MIN_ENVS`` envs the kernel writes each observation twice (the
+    final observations and the copy the respawned rows are written into): the same outputs
+    as the torch env, with episodes ending at every step."""
+    n = 1100
+
+    def run(native: bool) -> list[torch.Tensor]:
+        env = Toy2DAvoidanceVecEnv(n, scene="multi", seed=4, native=native)
+        env.reset(seed=4)
+        env.world.t = torch.randint(0, MAX_STEPS, (n,), generator=torch.Generator()
+                                    .manual_seed(4), dtype=torch.int32)
+        assert env.world.observation_copies is native or not native
+        g = torch.Generator().manual_seed(2)
+        out = []
+        for _ in range(40):
+            obs, reward, terminated, truncated, info = env.step(
+                torch.rand(n, 2, generator=g) * 2 - 1)
+            out += [obs, reward, terminated, truncated, info["final_obs"], info["_final_obs"]]
+        return out
+
+    for got, want in zip(run(True), run(False), strict=True):
+        assert same_bits(got, want)
