@@ -29,7 +29,9 @@ import time
 from collections.abc import Iterator
 from contextlib import contextmanager, suppress
 from pathlib import Path
+from typing import Any
 
+from ledger import liveness
 from ledger.chain import utc_now
 from ledger.errors import LedgerError, LedgerLockTimeout, os_reason
 
@@ -42,19 +44,8 @@ _writers: set[tuple[str, int]] = set()
 _writers_guard = threading.Lock()
 
 
-def _holder(fd: int) -> str:
-    try:
-        info = json.loads(os.pread(fd, 4096, 0) or b"null")
-    except (OSError, ValueError):
-        info = None
-    if isinstance(info, dict) and "pid" in info:
-        return f"held by pid {info['pid']} (writing since {info.get('since', '?')})"
-    if isinstance(info, dict) and "waiting" in info:
-        return f"pid {info['waiting']} is waiting to write, behind a reader"
-    return "held by a reader (query, verify or lineage)"
-
-
-def _record(fd: int) -> dict[str, object]:
+def _record(fd: int) -> dict[str, Any]:
+    """The lock file's JSON object (a writer's record or a waiting writer's mark), or {}."""
     try:
         info = json.loads(os.pread(fd, 4096, 0) or b"null")
     except (OSError, ValueError):
@@ -62,40 +53,40 @@ def _record(fd: int) -> dict[str, object]:
     return info if isinstance(info, dict) else {}
 
 
-def _alive(pid: object) -> bool:
-    if not isinstance(pid, int) or pid <= 0:
-        return False
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:
-        return True
-    return True
+def _holder(fd: int) -> str:
+    info = _record(fd)
+    if "pid" in info:
+        return f"held by pid {info['pid']} (writing since {info.get('since', '?')})"
+    waiting = info.get("waiting")
+    if isinstance(waiting, dict):
+        return f"pid {waiting.get('pid', '?')} is waiting to write, behind a reader"
+    return "held by a reader (query, verify or lineage)"
 
 
 def _writer_waiting(fd: int) -> bool:
-    """A live writer has marked that it waits for the readers to finish."""
+    """A writer has marked that it waits for the readers to finish, and its process is not
+    known to be gone (``liveness.process_state``: a reused pid does not count)."""
     info = _record(fd)
     since = info.get("waiting_since")
     fresh = isinstance(since, (int, float)) and time.time() - since < _WAITING_STALE_S
-    return fresh and _alive(info.get("waiting"))
+    return fresh and liveness.process_state(info.get("waiting")) in ("alive", "elsewhere")
 
 
 def _mark_waiting(fd: int) -> bool:
     """Mark this writer as waiting, when no one else is recorded; whether it did."""
+    mark = {"waiting": liveness.this_process(), "waiting_since": time.time()}
     try:
         if os.fstat(fd).st_size:
             return False
-        os.pwrite(fd, json.dumps({"waiting": os.getpid(), "waiting_since": time.time()}).encode(),
-                  0)
+        os.pwrite(fd, json.dumps(mark).encode(), 0)
     except OSError:
         return False
     return True
 
 
 def _clear_mark(fd: int) -> None:
-    if _record(fd).get("waiting") == os.getpid():
+    waiting = _record(fd).get("waiting")
+    if isinstance(waiting, dict) and waiting.get("pid") == os.getpid():
         with suppress(OSError):
             os.ftruncate(fd, 0)
 
