@@ -6,7 +6,9 @@ plane, the corrected envs 16 at a time across vector lanes, with the same answer
 and is what the filter uses on CPU float32 by default. It is built with the system C compiler
 (``$CC``, else ``cc``) into ``$PARALLELCBF_CACHE_DIR`` (default ``~/.cache/parallelcbf``),
 keyed by the SHA-256 of its source and flags, and written atomically so concurrent processes
-cannot see a half-written library. Without a compiler, or with ``PARALLELCBF_NATIVE=0``,
+cannot see a half-written library; processes that start at once (test workers, Dask workers)
+take turns on a lock file beside it, so the first compiles (about 30 s of CPU) and the others
+load its library. Without a compiler, or with ``PARALLELCBF_NATIVE=0``,
 ``available()`` is False and the filter stays on the torch path; ``unavailable_reason()`` says
 why.
 
@@ -20,7 +22,9 @@ OpenMP team has no threads), Python threads run the slices (ctypes releases the 
 
 from __future__ import annotations
 
+import contextlib
 import ctypes
+import fcntl
 import functools
 import hashlib
 import operator
@@ -30,6 +34,7 @@ import shutil
 import subprocess
 import tempfile
 import threading
+from collections.abc import Iterator
 from concurrent.futures import ThreadPoolExecutor
 from itertools import pairwise
 from pathlib import Path
@@ -148,6 +153,30 @@ def _build_in(directory: Path, compiler: str, flags: tuple[str, ...]) -> Path:
     if target.exists():
         return target
     target.parent.mkdir(parents=True, exist_ok=True)
+    with _build_lock(target):
+        if target.exists():  # another process built it while this one waited
+            return target
+        _compile(compiler, flags, target)
+    return target
+
+
+@contextlib.contextmanager
+def _build_lock(target: Path) -> Iterator[None]:
+    """An exclusive lock on ``<target>.lock`` for the duration of one build (released by the
+    kernel if the process dies). Where the file system has no locks, no lock: the atomic
+    rename still keeps every reader from a half-written library."""
+    try:
+        handle = open(target.with_name(target.name + ".lock"), "a")  # noqa: SIM115
+    except OSError:
+        yield
+        return
+    with handle:
+        with contextlib.suppress(OSError):
+            fcntl.flock(handle, fcntl.LOCK_EX)
+        yield  # closing the file releases the lock
+
+
+def _compile(compiler: str, flags: tuple[str, ...], target: Path) -> None:
     fd, tmp = tempfile.mkstemp(dir=target.parent, suffix=".so.tmp")
     os.close(fd)
     try:
@@ -163,7 +192,6 @@ def _build_in(directory: Path, compiler: str, flags: tuple[str, ...]) -> Path:
     finally:
         if os.path.exists(tmp):
             os.unlink(tmp)
-    return target
 
 
 def _declare(lib: ctypes.CDLL) -> None:

@@ -9,6 +9,7 @@ property-tested on both paths in ``test_invariant.py``.
 from __future__ import annotations
 
 import os
+import shutil
 import subprocess
 import sys
 from collections.abc import Iterator
@@ -296,17 +297,28 @@ def test_native_needs_the_torch_backend() -> None:
 
 @needs_kernel
 def test_kernel_builds_into_a_fresh_cache(tmp_path: Path) -> None:
-    """A new machine: the kernel compiles into the cache directory, once, atomically."""
+    """A new machine: the kernel compiles into the cache directory, once, atomically, also
+    when two processes start at once (the second waits on the build lock and loads the first
+    one's library); a third process finds it built."""
     script = (
         "from parallelcbf_core.safety import native; "
         "assert native.available(), native.unavailable_reason(); print('ok')"
     )
-    env = {**os.environ, "PARALLELCBF_CACHE_DIR": str(tmp_path)}
-    for _ in range(2):  # the second process finds the built library
-        out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True,
-                             text=True, check=False)
-        assert out.returncode == 0, out.stderr
-    built = list(tmp_path.iterdir())
+    cache, log = tmp_path / "cache", tmp_path / "compiles.log"
+    compiler = tmp_path / "cc"  # the system compiler, counting its calls
+    compiler.write_text(f'#!/bin/sh\necho "$$" >> {log}\nexec {shutil.which("cc")} "$@"\n')
+    compiler.chmod(0o755)
+    env = {**os.environ, "PARALLELCBF_CACHE_DIR": str(cache), "CC": str(compiler)}
+    both = [subprocess.Popen([sys.executable, "-c", script], env=env, stdout=subprocess.PIPE,
+                             stderr=subprocess.PIPE, text=True) for _ in range(2)]
+    for proc in both:
+        _, err = proc.communicate()
+        assert proc.returncode == 0, err
+    out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True,
+                         text=True, check=False)
+    assert out.returncode == 0, out.stderr
+    assert len(log.read_text().splitlines()) == 1  # one compile for three processes
+    built = [path for path in cache.iterdir() if path.suffix != ".lock"]
     assert len(built) == 1 and built[0].suffix == ".so", built
     off = subprocess.run(
         [sys.executable, "-c", "from parallelcbf_core.safety import native; "
