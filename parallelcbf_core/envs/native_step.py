@@ -28,7 +28,13 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from parallelcbf_core.envs.scenes import _CANDIDATES, SCENE_IDS, SceneConfig, SpawnDraws
+from parallelcbf_core.envs.scenes import (
+    _CANDIDATES,
+    SCENE_IDS,
+    CounterStream,
+    SceneConfig,
+    SpawnDraws,
+)
 from parallelcbf_core.safety import native
 
 #: Below this many envs per thread a call runs on the calling thread alone.
@@ -275,6 +281,13 @@ def observe(position: Tensor, velocity: Tensor, goal: Tensor, obstacle_position:
                                    robot_radius, out.data_ptr())
     if status < 0:
         raise ValueError(f"the env kernel cannot observe M = {m} obstacles in D = {d}")
+    return out
+
+
+def uniforms(stream: CounterStream, count: int) -> Tensor:
+    """``stream.uniforms(count)`` in the kernel (float32, the same numbers bit for bit)."""
+    out = torch.empty(count)
+    native._loaded().toy2d_uniform_f32(stream.key, stream.take(count), count, out.data_ptr())
     return out
 
 

@@ -11,7 +11,7 @@ that `multi` kept 3-6 obstacles in every one of the tests' 2,048 draws.
 from __future__ import annotations
 
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Annotated, Any, NamedTuple
 
@@ -159,13 +159,90 @@ def _uniform_shapes(n: int, cfg: SceneConfig) -> tuple[tuple[int, ...], ...]:
     return ((n, d), (n, _CANDIDATES, d), (n, 1), (n, 1), (n, m), (n, m), (n, m, _CANDIDATES, d))
 
 
+_MASK64 = (1 << 64) - 1
+#: splitmix64's increment and multipliers
+_GOLDEN = 0x9E3779B97F4A7C15
+_MIX1, _MIX2 = 0xBF58476D1CE4E5B9, 0x94D049BB133111EB
+#: xor-ed into a world's seed for its stream's key (the torch generator takes the seed as is)
+_STREAM_SALT = 0x746F793264737061
+
+
+def _signed(value: int) -> int:
+    """A 64-bit pattern as the int64 that holds it (torch's integer scalars are signed)."""
+    value &= _MASK64
+    return value - (1 << 64) if value >> 63 else value
+
+
+def _mix64(z: int) -> int:
+    """splitmix64's output function on a Python int (mod 2^64)."""
+    z = ((z ^ (z >> 30)) * _MIX1) & _MASK64
+    z = ((z ^ (z >> 27)) * _MIX2) & _MASK64
+    return z ^ (z >> 31)
+
+
+def _shr(z: Tensor, bits: int) -> Tensor:
+    """Logical right shift of int64 bit patterns (torch's ``>>`` is arithmetic)."""
+    return (z >> bits) & ((1 << (64 - bits)) - 1)
+
+
+def counter_uniforms(key: int, counter: int, count: int, device: torch.device | str = "cpu",
+                     dtype: torch.dtype = torch.float32) -> Tensor:
+    """(count,) uniform draws in [0, 1): draw i is splitmix64's output for the state
+    ``key + golden * (counter + i + 1)`` (mod 2^64), its top 24 bits times 2^-24, exact in
+    float32. The reference of ``CounterStream``; the Toy2D env's C kernel draws the same
+    numbers (``toy2d_uniform_f32``), bit for bit. Int64 tensor arithmetic wraps mod 2^64 on
+    every torch backend, so the bit patterns are those of unsigned 64-bit arithmetic."""
+    i = torch.arange(count, dtype=torch.int64, device=device) + _signed(counter + 1)
+    z = i * _signed(_GOLDEN) + _signed(key)
+    z = (z ^ _shr(z, 30)) * _signed(_MIX1)
+    z = (z ^ _shr(z, 27)) * _signed(_MIX2)
+    z = z ^ _shr(z, 31)
+    return _shr(z, 40).to(dtype) * 2.0**-24
+
+
+class CounterStream:
+    """A counter-based stream of uniform draws (``counter_uniforms``): the spawns' bulk draws
+    in the Toy2D env. Each draw is a hash of (key, position in the stream), so the C kernel
+    makes a batch of them in one pass (~1 ns a draw, where torch's Mersenne Twister takes ~7)
+    and the torch path makes the same ones in a few tensor ops; ``seed`` restarts it, so the
+    draws are reproducible from the seed."""
+
+    def __init__(self, seed: int):
+        self.key = 0
+        self.counter = 0
+        self.seed(seed)
+
+    def seed(self, seed: int) -> None:
+        """Restart the stream at the key of ``seed``."""
+        self.key = _mix64((int(seed) ^ _STREAM_SALT) & _MASK64)
+        self.counter = 0
+
+    def take(self, count: int) -> int:
+        """Advance the stream by ``count`` draws; returns the counter they start at."""
+        start = self.counter
+        self.counter = (start + count) & _MASK64
+        return start
+
+    def uniforms(self, count: int, device: torch.device | str = "cpu",
+                 dtype: torch.dtype = torch.float32) -> Tensor:
+        """The next ``count`` draws, in torch."""
+        return counter_uniforms(self.key, self.take(count), count, device, dtype)
+
+
 def draw_spawns(n: int, cfg: SceneConfig, generator: torch.Generator, dtype: torch.dtype,
-                device: torch.device) -> SpawnDraws:
+                device: torch.device, uniforms: Callable[[int], Tensor] | None = None
+                ) -> SpawnDraws:
     """The random draws ``sample_layouts`` makes for n envs (the same calls of the generator,
-    in the same order, whatever the scenes)."""
+    in the same order, whatever the scenes). ``uniforms``: where the seven uniform draws come
+    from, a function of their total count returning them flat (a ``CounterStream``'s, as the
+    Toy2D env draws them); default the generator."""
     d, m = cfg.dim, cfg.max_obstacles
     shapes = _uniform_shapes(n, cfg)
-    if generator.device.type == "cpu":
+    if uniforms is not None:
+        flat = uniforms(sum(math.prod(shape) for shape in shapes))
+        if flat.dtype != dtype or flat.device != torch.device(device):
+            flat = flat.to(device=device, dtype=dtype)
+    elif generator.device.type == "cpu":
         # Torch's CPU generator fills a float tensor element by element, one draw each, so
         # consecutive rand calls are one call of their total size: the same numbers, six
         # calls fewer (a respawn of a few envs is mostly fixed costs)

@@ -46,6 +46,7 @@ from parallelcbf_core.envs.batched import (
 from parallelcbf_core.envs.perception import Perception
 from parallelcbf_core.envs.scenes import (
     SCENE_IDS,
+    CounterStream,
     Layout,
     SceneConfig,
     draw_spawns,
@@ -233,6 +234,9 @@ class Toy2DWorld:
         self.generator = torch.Generator(device=self.device)
         seed = secrets.randbits(63) if seed is None else int(seed)
         self.generator.manual_seed(seed)
+        #: the spawns' bulk uniform draws (``scenes.CounterStream``; in the kernel where
+        #: ``native``, the same numbers)
+        self.spawn_stream = CounterStream(seed)
         self.perception = Perception(perception_noise, perception_noise_velocity, seed,
                                      self.device)
         half = self.config.arena_half_width
@@ -301,6 +305,7 @@ class Toy2DWorld:
 
     def seed(self, seed: int) -> None:
         self.generator.manual_seed(int(seed))
+        self.spawn_stream.seed(int(seed))
         self.perception.seed(int(seed))
 
     def respawn(self, idx: Tensor | None = None) -> None:
@@ -327,7 +332,7 @@ class Toy2DWorld:
         for _ in range(SPAWN_TRIES):
             scene_ids = ids if pending is idx else self.scene_id[pending]
             draws = draw_spawns(int(pending.numel()), self.config, self.generator, self.dtype,
-                                self.device)
+                                self.device, uniforms=self._spawn_uniforms)
             if self.native:
                 if self._place_native(pending, scene_ids, draws) == 0:
                     break  # nothing to certify
@@ -345,6 +350,12 @@ class Toy2DWorld:
             self.perception.observe(self.obstacle_position, self.obstacle_velocity,
                                     self.obstacle_mask, None if idx.numel() == self.num_envs
                                     else idx)
+
+    def _spawn_uniforms(self, count: int) -> Tensor:
+        """The spawns' next ``count`` uniform draws (``spawn_stream``)."""
+        if self.native:
+            return native_step.uniforms(self.spawn_stream, count)
+        return self.spawn_stream.uniforms(count, self.device, self.dtype)
 
     def _place_native(self, idx: Tensor, scene_ids: Tensor, draws: Any) -> int:
         """``_place`` of the layouts of ``draws`` in the C kernel (in place, the kept derived

@@ -198,6 +198,9 @@ def _declare(lib: ctypes.CDLL) -> None:
     observe = lib.toy2d_observe_f32
     observe.restype = i64
     observe.argtypes = [i64, i64, i32, i32, i32, *([ptr] * 9), f64, ptr]
+    uniform = lib.toy2d_uniform_f32
+    uniform.restype = i64
+    uniform.argtypes = [ctypes.c_uint64, ctypes.c_uint64, i64, ptr]
     layouts = lib.toy2d_layouts_f32
     layouts.restype = i64
     layouts.argtypes = [i64, i32, i32, *([ptr] * 29)]

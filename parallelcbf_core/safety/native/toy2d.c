@@ -52,6 +52,24 @@ static inline float min_nan(float acc, float x) {
     return x < acc ? x : acc;
 }
 
+/* The spawns' uniform draws (``envs.scenes.CounterStream``, whose torch form is the
+ * reference): draw i of a stream at counter c is splitmix64's output for the state
+ * key + golden * (c + i + 1), its top 24 bits scaled to [0, 1) (exact in float32). A draw is a
+ * function of (key, counter) alone, so a batch of draws is one pass, in any order. */
+static inline uint64_t t2d_mix64(uint64_t z) {
+    z = (z ^ (z >> 30)) * 0xBF58476D1CE4E5B9ULL;
+    z = (z ^ (z >> 27)) * 0x94D049BB133111EBULL;
+    return z ^ (z >> 31);
+}
+
+int64_t toy2d_uniform_f32(uint64_t key, uint64_t counter, int64_t count, float *out) {
+    for (int64_t i = 0; i < count; i++) {
+        const uint64_t z = t2d_mix64(key + 0x9E3779B97F4A7C15ULL * (counter + (uint64_t)i + 1u));
+        out[i] = (float)(z >> 40) * 0x1p-24f;
+    }
+    return 0;
+}
+
 /* The norm torch computes for rows of d floats (for the probe that sets ``fused``). */
 int64_t toy2d_norms_f32(int64_t n, int d, int fused, const float *x, float *out) {
     if (d < 1 || d > 8) return -1;
@@ -210,6 +228,15 @@ static void physics_range_3(int64_t start, int64_t end, PHYSICS_PARAMS) {
     physics_range(start, end, 3, PHYSICS_ARGS);
 }
 
+/* The default Toy2D world (D = 2, M = 6) with both constant: the slot loops unroll. */
+static void physics_range_2_6(int64_t start, int64_t end, PHYSICS_PARAMS) {
+    (void)m;
+    physics_range(start, end, 2, 6, fused, position, velocity, goal, opos, ovel, orad, omask, t,
+                  action, arena_low, arena_high, robot_radius, dt, half_dt2, accel_limit,
+                  max_steps, goal_radius, position_out, velocity_out, opos_out, ovel_out, t_out,
+                  reward, reason, collision_out, out_out, h_min_out, counts, x);
+}
+
 /* One step of envs [start, end): physics_step, with the extras (StepExtras) where their
  * pointers are not NULL. counts: (threads, 5) the envs per TerminationReason code, per
  * thread; ended: the ended envs, ascending, their number returned (or -1 for dimensions the
@@ -232,7 +259,8 @@ int64_t toy2d_physics_f32(int64_t start, int64_t end, int threads, int m, int d,
     memset(counts, 0, sizeof(int64_t) * 5 * team_max);
     const float robot = (float)robot_radius, dtf = (float)dt, h2 = (float)half_dt2,
                 limit = (float)accel_limit, goal_r = (float)goal_radius;
-    void (*range)(int64_t, int64_t, PHYSICS_PARAMS) = d == 2 ? physics_range_2 : physics_range_3;
+    void (*range)(int64_t, int64_t, PHYSICS_PARAMS) =
+        d == 2 ? (m == 6 ? physics_range_2_6 : physics_range_2) : physics_range_3;
 #define CALL_RANGE(lo, hi, counts_, x_)                                                       \
     range(lo, hi, m, fused, position, velocity, goal, opos, ovel, orad, omask, t, action,     \
           arena_low, arena_high, robot, dtf, h2, limit, max_steps, goal_r, position_out,      \

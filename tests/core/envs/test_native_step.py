@@ -2,8 +2,10 @@
 
 ``physics_step``, ``observe`` and ``scenes.layouts_from_draws`` are the reference: the kernel
 must give their results bit for bit (property-tested over states, batch sizes, slot counts and
-dimensions, NaN and infinities included), whole rollouts must be the ones the torch env ran
-before the kernel existed (recorded digests), and what the env hands out must never be
+dimensions, NaN and infinities included), and so must its counter-based spawn draws
+(``scenes.counter_uniforms``); whole rollouts must be the ones the torch env ran before the
+kernel existed (recorded digests, with the spawns' uniforms from the torch generator as then)
+and those recorded since the counter stream, and what the env hands out must never be
 overwritten by a later step (the kernel's outputs are recycled).
 """
 
@@ -11,6 +13,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import random
 import subprocess
 import sys
 from pathlib import Path
@@ -22,12 +25,19 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from parallelcbf_core.envs import Toy2DAvoidanceEnv, Toy2DAvoidanceVecEnv, native_step, scenes
-from parallelcbf_core.envs.scenes import SceneConfig, draw_spawns, layouts_from_draws
+from parallelcbf_core.envs.scenes import (
+    CounterStream,
+    SceneConfig,
+    counter_uniforms,
+    draw_spawns,
+    layouts_from_draws,
+)
 from parallelcbf_core.envs.toy2d import (
     ACCEL_LIMIT,
     DT,
     GOAL_RADIUS,
     MAX_STEPS,
+    Toy2DWorld,
     observe,
     physics_step,
 )
@@ -247,9 +257,11 @@ def _rollout_digest(scene: Any, autoreset: str, native: bool) -> str:
 
 
 #: ``_rollout_digest`` of the torch env as it was before the kernel (commit 27358a9), torch
-#: 2.13.0 on an AVX2 CPU. Other CPU kernels of torch (default, AVX-512) may round a norm or a
-#: normal draw differently, so the digests are checked on AVX2 only; everywhere the native
-#: and torch paths are checked against each other.
+#: 2.13.0 on an AVX2 CPU, whose spawns drew every number from the torch generator: with the
+#: spawns' uniforms drawn from the generator again (``stream="generator"``), both paths still
+#: run those rollouts, so the arithmetic is unchanged. Other CPU kernels of torch (default,
+#: AVX-512) may round a norm or a normal draw differently, so the digests are checked on AVX2
+#: only; everywhere the native and torch paths are checked against each other.
 GOLDEN = {
     ("single", "SAME_STEP"): "7792401c4b3474a3",
     ("single", "NEXT_STEP"): "f53ccee06454e2c3",
@@ -260,21 +272,70 @@ GOLDEN = {
     ("curriculum", "SAME_STEP"): "59ac2abaa3fd720b",
     ("curriculum", "NEXT_STEP"): "b7306016f588de9c",
 }
+#: The same rollouts with the spawns' uniforms from the world's ``CounterStream`` (the
+#: default since commit "envfast2"), from the torch path (``native=False``).
+GOLDEN_COUNTER = {
+    ("single", "SAME_STEP"): "66f75b7037c04718",
+    ("single", "NEXT_STEP"): "406d17d6c9b95898",
+    ("multi", "SAME_STEP"): "831f8c74d7951b86",
+    ("multi", "NEXT_STEP"): "d24befcb6c5af74d",
+    ("dynamic", "SAME_STEP"): "881f3828f1ca572a",
+    ("dynamic", "NEXT_STEP"): "25c8815e4ad2106b",
+    ("curriculum", "SAME_STEP"): "8245c0dc2a014c1a",
+    ("curriculum", "NEXT_STEP"): "10bb5d97b2e4c7e7",
+}
 CURRICULUM = {"open": 1, "single": 1, "multi": 2, "dynamic": 2}
 
 
+@pytest.mark.parametrize("stream", ["counter", "generator"])
 @pytest.mark.parametrize(("scene", "autoreset"), sorted(GOLDEN))
-def test_rollouts_are_the_torch_envs_of_before(scene: str, autoreset: str) -> None:
+def test_rollouts_are_the_torch_envs_of_before(scene: str, autoreset: str, stream: str,
+                                               monkeypatch: pytest.MonkeyPatch) -> None:
     """The default env (the kernel, where available) and ``native=False`` (torch) run the
-    rollouts the torch env ran before the kernel, bit for bit, through autoresets, respawns
-    of every scene, the filter and both autoreset modes."""
+    same rollouts, bit for bit, through autoresets, respawns of every scene, the filter and
+    both autoreset modes: with the spawns' uniforms from the torch generator, the rollouts
+    the torch env ran before the kernel; from the counter stream, those recorded since."""
+    if stream == "generator":  # draw_spawns(uniforms=None): the generator, as before
+        monkeypatch.setattr(Toy2DWorld, "_spawn_uniforms", None)
     layout = CURRICULUM if scene == "curriculum" else scene
     digests = {native: _rollout_digest(layout, autoreset, native)
                for native in ((False, True) if native_step.available() else (False,))}
     assert len(set(digests.values())) == 1, digests
+    golden = GOLDEN if stream == "generator" else GOLDEN_COUNTER
     if (torch.__version__.split("+")[0] == "2.13.0"
             and torch.backends.cpu.get_cpu_capability() == "AVX2"):
-        assert digests[False] == GOLDEN[(scene, autoreset)]
+        assert digests[False] == golden[(scene, autoreset)]
+
+
+@pytest.mark.parametrize("count", [1, 7, 240, 4099])
+def test_counter_uniforms_in_the_kernel_are_torchs(count: int) -> None:
+    """The spawns' counter-based draws: the kernel's are the torch reference's bit for bit,
+    at any key and counter (across the 2^64 wrap too); reproducible from the seed; a stream
+    advances by what it drew; and they are uniform on [0, 1)."""
+    rng = random.Random(count)
+    for counter in (0, 1, rng.getrandbits(64), 2**64 - 3, 2**63 - 1):
+        key = rng.getrandbits(64)
+        want = counter_uniforms(key, counter, count)
+        assert want.dtype == torch.float32 and tuple(want.shape) == (count,)
+        assert bool((want >= 0).all()) and bool((want < 1).all())
+        if native_step.available():
+            stream = CounterStream(0)
+            stream.key, stream.counter = key, counter
+            got = native_step.uniforms(stream, count)
+            assert same_bits(got, want)
+            assert stream.counter == (counter + count) % 2**64
+    a, b = CounterStream(5), CounterStream(5)
+    first = a.uniforms(count)
+    assert torch.equal(first, b.uniforms(count))
+    assert not torch.equal(a.uniforms(count), first)  # the stream moved on
+    a.seed(5)
+    assert torch.equal(a.uniforms(count), first)
+    assert not torch.equal(CounterStream(6).uniforms(count), first)
+    many = counter_uniforms(12345, 0, 200_000)
+    assert abs(float(many.mean()) - 0.5) < 0.005 and abs(float(many.var()) - 1 / 12) < 0.002
+    # 10 bins, chi-squared well below its 0.999 quantile (27.9 with 9 degrees of freedom)
+    counts = torch.histc(many, bins=10, min=0.0, max=1.0)
+    assert float(((counts - 20_000) ** 2 / 20_000).sum()) < 27.9
 
 
 @needs_kernel
