@@ -98,8 +98,9 @@ class SafetyWrapper(SafetyAPI):
     def _count(self, result: SafetyFilterResult) -> None:
         c = self._counters
         c["filter_calls"] += result.action.shape[0]
-        c["interventions"] += int(result.intervened.sum())
-        c["fallbacks"] += int(result.fallback.sum())
+        # count_nonzero: a third less than sum's promotion of bools to int64 (65,536 envs)
+        c["interventions"] += int(torch.count_nonzero(result.intervened))
+        c["fallbacks"] += int(torch.count_nonzero(result.fallback))
         total = max(c["filter_calls"], 1.0)
         c["intervention_rate"] = c["interventions"] / total
         c["fallback_rate"] = c["fallbacks"] / total
