@@ -1,4 +1,5 @@
-"""``parallelcbf run collect|train|pipeline``: run a campaign's flow with progress bars.
+"""``parallelcbf run collect|train|pipeline|substitution``: run a campaign's flow with progress
+bars.
 
 Runs on Prefect's embedded (ephemeral) mode by default; with ``PREFECT_API_URL`` set the same
 command shows up in the server's dashboard. Ctrl-C (SIGINT) or SIGTERM stops a run within
@@ -132,6 +133,25 @@ def _stage0_table(rows: Sequence[Mapping[str, Any]]) -> Table:
     return table
 
 
+def _substitution_table(rows: Sequence[Mapping[str, Any]]) -> Table:
+    table = Table(title="Backbone substitution (one dataset, one BC schedule; the paper: GRU "
+                  "0.0595, Transformer 0.00603)")
+    for col in ("backbone", "params", "epochs", "best val loss", "final train loss",
+                "BC samples/s", "BC s", "Stage-0 success", "collisions", "out of arena"):
+        table.add_column(col, justify="right")
+
+    def number(value: Any, spec: str) -> str:
+        return "-" if value is None else format(value, spec)
+
+    for r in rows:
+        table.add_row(r["backbone"], number(r["params"], ","), str(r["epochs"]),
+                      number(r["best_val_loss"], ".4g"), number(r["final_train_loss"], ".4g"),
+                      number(r["samples_per_s"], ",.0f"), number(r["bc_seconds"], ".1f"),
+                      number(r["stage0_success_rate"], ".1%"), number(r["stage0_collisions"], "d"),
+                      number(r["stage0_out_of_arena"], "d"))
+    return table
+
+
 def _stages_table(stages: Mapping[str, StageResult]) -> Table:
     table = Table(title="Training stages (every gate passed)")
     table.add_column("stage")
@@ -164,6 +184,10 @@ def _run_flow(guard: SignalGuard, flow_name: str, campaign: Path, runs_dir: Path
 
     with cli_errors():
         spec = PreRegistration.from_yaml(campaign)  # bad input fails here, before any work
+        if flow_name == "substitution":
+            from flows.substitution import substitution_spec
+
+            substitution_spec(str(campaign))
         check_runs_dir(runs_dir)
         task_runner = make_task_runner(runner, workers, dask_address)
     console = Console()
@@ -173,6 +197,7 @@ def _run_flow(guard: SignalGuard, flow_name: str, campaign: Path, runs_dir: Path
                TimeElapsedColumn())
     collected: Mapping[str, Any] | None = None
     trained: Mapping[str, Any] | None = None
+    substituted: Mapping[str, Any] | None = None
     with cli_errors(), Progress(*columns, console=console, transient=False) as bars, \
             progress_hooks.listening(RunProgressBars(bars)):
         guard.before_exit(bars.stop)
@@ -187,6 +212,14 @@ def _run_flow(guard: SignalGuard, flow_name: str, campaign: Path, runs_dir: Path
                 from flows.train import train_flow
 
                 trained = train_flow(str(campaign), runs_dir=str(runs_dir))
+            elif flow_name == "substitution":
+                from flows.substitution import substitution_flow
+
+                substituted = substitution_flow(
+                    str(campaign), runs_dir=str(runs_dir), task_runner=runner,
+                    workers=workers, dask_address=dask_address,
+                )
+                collected = substituted["collect"]
             else:
                 from flows.pipeline import pipeline_flow
 
@@ -205,12 +238,14 @@ def _run_flow(guard: SignalGuard, flow_name: str, campaign: Path, runs_dir: Path
             err_console.print(f"[red]refused[/red]: {refused}")
             raise typer.Exit(EXIT_HALTED) from None
     elapsed = time.perf_counter() - started
-    summary: Mapping[str, Any] = collected or trained or {}
+    summary: Mapping[str, Any] = substituted or collected or trained or {}
     if collected is not None:
         console.print(_yield_table(collected["yields"], spec.predicted_yield.tolerance_pp))
     if trained is not None:
         console.print(_stages_table(trained["stages"]))
         console.print(_stage0_table(trained["stages"]["stage0"].rows))
+    if substituted is not None:
+        console.print(_substitution_table(substituted["backbones"]))
     report = Ledger.in_runs_dir(runs_dir).verify()
     state = "[green]intact[/green]" if report.ok else "[red]MISMATCH[/red]"
     lines = [f"{flow_name} {summary['campaign']} done in {elapsed:.1f} s (run {summary['run_id']})",
@@ -221,6 +256,10 @@ def _run_flow(guard: SignalGuard, flow_name: str, campaign: Path, runs_dir: Path
                      f"({collected['reused_shards']} reused)")
     if trained is not None:
         lines.append(f"  policy:  {trained['final_policy']}")
+    if substituted is not None:
+        lines += [f"  dataset: {substituted['dataset_sha256']}",
+                  f"  report:  {substituted['report']} (and .json, plot "
+                  f"{Path(substituted['plot']).name})"]
     lines += [f"  reports: {summary['report_dir']}", f"  spec:    {summary['prereg_sha256']}"]
     console.print("\n".join(lines))
     if not report.ok:
@@ -258,3 +297,17 @@ def run_pipeline(
 ) -> None:
     """Run the whole pipeline: collection, the audit gate, then training and Stage-0."""
     _run("pipeline", campaign, runs_dir, task_runner, workers, dask_address)
+
+
+@run_app.command("substitution")
+def run_substitution(
+    campaign: Campaign,
+    runs_dir: RunsDir = Path("runs"),
+    task_runner: Runner = "threads",
+    workers: Workers = None,
+    dask_address: DaskAddress = None,
+) -> None:
+    """The backbone substitution (the paper's Table 3): one collection and its audit gate, then
+    BC with every backbone of the spec's substitution on that one dataset, and each one's
+    Stage-0; writes substitution.md / .json and the loss plot (docs/substitution.md)."""
+    _run("substitution", campaign, runs_dir, task_runner, workers, dask_address)

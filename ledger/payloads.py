@@ -20,6 +20,9 @@ ARTIFACT_KINDS = frozenset(
     {
         "prereg",
         "shard",
+        # the shards of one collection as one artifact: its file lists their sha256s in plan
+        # order, so its own sha256 is the dataset hash the flows and forensics name
+        "dataset",
         "audit_report",
         "checkpoint",
         "forensics",

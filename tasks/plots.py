@@ -1,4 +1,5 @@
-"""Run plots as PNG files: yields, barriers, trajectories, BC and PPO curves.
+"""Run plots as PNG files: yields, barriers, trajectories, BC and PPO curves, and a backbone
+substitution's BC curves.
 
 Plain functions (no Prefect): each renders with matplotlib's Agg backend into memory, writes
 the PNG atomically and returns its path. ``record_plots`` records them as ``plot`` artifacts.
@@ -120,6 +121,42 @@ def plot_bc(history: Sequence[Mapping[str, Any]], path: PathLike) -> Path:
     ax.set_ylabel("loss")
     ax.set_title("Behaviour cloning")
     ax.legend()
+    return _save(fig, path)
+
+
+def plot_substitution(
+    histories: Mapping[str, Sequence[Mapping[str, Any]]], path: PathLike,
+    paper: Mapping[str, Mapping[int, tuple[float | None, float | None]]] | None = None,
+) -> Path:
+    """A backbone substitution's BC curves: train and validation loss per epoch, one line per
+    backbone (``{backbone: BC history}``), on a log scale (the paper's Table 3 spans two orders
+    of magnitude); ``paper`` (``{backbone: {epoch: (train, val)}}``) adds the paper's figures
+    as crosses in the same backbone's colour."""
+    from matplotlib.ticker import MaxNLocator
+
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4), sharey=True)
+    panels = (("bc/train_loss", "train", 0), ("bc/val_loss", "validation", 1))
+    for ax, (key, title, column) in zip(axes, panels, strict=True):
+        for n, (backbone, history) in enumerate(histories.items()):
+            xs, ys = _series(history, key)
+            finite = [(x, y) for x, y in zip(xs, ys, strict=True) if math.isfinite(y) and y > 0]
+            if finite:
+                ax.plot(*zip(*finite, strict=True), marker="o", markersize=3,
+                        color=f"C{n % 10}", label=backbone)
+            figures = [(epoch, pair[column]) for epoch, pair in
+                       sorted((paper or {}).get(backbone, {}).items())
+                       if pair[column] is not None]
+            if figures:
+                ax.plot(*zip(*figures, strict=True), linestyle="none", marker="x",
+                        markersize=7, color=f"C{n % 10}", label=f"{backbone} (paper)")
+        ax.xaxis.set_major_locator(MaxNLocator(integer=True))
+        ax.set_yscale("log")
+        ax.set_xlabel("epoch")
+        ax.set_title(f"BC {title} loss")
+        ax.grid(True, which="both", alpha=0.3)
+        ax.legend()
+    axes[0].set_ylabel("loss (masked MSE, log scale)")
+    fig.suptitle("Backbone substitution: one dataset, one BC schedule")
     return _save(fig, path)
 
 

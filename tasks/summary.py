@@ -33,7 +33,9 @@ def _cell(value: Any) -> str:
     return str(value).replace("|", "\\|").replace("\n", " ")
 
 
-def _table(rows: Sequence[Mapping[str, Any]], columns: Sequence[str]) -> str:
+def markdown_table(rows: Sequence[Mapping[str, Any]], columns: Sequence[str]) -> str:
+    """A markdown table of ``rows`` under ``columns`` (a missing value shows as —, a bool as
+    pass / **halt**, a float in 6 significant digits); ``_none recorded_`` for no rows."""
     if not rows:
         return "_none recorded_\n"
     lines = ["| " + " | ".join(columns) + " |", "|" + "---|" * len(columns)]
@@ -104,16 +106,16 @@ def _render(ledger: Ledger, record: RunRecord) -> str:
         f"- code version: `{run.get('code_version') or '—'}`\n",
         "## Yields\n",
         f"From collection run `{record.yields_from}`.\n" if record.yields_from else "",
-        _table(record.yields, ["bucket", "attempts", "accepted", "observed_yield",
-                               "predicted_yield", "delta_pp", "delta_sigma"]),
+        markdown_table(record.yields, ["bucket", "attempts", "accepted", "observed_yield",
+                                       "predicted_yield", "delta_pp", "delta_sigma"]),
         "## Dataset audit\n",
         _audit(ledger, record),
         "## Gates\n",
-        _table(record.gates, ["stage", "metric", "value", "op", "threshold", "passed",
-                              "message"]),
+        markdown_table(record.gates, ["stage", "metric", "value", "op", "threshold",
+                                      "passed", "message"]),
         "## Stage-0 evaluation\n",
-        _table(record.evaluations, ["stage", "scene", "episodes", "success", "collision",
-                                    "out_of_arena", "timeout"]),
+        markdown_table(record.evaluations, ["stage", "scene", "episodes", "success",
+                                            "collision", "out_of_arena", "timeout"]),
         "## Plots\n",
     ]
     plots = [a for a in record.artifacts if a["kind"] == "plot"]

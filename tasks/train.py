@@ -27,7 +27,7 @@ from parallelcbf_core.algorithms import ScriptedTeacher
 from parallelcbf_core.algorithms.bc import BehaviorCloning
 from parallelcbf_core.algorithms.critic import warmup_critic
 from parallelcbf_core.algorithms.dagger import DAgger
-from parallelcbf_core.algorithms.policies import PolicyAlgorithm
+from parallelcbf_core.algorithms.policies import NetworkSettings, PolicyAlgorithm
 from parallelcbf_core.algorithms.ppo import KLAnchoredPPO
 from parallelcbf_core.data.integrity import atomic_write_json, sha256_file
 from parallelcbf_core.envs.factory import environment
@@ -126,15 +126,17 @@ def verify_inputs(ledger: Ledger, paths: Iterable[str | os.PathLike[str]]) -> di
     return hashes
 
 
-def make_policy(spec: PreRegistration) -> PolicyAlgorithm:
-    """The spec's policy network for its environment's observation and action spaces,
-    initialised from ``derive_seed(spec.seed, "policy")`` (so a rerun of the pipeline trains
-    the same policy)."""
+def make_policy(spec: PreRegistration, network: NetworkSettings | None = None) -> PolicyAlgorithm:
+    """The spec's policy network (``network``, default ``spec.policy``) for its environment's
+    observation and action spaces, initialised from ``derive_seed(spec.seed, "policy")`` (so a
+    rerun of the pipeline trains the same policy, and every backbone of a substitution starts
+    from the same generator state)."""
     env = environment(spec.environment)
+    settings = spec.policy if network is None else network
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(derive_seed(spec.seed, "policy"))
         return PolicyAlgorithm(obs_dim=env.obs_dim, action_dim=env.dim,
-                               accel_limit=env.accel_limit, **spec.policy.model_dump())
+                               accel_limit=env.accel_limit, **settings.model_dump())
 
 
 def _load_policy(path: str) -> PolicyAlgorithm:
@@ -175,22 +177,39 @@ def _units(stage: str, total: int) -> Callable[..., None]:
     return step
 
 
-def bc_stage_fn(ctx: StageContext, shard_paths: Sequence[str]) -> StageResult:
-    """Behaviour cloning on the accepted episodes of the audited shards."""
+def bc_stage_fn(
+    ctx: StageContext,
+    shard_paths: Sequence[str],
+    stage: str = "bc",
+    network: NetworkSettings | None = None,
+    parents: Sequence[str] | None = None,
+) -> StageResult:
+    """Behaviour cloning on the accepted episodes of the audited shards.
+
+    Args:
+        ctx: the run's context.
+        shard_paths: the audited shards (each verified against the ledger first).
+        stage: the name the checkpoints (``ctx.stage_dir(stage)``), forensics, progress and the
+            ledger record go under: ``bc``, or ``bc-<backbone>`` in a substitution.
+        network: the policy network (default: the spec's ``policy``); the settings
+            (``stages.bc``), watchdogs (``gates.bc``) and seeds are the spec's whatever it is.
+        parents: the checkpoint's lineage parents (default: the shards and the spec).
+    """
     spec = ctx.spec()
     hashes = verify_inputs(ctx.ledger(), shard_paths)
-    policy = make_policy(spec)
+    policy = make_policy(spec, network)
     monitors = DefaultWatchdogRegistry.from_preregistration(
         spec, "bc", committed_sha256=ctx.prereg_sha256, during_training=True
     )
     config = spec.stages.bc
-    bc = BehaviorCloning(policy, config, ctx.stage_dir("bc") / "checkpoints",
-                         watchdogs=monitors, forensics=ctx.forensics("bc"),
-                         progress=_units("bc", config.epochs),
+    bc = BehaviorCloning(policy, config, ctx.stage_dir(stage) / "checkpoints",
+                         watchdogs=monitors, forensics=ctx.forensics(stage),
+                         progress=_units(stage, config.epochs),
                          seed=derive_seed(spec.seed, "bc")).learn(shard_paths)
-    path, sha = _record_policy(ctx, policy, "bc", [*hashes.values(), ctx.prereg_sha256],
-                               {"backbone": spec.policy.backbone, **bc.metrics()})
-    return StageResult(stage="bc", metrics=bc.metrics(), history=_plain(bc.history),
+    lineage = [*hashes.values(), ctx.prereg_sha256] if parents is None else list(parents)
+    path, sha = _record_policy(ctx, policy, stage, lineage,
+                               {"backbone": policy.network.config.backbone, **bc.metrics()})
+    return StageResult(stage=stage, metrics=bc.metrics(), history=_plain(bc.history),
                        halt_reason=bc.halt_reason, policy_path=path, policy_sha256=sha,
                        params=policy.network.num_actor_parameters())
 
@@ -280,9 +299,11 @@ def ppo_stage_fn(ctx: StageContext, policy_path: str) -> StageResult:
                        halt_reason=ppo.halt_reason, policy_path=path, policy_sha256=sha)
 
 
-def stage0_stage_fn(ctx: StageContext, policy_path: str) -> StageResult:
+def stage0_stage_fn(ctx: StageContext, policy_path: str, stage: str = "stage0") -> StageResult:
     """Stage-0: the final policy, deterministic, filter in the loop, on fresh seeds; the gated
-    scenes and the reported ones."""
+    scenes and the reported ones. ``stage`` names its ledger records, report
+    (``reports/<run>/<stage>.json``) and progress: ``stage0``, or ``stage0-<backbone>`` in a
+    substitution (the evaluations view then holds ``<stage>`` and ``<stage>-report`` rows)."""
     spec = ctx.spec()
     hashes = verify_inputs(ctx.ledger(), [policy_path])
     policy = _load_policy(policy_path)
@@ -290,7 +311,7 @@ def stage0_stage_fn(ctx: StageContext, policy_path: str) -> StageResult:
     settings = spec.stages.stage0
     make_env = environment(spec.environment).make
     with_report = sum(settings.report_episodes.values()) > 0
-    evaluated = _units("stage0", 2 if with_report else 1)  # the gated scenes, the reported
+    evaluated = _units(stage, 2 if with_report else 1)  # the gated scenes, the reported
     shield = build_filter(spec.safety)
     gated = evaluate_policy(policy, settings.episodes, seed=derive_seed(seed, "gated"),
                             safety_filter=shield, make_env=make_env)
@@ -305,20 +326,21 @@ def stage0_stage_fn(ctx: StageContext, policy_path: str) -> StageResult:
     for row in rows:
         row["success_rate"] = row["success"] / max(row["episodes"], 1)
     ledger = ctx.ledger()
-    report_path = Path(ctx.runs_dir) / "reports" / ctx.run_id / "stage0.json"
+    report_path = Path(ctx.runs_dir) / "reports" / ctx.run_id / f"{stage}.json"
     report_sha = atomic_write_json(report_path, {"policy_sha256": hashes[policy_path],
                                                  "seed": seed, "scenes": rows})
     with ledger.writer() as writer:
         for row in rows:
             writer.record_evaluation(
-                ctx.run_id, "stage0" if row["gated"] else "stage0-report", row["scene"],
+                ctx.run_id, stage if row["gated"] else f"{stage}-report", row["scene"],
                 row["episodes"], row["success"], row["collision"], row["out_of_arena"],
                 row["timeout"],
             )
         writer.record_artifact(report_path, "evaluation", sha256=report_sha, run_id=ctx.run_id,
-                               stage="stage0", parents=[hashes[policy_path]],
+                               stage=stage, parents=[hashes[policy_path]],
                                metadata={"seed": seed})
-    publish_table("stage0-evaluation", rows, "Stage-0 evaluation per scene (gated and reported)")
+    publish_table(f"{stage}-evaluation", rows,
+                  "Stage-0 evaluation per scene (gated and reported)")
     total = sum(o.episodes for o in gated.values())
     every = [*gated.values(), *reported.values()]
     metrics = {
@@ -330,7 +352,7 @@ def stage0_stage_fn(ctx: StageContext, policy_path: str) -> StageResult:
         "stage0/timeouts": float(sum(o.timeout for o in gated.values())),
         "stage0/episodes": float(total),
     }
-    return StageResult(stage="stage0", metrics=metrics, history=[], halt_reason=None,
+    return StageResult(stage=stage, metrics=metrics, history=[], halt_reason=None,
                        policy_path=policy_path, policy_sha256=hashes[policy_path], rows=rows,
                        report_path=str(report_path))
 

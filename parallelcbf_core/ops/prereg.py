@@ -21,12 +21,20 @@ from pathlib import Path
 from typing import Any, Literal
 
 import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    ValidationError,
+    ValidationInfo,
+    field_validator,
+    model_validator,
+)
 
 from parallelcbf_core.algorithms.bc import BCConfig
 from parallelcbf_core.algorithms.critic import CriticConfig
 from parallelcbf_core.algorithms.dagger import DAggerConfig
-from parallelcbf_core.algorithms.policies import NetworkSettings
+from parallelcbf_core.algorithms.policies import BACKBONES, NetworkSettings
 from parallelcbf_core.algorithms.ppo import PPOConfig
 from parallelcbf_core.data.integrity import atomic_write_text, canonical_json, sha256_bytes
 from parallelcbf_core.envs.scenes import SCENES
@@ -225,6 +233,60 @@ class Gates(_Section):
     stage0: Stage0Gates
 
 
+class Substitution(_Section):
+    """A controlled backbone substitution (``substitution``; the substitution flow): one
+    collection, then behaviour cloning with each backbone in ``backbones`` under the identical
+    ``stages.bc`` settings, seed and dataset, then each one's Stage-0. The environment, the
+    filter and every gate stay the spec's own, shared by all of them.
+
+    Each backbone's network is ``policy`` with its ``backbone`` set to that one and its
+    ``policies.<backbone>`` overrides applied (sizes only: ``{d_model: 256, num_layers: 4}``),
+    validated as ``NetworkSettings`` (``PreRegistration.backbone_policy``)."""
+
+    backbones: tuple[str, ...] = Field(
+        min_length=1, description="the backbones trained, in order (each one of BACKBONES, "
+                                  "no repeats)")
+    policies: dict[str, dict[str, Any]] = Field(
+        default_factory=dict,
+        description="per backbone, the policy fields that differ from the spec's `policy` "
+                    "(any NetworkSettings field but backbone)")
+
+    @field_validator("backbones", mode="before")
+    @classmethod
+    def _listed(cls, value: Any) -> Any:
+        return tuple(value) if isinstance(value, list) else value
+
+    @field_validator("backbones")
+    @classmethod
+    def _known(cls, value: tuple[str, ...]) -> tuple[str, ...]:
+        unknown = [b for b in value if b not in BACKBONES]
+        if unknown:
+            raise ValueError(f"unknown backbone(s) {unknown}; expected some of {list(BACKBONES)}")
+        repeated = sorted({b for b in value if value.count(b) > 1})
+        if repeated:
+            raise ValueError(f"backbone(s) {repeated} listed more than once")
+        return value
+
+    @field_validator("policies")
+    @classmethod
+    def _check_policies(cls, value: dict[str, dict[str, Any]],
+                        info: ValidationInfo) -> dict[str, dict[str, Any]]:
+        listed = info.data.get("backbones")
+        if listed is None:  # backbones itself failed: its own error says why
+            return value
+        unlisted = sorted(set(value) - set(listed))
+        if unlisted:
+            raise ValueError(f"override(s) for {unlisted}, which backbones does not list "
+                             f"({list(listed)})")
+        fields = set(NetworkSettings.model_fields) - {"backbone"}
+        for backbone, overrides in value.items():
+            wrong = sorted(set(overrides) - fields)
+            if wrong:
+                raise ValueError(f"{backbone}: unknown policy field(s) {wrong}; expected some "
+                                 f"of {sorted(fields)} (backbones sets the backbone)")
+        return value
+
+
 class Criterion(BaseModel):
     """One pass/fail comparison: ``metric op threshold``."""
 
@@ -348,6 +410,11 @@ def _describe(error: Any) -> tuple[str, str]:
                                         f"; expected one of {ENVIRONMENTS}")
         if len(loc) > 1 and loc[1] in ENVIRONMENTS:
             loc = (loc[0], *loc[2:])
+    if not loc and error["type"] == "value_error":  # a cross-field check that names its field
+        message = str(error["msg"]).removeprefix("Value error, ")
+        named, sep, rest = message.partition(": ")
+        if sep and re.fullmatch(r"[a-z_][a-z0-9_]*(\.[a-z0-9_]+)+", named):
+            return named, rest
     return ".".join(str(p) for p in loc) or "(top level)", error["msg"]
 
 
@@ -449,6 +516,9 @@ class PreRegistration(_Section):
     policy: NetworkSettings = NetworkSettings()
     stages: Stages
     gates: Gates
+    #: a backbone-substitution experiment (the substitution flow); None: none. A spec without
+    #: one hashes as it did before the field existed (``canonical_json`` leaves it out)
+    substitution: Substitution | None = None
 
     @model_validator(mode="after")
     def _check(self) -> PreRegistration:
@@ -458,7 +528,27 @@ class PreRegistration(_Section):
             raise ValueError(f"predicted_yield.per_bucket lacks attempted bucket(s) {missing}")
         if (self.stages.dagger is None) != (self.gates.dagger is None):
             raise ValueError("stages.dagger and gates.dagger go together: give both or neither")
+        if self.substitution is not None:
+            for backbone in self.substitution.backbones:
+                self.backbone_policy(backbone)  # each backbone's network settings validate
         return self
+
+    def backbone_policy(self, backbone: str) -> NetworkSettings:
+        """The network of ``backbone`` in this spec's substitution: ``policy`` with that backbone
+        and its ``substitution.policies`` overrides. ``ValueError`` naming the field (one line)
+        when the combination is invalid or the backbone is not in the substitution."""
+        if self.substitution is None or backbone not in self.substitution.backbones:
+            listed = list(self.substitution.backbones) if self.substitution else []
+            raise ValueError(f"substitution.backbones: {backbone!r} is not listed ({listed})")
+        overrides = self.substitution.policies.get(backbone, {})
+        try:
+            return NetworkSettings.model_validate(
+                {**self.policy.model_dump(), "backbone": backbone, **overrides})
+        except ValidationError as err:
+            problems = "; ".join(
+                ".".join(str(p) for p in e["loc"]) + ": " * bool(e["loc"])
+                + e["msg"].removeprefix("Value error, ") for e in err.errors())
+            raise ValueError(f"substitution.policies.{backbone}: {problems}") from None
 
     # -- loading and hashing ------------------------------------------------------------
     @classmethod
@@ -499,8 +589,13 @@ class PreRegistration(_Section):
         return cls.from_mapping(data, source=str(source))
 
     def canonical_json(self) -> str:
-        """The spec's canonical JSON (the committed artifact's content, minus the newline)."""
-        return canonical_json(self.model_dump(mode="json"))
+        """The spec's canonical JSON (the committed artifact's content, minus the newline).
+        Optional sections that are unset (``substitution``) are left out, so adding one to the
+        spec format does not change the hash of the specs that do not use it."""
+        data = self.model_dump(mode="json")
+        if data.get("substitution") is None:
+            data.pop("substitution", None)
+        return canonical_json(data)
 
     def sha256(self) -> str:
         """SHA-256 of the committed artifact's bytes."""
