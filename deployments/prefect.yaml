@@ -4,7 +4,8 @@
 #   make deploy                 # creates the pool `parallelcbf-process`, runs `prefect deploy --all`
 #   make worker                 # terminal 2: a process worker that runs the scheduled flow runs
 #
-# The same two deployments as deployments/serve.py (`make serve`), which needs no pool or worker.
+# The same deployments as deployments/serve.py (`make serve`), which needs no pool or worker:
+# two scheduled pipelines and the paper's backbone substitution, run on demand.
 # Run `prefect deploy` from the repository root: with no pull step here, Prefect records that
 # directory as the code's location, so relative entrypoints and campaign paths resolve there.
 name: parallelcbf
@@ -40,6 +41,19 @@ deployments:
       - cron: "0 3 * * 0"
         timezone: UTC
         active: true
+    work_pool:
+      name: parallelcbf-process
+      work_queue_name: default
+
+  - name: substitution-paper
+    description: The paper's backbone substitution (Table 3) at its sizes, on demand (no
+      schedule; `prefect deployment run substitution/substitution-paper`), docs/substitution.md.
+    entrypoint: flows/substitution.py:substitution_flow
+    tags: [parallelcbf, paper, substitution]
+    parameters:
+      campaign: campaigns/substitution-paper.yaml
+      runs_dir: runs
+    schedules: []
     work_pool:
       name: parallelcbf-process
       work_queue_name: default

@@ -25,9 +25,11 @@ from pydantic import (
     BaseModel,
     ConfigDict,
     Field,
+    SerializerFunctionWrapHandler,
     ValidationError,
     ValidationInfo,
     field_validator,
+    model_serializer,
     model_validator,
 )
 
@@ -533,6 +535,15 @@ class PreRegistration(_Section):
                 self.backbone_policy(backbone)  # each backbone's network settings validate
         return self
 
+    @model_serializer(mode="wrap")
+    def _without_unset_sections(self, handler: SerializerFunctionWrapHandler) -> Any:
+        """The dump leaves out an unset ``substitution``: a spec that does not use a section
+        added to the format later hashes as it did before the section existed."""
+        data = handler(self)
+        if isinstance(data, dict) and data.get("substitution") is None:
+            data.pop("substitution", None)
+        return data
+
     def backbone_policy(self, backbone: str) -> NetworkSettings:
         """The network of ``backbone`` in this spec's substitution: ``policy`` with that backbone
         and its ``substitution.policies`` overrides. ``ValueError`` naming the field (one line)
@@ -589,13 +600,8 @@ class PreRegistration(_Section):
         return cls.from_mapping(data, source=str(source))
 
     def canonical_json(self) -> str:
-        """The spec's canonical JSON (the committed artifact's content, minus the newline).
-        Optional sections that are unset (``substitution``) are left out, so adding one to the
-        spec format does not change the hash of the specs that do not use it."""
-        data = self.model_dump(mode="json")
-        if data.get("substitution") is None:
-            data.pop("substitution", None)
-        return canonical_json(data)
+        """The spec's canonical JSON (the committed artifact's content, minus the newline)."""
+        return canonical_json(self.model_dump(mode="json"))
 
     def sha256(self) -> str:
         """SHA-256 of the committed artifact's bytes."""

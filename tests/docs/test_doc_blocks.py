@@ -171,7 +171,9 @@ def check_command(argv: list[str], scratch: dict[str, Any], monkeypatch: pytest.
             assert f"{flag} " in usage.stdout or f"{flag}=" in usage.stdout, (flag, script)
     elif program == "prefect" and argv[1:3] == ["deployment", "run"]:
         declared = yaml.safe_load((REPO / "deployments" / "prefect.yaml").read_text())
-        names = {f"pipeline/{d['name']}" for d in declared["deployments"]}
+        # a deployment is named <flow>/<deployment>: the flow of `pipeline_flow` is pipeline
+        names = {f"{d['entrypoint'].rsplit(':', 1)[1].removesuffix('_flow')}/{d['name']}"
+                 for d in declared["deployments"]}
         assert argv[3] in names, (argv[3], names)
     else:
         raise AssertionError(f"no rule checks the documented command {shlex.join(argv)}")
