@@ -204,3 +204,32 @@ def test_the_report_quotes_table_3_and_reports_the_criteria_without_halting() ->
         assert "| " + " | ".join(row) + " |" in markdown
     assert "`" + "b" * 64 + "`" in markdown
     assert "**halt**" not in markdown  # verdicts are reported as pass / fail
+
+
+def test_the_dataset_artifact_hashes_to_the_dataset_hash_and_is_recorded_once(
+        tmp_path: Path) -> None:
+    from tasks.substitution import dataset_path, record_dataset
+
+    runs = tmp_path / "runs"
+    spec = PreRegistration.from_yaml(training_spec(tmp_path / "spec.yaml"))
+    shards = []
+    with Ledger.in_runs_dir(runs).writer() as writer:
+        for k in range(3):
+            shard = runs / "shards" / f"shard-{k}.parquet"
+            shard.parent.mkdir(parents=True, exist_ok=True)
+            shard.write_bytes(f"shard {k}".encode())
+            shards.append(writer.record_artifact(shard, "shard", stage="collect"))
+    sha = record_dataset(runs, "run-1", spec, spec.sha256(), shards)
+    assert sha == hashlib.sha256("\n".join(shards).encode()).hexdigest()
+    assert record_dataset(runs, "run-2", spec, spec.sha256(), shards) == sha
+    ledger = Ledger.in_runs_dir(runs)
+    rows = ledger.query("SELECT sha256, run_id, rows FROM artifacts WHERE kind = 'dataset'"
+                        ).to_pylist()
+    assert rows == [{"sha256": sha, "run_id": "run-1", "rows": 3}]  # recorded once
+    assert [r["sha256"] for r in ledger.lineage(sha) if r["depth"] == 1] == sorted(shards)
+    assert ledger.verify().ok
+    dataset_path(runs, spec, spec.sha256()).unlink()  # a lost file is written and recorded again
+    assert record_dataset(runs, "run-3", spec, spec.sha256(), shards) == sha
+    assert ledger.verify().ok
+    with pytest.raises(ValueError, match="no shards"):
+        record_dataset(runs, "run-4", spec, spec.sha256(), [])
