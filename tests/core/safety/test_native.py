@@ -296,71 +296,21 @@ def test_native_needs_the_torch_backend() -> None:
 
 
 @needs_kernel
-def test_kernel_builds_into_a_fresh_cache(tmp_path: Path) -> None:
-    """A new machine: the kernel compiles into the cache directory, once, atomically, also
-    when two processes start at once (the second waits on the build lock and loads the first
-    one's library); a third process finds it built."""
-    script = (
-        "from parallelcbf_core.safety import native; "
-        "assert native.available(), native.unavailable_reason(); print('ok')"
-    )
-    cache, log = tmp_path / "cache", tmp_path / "compiles.log"
-    compiler = tmp_path / "cc"  # the system compiler, counting its calls
-    compiler.write_text(f'#!/bin/sh\necho "$$" >> {log}\nexec {shutil.which("cc")} "$@"\n')
-    compiler.chmod(0o755)
-    env = {**os.environ, "PARALLELCBF_CACHE_DIR": str(cache), "CC": str(compiler)}
-    both = [subprocess.Popen([sys.executable, "-c", script], env=env, stdout=subprocess.PIPE,
-                             stderr=subprocess.PIPE, text=True) for _ in range(2)]
-    for proc in both:
-        _, err = proc.communicate()
-        assert proc.returncode == 0, err
-    out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True,
-                         text=True, check=False)
-    assert out.returncode == 0, out.stderr
-    assert len(log.read_text().splitlines()) == 1  # one compile for three processes
-    built = [path for path in cache.iterdir() if path.suffix != ".lock"]
-    assert len(built) == 1 and built[0].suffix == ".so", built
-    off = subprocess.run(
-        [sys.executable, "-c", "from parallelcbf_core.safety import native; "
-         "print(native.unavailable_reason())"],
-        env={**env, "PARALLELCBF_NATIVE": "0"}, capture_output=True, text=True, check=False,
-    )
-    assert off.stdout.strip() == "disabled by PARALLELCBF_NATIVE=0"
+def test_a_new_machine_without_avx2_or_openmp_builds_once_and_answers_the_same(
+    tmp_path: Path,
+) -> None:
+    """A new machine whose CPU has no AVX2 and whose compiler has no OpenMP (one build for the
+    three cases: each costs about 30 s of compiling):
 
-
-@needs_kernel
-def test_kernel_without_openmp_splits_across_python_threads(tmp_path: Path) -> None:
-    """A compiler without OpenMP: the kernel builds without it, and a 2-thread call (Python
-    threads then) answers exactly as a 1-thread call."""
-    script = """
-import torch
-from parallelcbf_core.algorithms.nominal import random_actions
-from parallelcbf_core.safety import DualBarrierCBF, native
-from parallelcbf_core.safety.sampling import random_certified_states
-native.OPENMP_FLAGS = ("-fno-such-option",)
-assert native.available(), native.unavailable_reason()
-assert native.library().dual_barrier_openmp() == 0
-gen = torch.Generator().manual_seed(4)
-state = random_certified_states(3 * native.PARALLEL_MIN_ENVS, 3, generator=gen)
-u = random_actions(state, gen)
-answers = []
-for threads in (1, 2):
-    torch.set_num_threads(threads)
-    answers.append(DualBarrierCBF(native=True).filter_action(None, u, state).action)
-assert torch.equal(*answers)
-print("ok")
-"""
-    env = {**os.environ, "PARALLELCBF_CACHE_DIR": str(tmp_path)}
-    out = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True,
-                         text=True, check=False)
-    assert out.returncode == 0 and out.stdout.strip() == "ok", out.stderr
-
-
-@needs_kernel
-def test_kernel_without_avx2_answers_as_the_default_build(tmp_path: Path) -> None:
-    """A CPU without AVX2: the kernel builds without -mavx2 (obstacle slots gathered into
-    lanes one by one, not with AVX2 gathers) and answers as this machine's build, bit for bit,
-    with slots masked in some envs and in whole 16-env blocks."""
+    * the kernel compiles into the fresh cache directory, once and atomically, although two
+      processes start at once (the second waits on the build lock and loads the first one's
+      library), and a third process finds it built;
+    * without -mavx2 (obstacle slots gathered into lanes one by one, not with AVX2 gathers) it
+      answers as this machine's build, bit for bit, with slots masked in some envs and in whole
+      16-env blocks;
+    * without OpenMP a 2-thread call (Python threads then) answers exactly as a 1-thread call;
+    * ``PARALLELCBF_NATIVE=0`` turns it off and says so.
+    """
     gen = torch.Generator().manual_seed(8)
     parts = [random_certified_states(1000, 6, generator=gen) for _ in range(3)]
     parts[1] = _with_masked_slots(parts[1], gen)
@@ -369,27 +319,62 @@ def test_kernel_without_avx2_answers_as_the_default_build(tmp_path: Path) -> Non
              "obstacle_radius", "obstacle_mask")
     state = replace(parts[0], **{k: torch.cat([getattr(p, k) for p in parts]) for k in names})
     u = torch.cat([random_actions(state, gen)[:1500], toward_nearest_obstacle(state)[1500:]])
-    torch.save({"state": state, "u": u}, tmp_path / "input.pt")
+    big = random_certified_states(3 * native.PARALLEL_MIN_ENVS, 3, generator=gen)
+    torch.save({"state": state, "u": u, "big": big, "big_u": random_actions(big, gen)},
+               tmp_path / "input.pt")
     script = f"""
+import sys
 import torch
 from parallelcbf_core.safety import DualBarrierCBF, native
 native._cpu_flags = lambda: ()
+native.OPENMP_FLAGS = ("-fno-such-option",)
 assert native.available(), native.unavailable_reason()
+assert native.library().dual_barrier_openmp() == 0
 case = torch.load({str(tmp_path / "input.pt")!r}, weights_only=False)
 out = DualBarrierCBF(native=True).filter_action(None, case["u"], case["state"])
-torch.save((out.action, out.intervened, out.fallback, out.barriers), {str(tmp_path / "out.pt")!r})
+answers = []
+for threads in (1, 2):
+    torch.set_num_threads(threads)
+    answers.append(DualBarrierCBF(native=True).filter_action(None, case["big_u"], case["big"]))
+assert torch.equal(answers[0].action, answers[1].action)
+assert torch.equal(answers[0].intervened, answers[1].intervened)
+torch.save((out.action, out.intervened, out.fallback, out.barriers),
+           {str(tmp_path)!r} + f"/out-{{sys.argv[1]}}.pt")
 """
-    env = {**os.environ, "PARALLELCBF_CACHE_DIR": str(tmp_path / "cache")}
-    run = subprocess.run([sys.executable, "-c", script], env=env, capture_output=True,
-                         text=True, check=False)
-    assert run.returncode == 0, run.stderr
-    action, intervened, fallback, barriers = torch.load(tmp_path / "out.pt")
+    cache, log = tmp_path / "cache", tmp_path / "compiles.log"
+    compiler = tmp_path / "cc"  # the system compiler, counting the builds that succeed
+    compiler.write_text(f'#!/bin/sh\n{shutil.which("cc")} "$@" && echo built >> {log}\n')
+    compiler.chmod(0o755)
+    env = {**os.environ, "PARALLELCBF_CACHE_DIR": str(cache), "CC": str(compiler)}
+    both = [subprocess.Popen([sys.executable, "-c", script, str(i)], env=env,
+                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+            for i in range(2)]
+    for proc in both:
+        _, err = proc.communicate()
+        assert proc.returncode == 0, err
+    third = subprocess.run([sys.executable, "-c", script, "2"], env=env, capture_output=True,
+                           text=True, check=False)
+    assert third.returncode == 0, third.stderr
+    assert log.read_text().splitlines() == ["built"]  # one compile for three processes
+    built = [path for path in cache.iterdir() if path.suffix != ".lock"]
+    assert len(built) == 1 and built[0].suffix == ".so", built
+
     ours = DualBarrierCBF(native=True).filter_action(None, u, state)
     assert bool(ours.intervened.any()) and bool((~ours.intervened).any())
-    assert torch.equal(action, ours.action)
-    assert torch.equal(intervened, ours.intervened) and torch.equal(fallback, ours.fallback)
-    for key in ("h_hard", "h_soft"):
-        assert torch.equal(barriers[key], ours.barriers[key])
+    for i in range(3):
+        action, intervened, fallback, barriers = torch.load(tmp_path / f"out-{i}.pt")
+        assert torch.equal(action, ours.action)
+        assert torch.equal(intervened, ours.intervened) and torch.equal(fallback, ours.fallback)
+        for key in ("h_hard", "h_soft"):
+            assert torch.equal(barriers[key], ours.barriers[key])
+
+    off = subprocess.run(
+        [sys.executable, "-c", "from parallelcbf_core.safety import native; "
+         "print(native.unavailable_reason())"],
+        env={**env, "PARALLELCBF_NATIVE": "0"}, capture_output=True, text=True, check=False,
+    )
+    assert off.stdout.strip() == "disabled by PARALLELCBF_NATIVE=0"
+
 
 
 @needs_kernel
