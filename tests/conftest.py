@@ -1,4 +1,7 @@
-"""Shared test configuration: Hypothesis profiles (CI runs more examples)."""
+"""Shared test configuration: Hypothesis profiles (CI runs more examples, ``make test-fast``
+fewer) and the ``integration`` mark of every test under tests/flows, tests/examples and
+tests/docs (they start Prefect, subprocesses or whole training runs; ``make test-fast`` leaves
+them out)."""
 
 from __future__ import annotations
 
@@ -9,6 +12,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from budget import FAST
 from hypothesis import HealthCheck, settings
 
 settings.register_profile(
@@ -17,7 +21,10 @@ settings.register_profile(
 settings.register_profile(
     "ci", deadline=None, max_examples=200, suppress_health_check=[HealthCheck.too_slow]
 )
-settings.load_profile("ci" if os.environ.get("CI") else "dev")
+settings.register_profile(
+    "fast", deadline=None, max_examples=15, suppress_health_check=[HealthCheck.too_slow]
+)
+settings.load_profile("ci" if os.environ.get("CI") else "fast" if FAST else "dev")
 torch.set_num_threads(min(2, os.cpu_count() or 1))
 
 
@@ -43,3 +50,16 @@ def prefect_harness() -> Iterator[None]:
 
     with prefect_test_harness(server_startup_timeout=120):
         yield
+
+
+#: test directories whose tests drive the product from outside (flows on Prefect, the examples,
+#: the docs' commands): ``make test`` runs them, ``make test-fast`` does not
+INTEGRATION_DIRS = ("flows", "examples", "docs")
+
+
+def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
+    root = Path(__file__).parent
+    for item in items:
+        parts = item.path.relative_to(root).parts
+        if parts and parts[0] in INTEGRATION_DIRS:
+            item.add_marker(pytest.mark.integration)

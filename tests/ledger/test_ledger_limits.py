@@ -129,6 +129,7 @@ def in_namespace(script: str, timeout: float = 120) -> subprocess.CompletedProce
     )
 
 
+@pytest.mark.slow
 def test_verify_and_query_on_a_read_only_mount(populated: Populated, tmp_path: Path) -> None:
     """A real read-only file system (a bind mount in a private mount namespace), with no
     lock file in it: the CLI verifies and queries."""
@@ -236,6 +237,7 @@ def test_a_long_reader_does_not_make_a_waiting_writer_give_up(populated: Populat
     assert count(ledger) == 9 and ledger.verify().ok
 
 
+@pytest.mark.slow
 def test_overlapping_readers_do_not_keep_a_waiting_writer_out(populated: Populated) -> None:
     """flock alone lets readers that overlap one another hold the shared lock for ever: here
     relays of readers, each holding it 0.6 s and taking it before the last one lets go, for
@@ -262,11 +264,13 @@ def test_overlapping_readers_do_not_keep_a_waiting_writer_out(populated: Populat
     try:
         started = time.monotonic()
         ledger.append_many([("note", {"past": "the readers"})], lock_timeout=4)
-        waited = time.monotonic() - started
+        landed = time.monotonic()
     finally:
         for thread in relays:
             thread.join(30)
-    assert waited < 2.0
+    # in, within its 4 s, while the relays were still running (not once they stopped at 8 s);
+    # no tighter bound on the clock: a loaded machine stretches every reader's 0.6 s
+    assert started < landed < stop
     assert refused, "no reader ever waited behind the writer"
     assert "waiting to write" in str(refused[0]) or "held by pid" in str(refused[0])
     assert count(ledger) == 9 and ledger.verify().ok

@@ -54,6 +54,7 @@ HAMMER = """
 """
 
 
+@pytest.mark.slow
 def test_two_processes_writing_at_once_both_land_or_time_out_cleanly(tmp_path: Path) -> None:
     ledger = Ledger(tmp_path / "runs" / "ledger.duckdb")
     procs = [spawn(HAMMER, str(ledger.path), name, "30") for name in ("a", "b")]

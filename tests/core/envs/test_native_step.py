@@ -21,6 +21,7 @@ from typing import Any
 
 import pytest
 import torch
+from budget import examples
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -44,7 +45,6 @@ from parallelcbf_core.envs.toy2d import (
 from parallelcbf_core.safety import DualBarrierCBF
 from parallelcbf_core.safety.wrapper import SafetyWrapper
 
-SCALE = 4 if os.environ.get("CI") else 1
 DISABLED = os.environ.get("PARALLELCBF_NATIVE") == "0"
 needs_kernel = pytest.mark.skipif(DISABLED, reason="PARALLELCBF_NATIVE=0")
 ROOT = Path(__file__).resolve().parents[3]
@@ -105,7 +105,7 @@ def _state(seed: int, n: int, m: int, d: int, specials: bool) -> tuple[Any, ...]
 
 
 @needs_kernel
-@settings(max_examples=40 * SCALE, deadline=None)
+@settings(max_examples=examples(40), deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 300), m=st.integers(1, 9),
        d=st.sampled_from([2, 3]), specials=st.booleans())
 def test_physics_is_physics_step_bit_for_bit(seed: int, n: int, m: int, d: int,
@@ -132,7 +132,7 @@ def test_physics_is_physics_step_bit_for_bit(seed: int, n: int, m: int, d: int,
 
 
 @needs_kernel
-@settings(max_examples=30 * SCALE, deadline=None)
+@settings(max_examples=examples(30), deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 200), m=st.integers(1, 9),
        d=st.sampled_from([2, 3]), specials=st.booleans(), rows=st.booleans())
 def test_observe_is_observe_bit_for_bit(seed: int, n: int, m: int, d: int, specials: bool,
@@ -162,7 +162,7 @@ def _world_tensors(n: int, cfg: SceneConfig) -> tuple[torch.Tensor, ...]:
 
 
 @needs_kernel
-@settings(max_examples=40 * SCALE, deadline=None)
+@settings(max_examples=examples(40), deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 120), m=st.integers(3, 9),
        d=st.sampled_from([2, 3]), weights=st.lists(st.integers(0, 3), min_size=5, max_size=5),
        tight=st.booleans())

@@ -307,6 +307,7 @@ def test_runs_on_cuda() -> None:
     assert obs.device.type == "cuda"
 
 
+@pytest.mark.slow
 def test_compiled_observation_is_the_eager_one_bit_for_bit() -> None:
     """Compiled, ``observe`` builds the observation by column: the eager values exactly, with
     masked slots, moving obstacles and every scene mixed in."""

@@ -22,6 +22,7 @@ from dataclasses import replace
 
 import pytest
 import torch
+from budget import examples
 from forking import assert_a_forked_child_answers_alike
 from hypothesis import given, settings
 from hypothesis import strategies as st
@@ -42,7 +43,6 @@ from parallelcbf_core.safety.barriers import planar_view
 from parallelcbf_core.safety.sampling import random_moving_states
 from parallelcbf_core.types import SafetyState
 
-SCALE = 4 if os.environ.get("CI") else 1
 NOMINALS = ("obstacle", "predicted", "grazing", "random", "held", "zero", "non_finite", "huge")
 needs_kernel = pytest.mark.skipif(not native.available(), reason="no C kernel")
 
@@ -167,7 +167,7 @@ def uav_rollout_states(n: int, steps: int, policy: str, seed: int) -> SafetyStat
     return _states_reached(MuJoCoUAVVecEnv(n, scene="dynamic", seed=seed), steps, policy, seed)
 
 
-@settings(max_examples=40 * SCALE)
+@settings(max_examples=examples(40))
 @given(
     seed=st.integers(0, 2**31 - 1),
     n=st.one_of(st.integers(1, 16), st.sampled_from([64, 257, 1024])),
@@ -190,7 +190,7 @@ def test_certified_states_stay_certified(seed: int, n: int, m: int, dim: int,
     check_invariant(state, kinds, gen, None if native_path else False)
 
 
-@settings(max_examples=10 * SCALE)
+@settings(max_examples=examples(10))
 @given(
     seed=st.integers(0, 2**31 - 1),
     policy=st.sampled_from(["adversarial", "intercept", "held", "zero", "goal_seeking"]),
@@ -207,7 +207,7 @@ def test_states_at_the_boundary_stay_certified(seed: int, policy: str, warmup: i
     check_invariant(state, kinds, torch.Generator().manual_seed(seed), None)
 
 
-@settings(max_examples=8 * SCALE)
+@settings(max_examples=examples(8))
 @given(seed=st.integers(0, 2**31 - 1), steps=st.integers(20, 80), dim=st.sampled_from([2, 3]))
 def test_the_invariant_holds_along_whole_trajectories(seed: int, steps: int, dim: int) -> None:
     """Chained steps of the filter under adversarial nominals: every state on the way is

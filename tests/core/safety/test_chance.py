@@ -122,6 +122,7 @@ def _rollout_states(scene: str, n: int, steps: int, noise: float = 0.0,
     return out
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(("native", "n"), [(None, 256), (False, 32)])
 def test_sigma_zero_is_dual_barrier_cbf_bit_for_bit(native: bool | None, n: int) -> None:
     ref = DualBarrierCBF(native=native)
@@ -271,6 +272,7 @@ def _mc(flt: SafetyFilter, scene: str, n: int, steps: int,
     return counts.summary(0.99)
 
 
+@pytest.mark.slow
 def test_per_step_violation_bound_holds_and_the_deterministic_filter_breaks_it() -> None:
     """The claim, measured through the public interface: in ``single`` under the adversarial
     nominal, the one-sided 99 % upper bound of the near-active violation rate is <= delta for
@@ -310,6 +312,7 @@ def test_per_step_violation_bound_in_multi_and_dynamic(scene: str) -> None:
             assert s["moving_certified_violation_upper"] <= delta, s
 
 
+@pytest.mark.slow
 def test_uav_pillars_keep_the_bound() -> None:
     """3-D: pillars are planar (their noise counts in 2-D); the MuJoCo UAV's ``multi``."""
     from parallelcbf_core.envs import MuJoCoUAVVecEnv

@@ -197,6 +197,7 @@ def test_filter_runs_on_cuda() -> None:
     assert float((on_gpu.action.cpu() - on_cpu.action).abs().max()) <= 1e-3
 
 
+@pytest.mark.slow
 def test_compiled_filter_matches_eager() -> None:
     """``compile=True`` fuses the same arithmetic: same decisions, actions equal to rounding."""
     gen = torch.Generator().manual_seed(0)

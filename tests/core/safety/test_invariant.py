@@ -10,10 +10,10 @@ dynamics and its barriers recomputed independently of the filter's report.
 
 from __future__ import annotations
 
-import os
 from dataclasses import replace
 
 import torch
+from budget import examples
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -28,7 +28,6 @@ from parallelcbf_core.types import SafetyState
 TOL = {torch.float32: 1e-5, torch.float64: 1e-9}
 NOMINALS = ("random", "obstacle", "wall", "non_finite", "huge")
 #: CI runs four times as many examples as a local run.
-SCALE = 4 if os.environ.get("CI") else 1
 
 
 def _nominal(kind: str, state: SafetyState, gen: torch.Generator) -> torch.Tensor:
@@ -98,7 +97,7 @@ def _check_invariant(
     assert bool(result.fallback[non_finite].all())
 
 
-@settings(max_examples=40 * SCALE)
+@settings(max_examples=examples(40))
 @given(
     seed=st.integers(0, 2**31 - 1),
     n=st.one_of(st.integers(1, 16), st.sampled_from([64, 257, 1024, 4096])),
@@ -129,7 +128,7 @@ def test_certified_states_stay_certified(
     _check_invariant(state, kinds, gen, native=None if native else False)
 
 
-@settings(max_examples=15 * SCALE)
+@settings(max_examples=examples(15))
 @given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 24), m=st.integers(1, 4))
 def test_osqp_backend_keeps_the_invariant_too(seed: int, n: int, m: int) -> None:
     gen = torch.Generator().manual_seed(seed)
@@ -137,7 +136,7 @@ def test_osqp_backend_keeps_the_invariant_too(seed: int, n: int, m: int) -> None
     _check_invariant(state, ["random", "obstacle", "wall"], gen, backend="osqp")
 
 
-@settings(max_examples=8 * SCALE)
+@settings(max_examples=examples(8))
 @given(seed=st.integers(0, 2**31 - 1), steps=st.integers(5, 60), native=st.booleans())
 def test_invariant_holds_along_whole_trajectories(seed: int, steps: int, native: bool) -> None:
     """Chained steps: the state the filter produces is again certified, step after step."""

@@ -19,6 +19,7 @@ from pathlib import Path
 
 import pytest
 import torch
+from budget import examples
 from forking import assert_a_forked_child_answers_alike
 from hypothesis import example, given, settings
 from hypothesis import strategies as st
@@ -32,7 +33,6 @@ from parallelcbf_core.safety.qp import solve_box_qp
 from parallelcbf_core.safety.sampling import random_certified_states
 from parallelcbf_core.types import SafetyState
 
-SCALE = 4 if os.environ.get("CI") else 1
 DISABLED = os.environ.get("PARALLELCBF_NATIVE") == "0"
 needs_kernel = pytest.mark.skipif(DISABLED, reason="PARALLELCBF_NATIVE=0")
 
@@ -76,7 +76,7 @@ def _with_trailing_slots_masked(state: SafetyState, gen: torch.Generator) -> Saf
 
 
 @needs_kernel
-@settings(max_examples=12 * SCALE, deadline=None)
+@settings(max_examples=examples(12), deadline=None)
 @given(
     seed=st.integers(0, 2**31 - 1),
     n=st.sampled_from([1, 7, 300, 5000]),
@@ -143,7 +143,7 @@ def _with_a_second_slot(state: SafetyState, in_use: bool) -> SafetyState:
 
 
 @needs_kernel
-@settings(max_examples=12 * SCALE, deadline=None)
+@settings(max_examples=examples(12), deadline=None)
 @given(
     seed=st.integers(0, 2**31 - 1),
     n=st.sampled_from([1, 15, 16, 17, 300, 5000]),
@@ -218,7 +218,7 @@ def test_threads_split_the_batch_without_changing_it() -> None:
 
 
 @needs_kernel
-@settings(max_examples=25 * SCALE, deadline=None)
+@settings(max_examples=examples(25), deadline=None)
 @given(
     seed=st.integers(0, 2**31 - 1),
     n=st.integers(1, 64),
@@ -295,6 +295,7 @@ def test_native_needs_the_torch_backend() -> None:
         DualBarrierCBF(backend="osqp", native=True)
 
 
+@pytest.mark.slow
 @needs_kernel
 def test_a_new_machine_without_avx2_or_openmp_builds_once_and_answers_the_same(
     tmp_path: Path,

@@ -2,10 +2,9 @@
 
 from __future__ import annotations
 
-import os
-
 import pytest
 import torch
+from budget import examples
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from qp_instances import feasible_instances, nearly_parallel_vertex
@@ -13,10 +12,8 @@ from qp_instances import feasible_instances, nearly_parallel_vertex
 from parallelcbf_core.safety.osqp_backend import OSQPBatchSolver
 from parallelcbf_core.safety.qp import solve_box_qp
 
-SCALE = 4 if os.environ.get("CI") else 1
 
-
-@settings(max_examples=25 * SCALE, deadline=None)
+@settings(max_examples=examples(25), deadline=None)
 @given(
     seed=st.integers(0, 2**31 - 1),
     n=st.integers(1, 64),
@@ -65,7 +62,7 @@ def test_float32_finds_the_vertex_of_nearly_parallel_rows() -> None:
     assert float((u.double() - optimum).abs().max()) <= 1e-7
 
 
-@settings(max_examples=25 * SCALE, deadline=None)
+@settings(max_examples=examples(25), deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 32), d=st.sampled_from([2, 3]))
 def test_both_agree_on_infeasibility(seed: int, n: int, d: int) -> None:
     gen = torch.Generator().manual_seed(seed)
