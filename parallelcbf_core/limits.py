@@ -16,6 +16,8 @@ MAX_BATCH = 2**24
 MAX_EPISODES = 10**7
 MAX_WIDTH = 2**16
 MAX_LAYERS = 64
+#: the state size per channel of a state-space policy (the Mamba paper uses 16)
+MAX_STATE = 2**10
 
 
 #: The most weights a policy network may have (about 400 MB in float32 for the actor and the
@@ -27,7 +29,7 @@ MAX_PARAMETERS = 10**8
 
 def parameter_estimate(backbone: str, hidden_sizes: tuple[int, ...] | list[int],
                        hidden_size: int, num_layers: int, d_model: int,
-                       io_width: int = 0) -> int:
+                       io_width: int = 0, d_state: int = 16) -> int:
     """The weight count of one network's hidden layers, ``io_width`` (the input plus output
     sizes) added to the first and last: what a config asks memory for."""
     if backbone == "mlp":
@@ -36,4 +38,8 @@ def parameter_estimate(backbone: str, hidden_sizes: tuple[int, ...] | list[int],
         return inner + io_width * (widths[0] + widths[-1] if widths else 1)
     if backbone == "gru":
         return 6 * hidden_size * (hidden_size + io_width) * num_layers
+    if backbone == "ssm":  # exact, the input and final LayerNorm and heads aside
+        from parallelcbf_core.algorithms.ssm import layer_parameters
+
+        return layer_parameters(d_model, d_state) * num_layers + io_width * d_model
     return 12 * d_model * d_model * num_layers + io_width * d_model

@@ -1,4 +1,5 @@
-"""Learned policies (Layer 3): an MLP, GRU or causal-Transformer actor-critic.
+"""Learned policies (Layer 3): an MLP, GRU, causal-Transformer or selective state-space
+(Mamba-style) actor-critic.
 
 ``PolicyNetwork`` holds two networks that share nothing but their input:
 
@@ -13,8 +14,8 @@ Two ways to run it, with equal results on the same history:
   sequences (BC, PPO), and
 * ``step(obs (B, obs_dim), episode_start (B,), state)`` for rollouts.
 
-``episode_start`` is True where a new episode begins; the recurrent state (GRU) or the attention
-history (Transformer) is reset there, never carried across episodes.
+``episode_start`` is True where a new episode begins; the recurrent state (GRU, SSM) or the
+attention history (Transformer) is reset there, never carried across episodes.
 
 Backbones:
 
@@ -26,6 +27,12 @@ Backbones:
   (the current step is always position ``context - 1``), so a step's output depends on exactly
   its window, whatever came before. The step-wise state is that rolling window of raw
   observations plus how many of its entries are valid.
+* ``ssm``: a Mamba-style selective state-space model (``algorithms.ssm``: Gu & Dao 2023, the
+  equations are in its docstring): ``num_layers`` pre-norm residual layers of width ``d_model``,
+  state size ``d_state``. Sequences run a chunked parallel scan, ``step`` the recurrence (O(1) in
+  history); both are equal to float tolerance. The scan state and the causal conv's window are
+  zeroed where an episode starts, also inside a training sequence; they are the state in
+  ``actor_hidden`` / ``critic_hidden`` (B, num_layers, ``ssm.state_width``).
 
 ``PolicyState`` is a NamedTuple of batch-first tensors; ``select_state`` slices it by env index
 and ``concat_states`` joins states along the batch.
@@ -42,16 +49,18 @@ from pydantic import BeforeValidator, Field, ValidationError, model_validator
 from torch import Tensor, nn
 
 from parallelcbf_core.algorithms.base import Algorithm
+from parallelcbf_core.algorithms.ssm import SSMBackbone
 from parallelcbf_core.limits import (
     MAX_LAYERS,
     MAX_PARAMETERS,
+    MAX_STATE,
     MAX_STEPS,
     MAX_WIDTH,
     parameter_estimate,
 )
 from parallelcbf_core.settings import Settings, settings_error
 
-BACKBONES = ("mlp", "gru", "transformer")
+BACKBONES = ("mlp", "gru", "transformer", "ssm")
 
 
 def _widths(value: Any) -> Any:
@@ -63,20 +72,24 @@ class NetworkSettings(Settings):
     """The policy network's settings: a campaign spec's ``policy`` section (swapping the
     backbone is a spec change only) and, with the env's sizes, ``PolicyConfig``."""
 
-    backbone: Literal["mlp", "gru", "transformer"] = Field(
+    backbone: Literal["mlp", "gru", "transformer", "ssm"] = Field(
         default="mlp", description="one of BACKBONES")
     hidden_sizes: Annotated[tuple[int, ...], BeforeValidator(_widths)] = Field(
         default=(128, 128), description="widths of the MLP trunk (Linear + Tanh each); "
                                         "empty: a linear policy")
     hidden_size: int = Field(default=128, gt=0, le=MAX_WIDTH, description="GRU hidden size")
     num_layers: int = Field(default=1, gt=0, le=MAX_LAYERS,
-                            description="GRU layers / Transformer layers")
+                            description="GRU layers / Transformer layers / SSM layers")
     d_model: int = Field(default=64, gt=0, le=MAX_WIDTH,
-                         description="Transformer width (the feed-forward width is 4 d_model)")
+                         description="Transformer width (the feed-forward width is 4 d_model); "
+                                     "SSM width (its inner width is 2 d_model)")
+    d_state: int = Field(default=16, gt=0, le=MAX_STATE,
+                         description="SSM state size per channel (the paper's N)")
     num_heads: int = Field(default=4, gt=0, le=MAX_WIDTH,
                            description="Transformer attention heads (must divide d_model)")
     context: int = Field(default=16, gt=0, le=MAX_STEPS,
-                         description="Transformer attention window; the GRU's BPTT window; "
+                         description="Transformer attention window; the GRU's and the SSM's "
+                                     "BPTT window; "
                                      "ignored by the MLP")
     init_log_std: float = Field(default=-1.0, description="initial log std of the Gaussian")
 
@@ -90,7 +103,7 @@ class NetworkSettings(Settings):
         if len(self.hidden_sizes) > MAX_LAYERS or max(self.hidden_sizes, default=0) > MAX_WIDTH:
             raise ValueError(f"hidden_sizes: at most {MAX_LAYERS} layers of at most "
                              f"{MAX_WIDTH} units")
-        if self.d_model % self.num_heads:
+        if self.backbone == "transformer" and self.d_model % self.num_heads:
             raise ValueError(
                 f"d_model ({self.d_model}) must be divisible by num_heads ({self.num_heads})")
         weights = self.parameter_estimate()
@@ -104,7 +117,8 @@ class NetworkSettings(Settings):
         """The weight count of the backbone's layers (``limits.parameter_estimate``): what the
         settings ask memory for, bounded before anything is allocated."""
         return parameter_estimate(self.backbone, self.hidden_sizes, self.hidden_size,
-                                  self.num_layers, self.d_model, self._io_width())
+                                  self.num_layers, self.d_model, self._io_width(),
+                                  d_state=self.d_state)
 
 
 class PolicyConfig(NetworkSettings):
@@ -133,9 +147,10 @@ class PolicyState(NamedTuple):
     the same way.
     """
 
-    #: GRU: actor hidden state (B, num_layers, hidden_size); other backbones (B, 0)
+    #: GRU: actor hidden state (B, num_layers, hidden_size); SSM: the actor's scan states and
+    #: conv windows (B, num_layers, ssm.state_width); other backbones (B, 0)
     actor_hidden: Tensor
-    #: GRU: critic hidden state (B, num_layers, hidden_size); other backbones (B, 0)
+    #: the critic's, as ``actor_hidden``
     critic_hidden: Tensor
     #: Transformer: the last ``context`` observations, oldest first (B, context, obs_dim);
     #: other backbones (B, 0, obs_dim)
@@ -301,7 +316,7 @@ def _episode_counts(starts: Tensor, valid: Tensor, context: int) -> Tensor:
     return count.clamp(max=context)
 
 
-Backbone = _MLPBackbone | _GRUBackbone | _TransformerBackbone
+Backbone = _MLPBackbone | _GRUBackbone | _TransformerBackbone | SSMBackbone
 
 
 def _make_backbone(config: PolicyConfig) -> Backbone:
@@ -309,6 +324,8 @@ def _make_backbone(config: PolicyConfig) -> Backbone:
         return _MLPBackbone(config)
     if config.backbone == "gru":
         return _GRUBackbone(config)
+    if config.backbone == "ssm":
+        return SSMBackbone(config.obs_dim, config.d_model, config.num_layers, config.d_state)
     return _TransformerBackbone(config)
 
 
@@ -344,9 +361,14 @@ class PolicyNetwork(nn.Module):
         return sum(p.numel() for p in self.critic_parameters())
 
     def initial_state(self, batch: int) -> PolicyState:
-        """The state before any observation: zero GRU hidden states, an empty attention window."""
+        """The state before any observation: zero GRU hidden states and SSM states, an empty
+        attention window."""
         c, device = self.config, self.device
-        hidden = (batch, c.num_layers, c.hidden_size) if c.backbone == "gru" else (batch, 0)
+        hidden: tuple[int, ...] = (batch, 0)
+        if c.backbone == "gru":
+            hidden = (batch, c.num_layers, c.hidden_size)
+        elif isinstance(self.actor_backbone, SSMBackbone):
+            hidden = (batch, *self.actor_backbone.state_shape)
         window = c.context if c.backbone == "transformer" else 0
         return PolicyState(
             actor_hidden=torch.zeros(hidden, device=device),
@@ -377,7 +399,8 @@ class PolicyNetwork(nn.Module):
         self, obs: Tensor, episode_start: Tensor, state: PolicyState | None
     ) -> tuple[Tensor, PolicyState]:
         """``step`` without the value: (mean (B, A), new state). The critic is skipped where
-        its output is not part of the state (MLP, Transformer): half the cost of ``step``."""
+        its output is not part of the state (MLP, Transformer): half the cost of ``step``
+        (the GRU's and the SSM's critics carry state, so they run)."""
         self._check_step(obs, episode_start)
         mean, _, new_state = self._run(
             obs.unsqueeze(1), episode_start.unsqueeze(1), state, with_value=False
@@ -428,6 +451,11 @@ class PolicyNetwork(nn.Module):
             # the critic's hidden state is part of the state: it always runs
             actor_features, actor_hidden = actor(obs, starts, state.actor_hidden)
             critic_features, critic_hidden = critic(obs, starts, state.critic_hidden)
+            new_state = state._replace(actor_hidden=actor_hidden, critic_hidden=critic_hidden)
+        elif isinstance(actor, SSMBackbone) and isinstance(critic, SSMBackbone):
+            # as the GRU: the critic's state is part of the state, so it always runs
+            actor_features, actor_hidden = actor(obs, starts, state.actor_hidden.to(obs))
+            critic_features, critic_hidden = critic(obs, starts, state.critic_hidden.to(obs))
             new_state = state._replace(actor_hidden=actor_hidden, critic_hidden=critic_hidden)
         elif isinstance(actor, _TransformerBackbone) and isinstance(critic, _TransformerBackbone):
             history = torch.cat([state.window.to(obs), obs], dim=1)

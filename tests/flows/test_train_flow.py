@@ -56,7 +56,8 @@ def train(collected: Path, tmp_path: Path) -> Iterator[Any]:
 @pytest.mark.parametrize(
     "backbone",
     ["mlp", pytest.param("gru", marks=pytest.mark.slow),
-     pytest.param("transformer", marks=pytest.mark.slow)],
+     pytest.param("transformer", marks=pytest.mark.slow),
+     pytest.param("ssm", marks=pytest.mark.slow)],
 )
 def test_every_backbone_runs_the_pipeline_through_ppo(collected: Path, tmp_path: Path,
                                                        backbone: str) -> None:

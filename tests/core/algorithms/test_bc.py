@@ -29,6 +29,7 @@ TINY: dict[str, dict[str, Any]] = {
     "mlp": {"hidden_sizes": (32, 32)},
     "gru": {"hidden_size": 16, "context": 8},
     "transformer": {"d_model": 16, "num_heads": 2, "num_layers": 1, "context": 8},
+    "ssm": {"d_model": 16, "num_layers": 1, "d_state": 8, "context": 8},
 }
 
 
@@ -147,7 +148,7 @@ def test_cloned_mlp_reaches_the_goal_behind_the_filter(
         assert result["collision"] == 0 and result["out_of_arena"] == 0, (scene, result)
 
 
-@pytest.mark.parametrize("backbone", ["gru", "transformer"])
+@pytest.mark.parametrize("backbone", ["gru", "transformer", "ssm"])
 def test_sequence_backbones_train_an_epoch_and_their_loss_decreases(
     backbone: str, shards: list[Path], tmp_path: Path
 ) -> None:

@@ -98,6 +98,7 @@ def test_an_unfitted_critic_does_not_pass(cloned: PolicyAlgorithm) -> None:
     [
         {"backbone": "gru", "hidden_size": 16},
         {"backbone": "transformer", "d_model": 16, "num_heads": 2, "context": 8},
+        {"backbone": "ssm", "d_model": 16, "d_state": 8, "context": 8},
     ],
 )
 def test_recurrent_critics_fit_and_no_finished_episode_fails_closed(

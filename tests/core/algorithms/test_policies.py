@@ -88,6 +88,10 @@ def test_shapes(backbone: str) -> None:
     if backbone == "transformer":
         assert initial.window.shape == (3, CONTEXT, OBS)
         assert out.state.valid.max() <= CONTEXT
+    if backbone == "ssm":  # per layer: the scan state (16 x 32) and the conv window (3 x 32)
+        assert initial.actor_hidden.shape == initial.critic_hidden.shape == (3, 2, 32 * 19)
+        assert out.state.actor_hidden.shape == (3, 2, 32 * 19)
+        assert initial.window.shape == (3, 0, OBS)
 
 
 @pytest.mark.parametrize("backbone", BACKBONES)
@@ -145,7 +149,7 @@ def test_resets_isolate_episodes(backbone: str) -> None:
         torch.testing.assert_close(carried.mean, fresh.mean, atol=1e-6, rtol=0)
 
 
-@pytest.mark.parametrize("backbone", ["gru", "transformer"])
+@pytest.mark.parametrize("backbone", ["gru", "transformer", "ssm"])
 def test_memory_reaches_back_within_the_episode(backbone: str) -> None:
     """Without a reset, earlier observations do matter (the state is really used); for the
     Transformer only the last ``context`` of them."""
@@ -276,6 +280,19 @@ def test_config_accepts_lists() -> None:
     assert policy.config()["hidden_sizes"] == [8]
 
 
+@pytest.mark.parametrize(("d_model", "layers", "d_state"), [(16, 2, 4), (64, 2, 16), (40, 3, 7)])
+def test_the_ssm_parameter_estimate_is_its_weight_count(d_model: int, layers: int,
+                                                        d_state: int) -> None:
+    """``limits.parameter_estimate`` (what a spec is bounded by) counts every weight of the SSM
+    backbone but its input layer's bias and its final LayerNorm."""
+    config = PolicyConfig(obs_dim=OBS, action_dim=ACT, backbone="ssm", d_model=d_model,
+                          num_layers=layers, d_state=d_state)
+    network = PolicyNetwork(config)
+    backbone = sum(p.numel() for p in network.actor_backbone.parameters())
+    head = ACT * d_model  # mean_head weight
+    assert config.parameter_estimate() == backbone + head - d_model - 2 * d_model
+
+
 def test_paper_parameter_counts() -> None:
     """GRU hidden 128 on obs 42 ~ 65 k; Transformer 256 wide, 4 layers, 8 heads, ~ 3.17 M."""
     gru = PolicyNetwork(PolicyConfig(obs_dim=42, action_dim=2, backbone="gru", hidden_size=128))
@@ -301,8 +318,10 @@ def test_paper_parameter_counts() -> None:
 @pytest.mark.parametrize(
     ("fields", "match"),
     [
-        ({"backbone": "lstm"}, r"PolicyConfig.backbone: Input should be 'mlp', 'gru' or "
-                               r"'transformer'"),
+        ({"backbone": "lstm"}, r"PolicyConfig.backbone: Input should be 'mlp', 'gru', "
+                               r"'transformer' or 'ssm'"),
+        ({"backbone": "ssm", "d_state": 0}, "PolicyConfig.d_state: Input should be greater"),
+        ({"backbone": "ssm", "d_state": 2**11}, "PolicyConfig.d_state: Input should be less"),
         ({"backbone": "transformer", "d_model": 30, "num_heads": 4}, "divisible by num_heads"),
         ({"hidden_size": 0}, "PolicyConfig.hidden_size: Input should be greater than 0"),
         ({"context": -1}, "PolicyConfig.context: Input should be greater than 0"),
@@ -349,6 +368,10 @@ def test_a_config_too_large_is_refused_before_anything_is_allocated() -> None:
         PolicyConfig(obs_dim=4, action_dim=2, hidden_sizes=(60000, 60000))
     with pytest.raises(ValueError, match="weights"):
         PolicyConfig(obs_dim=4, action_dim=2, backbone="gru", hidden_size=2**14, num_layers=8)
+    with pytest.raises(ValueError, match=r"a ssm policy of about 4\.21e\+08 weights"):
+        PolicyConfig(obs_dim=4, action_dim=2, backbone="ssm", d_model=2**12, num_layers=4)
+    with pytest.raises(ValueError, match="weights"):  # the state size counts (A_log, x_proj)
+        PolicyConfig(obs_dim=4, action_dim=2, backbone="ssm", d_model=2**13, d_state=2**10)
     assert PolicyConfig(obs_dim=42, action_dim=2).hidden_sizes == (128, 128)
     assert MAX_PARAMETERS == 10**8
 

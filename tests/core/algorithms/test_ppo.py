@@ -23,6 +23,7 @@ TINY: dict[str, dict[str, Any]] = {
     "mlp": {"hidden_sizes": (32, 32)},
     "gru": {"backbone": "gru", "hidden_size": 16},
     "transformer": {"backbone": "transformer", "d_model": 16, "num_heads": 2, "context": 8},
+    "ssm": {"backbone": "ssm", "d_model": 16, "d_state": 8, "context": 8},
 }
 SMALL = {"iterations": 3, "num_envs": 32, "rollout_steps": 16, "eval_episodes": 8}
 HISTORY_KEYS = {

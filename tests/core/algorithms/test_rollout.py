@@ -29,6 +29,7 @@ TINY = {
     "mlp": {"hidden_sizes": (16, 16)},
     "gru": {"backbone": "gru", "hidden_size": 16},
     "transformer": {"backbone": "transformer", "d_model": 16, "num_heads": 2, "context": 8},
+    "ssm": {"backbone": "ssm", "d_model": 16, "d_state": 8, "context": 8},
 }
 
 
