@@ -12,7 +12,8 @@ wall times, and the paper profile's wall time extrapolated from measured rates.
 * Paper estimate: each paper stage's work (rows x epochs, env-steps) divided by the rate
   measured here for the paper's backbone and sizes. An extrapolation, labelled as one.
 
-Run: ``python benchmarks/bench_training.py [--quick]``; writes ``results/training.json``.
+Run: ``python benchmarks/bench_training.py [--quick] [--backbones mlp,gru,...] [--no-stages]
+[--result NAME]``; writes ``results/training.json`` (``results/NAME.json`` with ``--result``).
 """
 
 from __future__ import annotations
@@ -37,7 +38,7 @@ import torch
 from common import code_version, format_table, load1, si, write_result
 
 from parallelcbf_core.algorithms.bc import BCConfig, BehaviorCloning
-from parallelcbf_core.algorithms.policies import PolicyAlgorithm
+from parallelcbf_core.algorithms.policies import BACKBONES, PolicyAlgorithm
 from parallelcbf_core.algorithms.ppo import KLAnchoredPPO, PPOConfig
 from parallelcbf_core.data.collection import collect_episodes
 from parallelcbf_core.data.shards import shard_path, write_shard
@@ -108,7 +109,16 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="small dataset, no stage timing")
     parser.add_argument("--episodes", type=int, default=512)
+    parser.add_argument("--backbones", default=",".join(BACKBONES),
+                        help="comma-separated backbones at the smoke sizes (default: all)")
+    parser.add_argument("--no-stages", action="store_true",
+                        help="skip the smoke pipeline's stage timing")
+    parser.add_argument("--result", default=RESULT_NAME,
+                        help="the results file's name (results/NAME.json)")
     args = parser.parse_args(argv)
+    smoke_backbones = tuple(args.backbones.split(","))
+    if unknown := set(smoke_backbones) - set(BACKBONES):
+        parser.error(f"--backbones: unknown {sorted(unknown)}; choose from {list(BACKBONES)}")
     torch.set_num_threads(1)  # small-batch RL: one thread beats two contending ones
     smoke = PreRegistration.from_yaml(REPO / "campaigns" / "smoke.yaml")
     paper = PreRegistration.from_yaml(REPO / "campaigns" / "paper.yaml")
@@ -124,7 +134,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         # every backbone at the smoke sizes; at the paper's sizes only the paper's backbone
         # (the paper-size Transformer recomputes a 64-step window per step: BC at batch 256
         # needs ~100 GB of activations, far beyond this machine)
-        profiles = [("smoke", smoke, ("mlp", "gru", "transformer"))]
+        profiles = [("smoke", smoke, smoke_backbones)]
         if not args.quick:
             profiles.append(("paper", paper, (paper.policy.backbone,)))
         for profile, spec, backbones in profiles:
@@ -138,7 +148,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                               "ppo_num_envs": n_envs})
                 print(f"{profile:6s} {backbone:12s} params {params:>9,}  BC {si(rate)}/s  "
                       f"PPO {si(ppo)} env-steps/s", flush=True)
-        stages = stage_times(args.quick, tmp)
+        stages = {} if args.no_stages else stage_times(args.quick, tmp)
     estimate: dict[str, float] = {}
     paper_case = next((c for c in cases if c["profile"] == "paper"
                        and c["backbone"] == paper.policy.backbone), None)
@@ -169,7 +179,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "divided by the rates measured here for the paper's backbone and sizes",
         "targets": [],
     }
-    path = write_result(RESULT_NAME, payload)
+    path = write_result(args.result, payload)
     print(format_table(["profile", "backbone", "params", "BC samples/s", "PPO env-steps/s"],
                        [[c["profile"], c["backbone"], f"{c['params']:,}",
                          si(c["bc_samples_per_s"]), si(c["ppo_env_steps_per_s"])]

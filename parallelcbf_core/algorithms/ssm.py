@@ -58,11 +58,13 @@ from torch import Tensor, nn
 EXPAND = 2
 #: width of the causal depthwise convolution in front of the scan (the paper's d_conv)
 CONV_WIDTH = 4
-#: steps per chunk of the training scan
-CHUNK = 8
+#: steps per chunk of the training scan (measured, BC and PPO at the smoke sizes, 1 thread:
+#: 4 beat 8 and 16 by 5-15 %)
+CHUNK = 4
 #: about how many state elements (batch rows x steps x d_state x d_inner) one tile of the
-#: training scan holds: 512 kB of float32, so that its temporaries stay in the cache
-TILE_ELEMENTS = 2**17
+#: training scan holds: 4 MB of float32, so that its temporaries stay in the cache and are
+#: reused (a fresh (B, T, N, D) tensor costs more in page faults than in arithmetic)
+TILE_ELEMENTS = 2**20
 #: the range of the initial step Δ (log-uniform), as in the paper's reference code
 DT_MIN, DT_MAX = 1e-3, 1e-1
 
@@ -123,15 +125,17 @@ def _scan_reverse(m: Tensor, e: Tensor) -> Tensor:
     return e
 
 
-def _chunk(u: Tensor, delta: Tensor, A: Tensor, B: Tensor, starts: Tensor,
-           h: Tensor) -> tuple[Tensor, Tensor]:
-    """One tile's decays Ā (rows, L, N, D) and states h_t, given the state h before it."""
+def _chunk(u: Tensor, delta: Tensor, A: Tensor, B: Tensor, starts: Tensor, h: Tensor,
+           keep: bool) -> tuple[Tensor, Tensor]:
+    """One tile's decays Ā (rows, L, N, D) and states h_t, given the state h before it; the
+    decays are clobbered unless ``keep``."""
     a = torch.mul(delta.unsqueeze(2), A).exp_()
-    if bool(starts.any()):
-        a[starts] = 0.0
+    where = starts.nonzero(as_tuple=True)
+    if where[0].numel():
+        a[where] = 0.0
     b = (delta * u).unsqueeze(2) * B.unsqueeze(3)
     b[:, 0].addcmul_(a[:, 0], h)
-    return a, _scan(a.clone(), b)
+    return a, _scan(a.clone() if keep else a, b)
 
 
 def _tiles(batch: int, steps: int, width: int, chunk: int) -> list[tuple[slice, list[slice]]]:
@@ -163,7 +167,7 @@ class _SelectiveScan(torch.autograd.Function):
             for index, part in enumerate(chunks):
                 entering[index, rows] = h
                 _, states = _chunk(u[rows, part], delta[rows, part], A, B[rows, part],
-                                   starts[rows, part], h)
+                                   starts[rows, part], h, keep=False)
                 y[rows, part] = torch.matmul(C[rows, part].unsqueeze(2), states).squeeze(2)
                 h = states[:, -1]
             last[rows] = h
@@ -184,7 +188,7 @@ class _SelectiveScan(torch.autograd.Function):
             for index in reversed(range(len(chunks))):
                 part, h_in = chunks[index], entering[index, rows]
                 x, d, b_in, c, g = (t[rows, part] for t in (u, delta, B, C, dy))
-                a, states = _chunk(x, d, A, b_in, starts[rows, part], h_in)
+                a, states = _chunk(x, d, A, b_in, starts[rows, part], h_in, keep=True)
                 adjoint = c.unsqueeze(3) * g.unsqueeze(2)  # from y_t
                 adjoint[:, -1] += carry  # from the next chunk, through Ā at its first step
                 adjoint = _scan_reverse(a[:, 1:].clone(), adjoint)
