@@ -44,10 +44,11 @@ policy:
   context: 64               # the GRU's BPTT window and the Transformer's context K = 64
   init_log_std: -1.0
 substitution:
-  # the paper's two, then the MLP baseline (ssm joins the list when that backbone lands)
-  backbones: [gru, transformer, mlp]
+  # the paper's two, the state-space backbone its roadmap names next, then the MLP baseline
+  backbones: [gru, transformer, ssm, mlp]
   policies:
     transformer: {num_layers: 4}   # d_model 256, 8 heads, context 64 from policy
+    ssm: {d_model: 128, num_layers: 4, d_state: 16}   # Mamba-style, about the Transformer's depth
 stages:
   # bc and stage0 run in the substitution; critic and ppo are required by the spec model
   bc: {epochs: 50, batch_size: 256, learning_rate: 0.0003, val_fraction: 0.1}

@@ -61,10 +61,10 @@ policy:
   init_log_std: -1.0
 substitution:
   # the backbones trained, in order: each one of parallelcbf_core.algorithms.policies.BACKBONES
-  # (ssm joins the list when that backbone lands)
-  backbones: [mlp, gru, transformer]
+  backbones: [mlp, gru, transformer, ssm]
   policies:
     transformer: {d_model: 32, num_layers: 2, num_heads: 4, context: 8}
+    ssm: {d_model: 32, num_layers: 2, d_state: 16}
 stages:
   # bc and stage0 run here; critic and ppo are required by the spec model (the pipeline
   # flows could run this spec too) and unused by the substitution flow
