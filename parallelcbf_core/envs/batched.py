@@ -102,10 +102,11 @@ def _is_real(dtype: Any) -> bool:
     return np.dtype(dtype).kind in "fiu"
 
 
-def as_action(action: Any, world: World) -> Tensor:
+def as_action(action: Any, world: World, finite: bool = True) -> Tensor:
     """The (N, D) command in the world's dtype and device; a wrong shape or a non-real dtype
     raises ``ValueError`` naming the action. A non-finite entry becomes 0 (no acceleration):
-    an actuator cannot execute it."""
+    an actuator cannot execute it (``finite=False``: left for the world's step, where it
+    does that itself: ``world.zeroes_nonfinite_actions``)."""
     dtype = getattr(action, "dtype", None)
     if dtype is not None and not _is_real(dtype):
         raise ValueError(f"action must hold real numbers, got dtype {dtype}")
@@ -118,7 +119,15 @@ def as_action(action: Any, world: World) -> Tensor:
         tensor = tensor.reshape(expected)
     if tuple(tensor.shape) != expected:
         raise ValueError(f"action must have shape {expected}, got {tuple(tensor.shape)}")
+    if not finite:
+        return tensor
     return torch.nan_to_num(tensor, nan=0.0, posinf=0.0, neginf=0.0)
+
+
+def world_action(action: Any, world: World) -> Tensor:
+    """``as_action`` as ``world.advance`` takes it: non-finite entries zeroed here unless the
+    world's step zeroes them itself (``zeroes_nonfinite_actions``)."""
+    return as_action(action, world, finite=not getattr(world, "zeroes_nonfinite_actions", False))
 
 
 def autoreset_mode(value: AutoresetMode | str) -> AutoresetMode:
@@ -253,7 +262,7 @@ class WorldVecEnv(WorldSafety, SafeVectorEnv):
                 f"autoreset_mode DISABLED: envs {ended_envs[:8]}{more} ended; reset them with "
                 "reset(options={'reset_mask': mask}) before stepping")
         scene = world.scene_id.clone()
-        reward, reason = world.advance(as_action(actions, world), idle=idle)
+        reward, reason = world.advance(world_action(actions, world), idle=idle)
         if idle is not None:  # the envs that ended last step: this step restarts them
             reason = reason.masked_fill(idle, int(TerminationReason.RUNNING))
             reward = reward.masked_fill(idle, 0.0)
@@ -338,7 +347,7 @@ class WorldEnv(WorldSafety, SafeEnv):
 
     def step(self, action: Any) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
         scene = SCENES[int(self.world.scene_id[0])]
-        reward, reason = self.world.advance(as_action(action, self.world))
+        reward, reason = self.world.advance(world_action(action, self.world))
         code = TerminationReason(int(reason[0]))
         if code is not TerminationReason.RUNNING:
             self.world.record(reason)

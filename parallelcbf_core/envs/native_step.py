@@ -23,7 +23,7 @@ import ctypes
 import sys
 import threading
 from collections.abc import Callable
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor
@@ -135,28 +135,6 @@ def _threads(n: int) -> int:
 Empty = Callable[..., Tensor]
 
 
-def _storage_uses(t: Tensor) -> int:
-    return int(torch._C._storage_Use_Count(t.untyped_storage()._cdata))
-
-
-def _references(held: list[Tensor], i: int) -> tuple[int, int, int]:
-    """(Python references, tensor uses, storage uses) of ``held[i]`` as seen from here."""
-    uses: int = held[i]._use_count()  # type: ignore[attr-defined]  # (torch's, untyped)
-    return sys.getrefcount(held[i]), uses, _storage_uses(held[i])
-
-
-def _baseline() -> tuple[int, int, int] | None:
-    """What ``_references`` says of a tensor nothing else holds; None where this torch has no
-    way to tell (then nothing is recycled)."""
-    try:
-        return _references([torch.empty(1)], 0)
-    except (AttributeError, RuntimeError, TypeError):  # pragma: no cover (another torch)
-        return None
-
-
-_UNHELD = _baseline()
-
-
 class Recycler:
     """Output tensors of the kernel, reused once nothing but the recycler holds them.
 
@@ -169,29 +147,68 @@ class Recycler:
     storage object or array export holds it any more, and a fresh one otherwise; its contents
     are overwritten by the kernel, its version counter bumped. ``depth`` tensors are kept per
     shape and dtype (a step's outputs are still held during the next one: the caller's
-    variables, the wrapper's last observation, the world's last flags).
+    variables, the wrapper's last observation, the world's last flags). Each kept tensor keeps
+    its storage object beside it, so the check is three integer reads (~0.2 us).
     """
 
     def __init__(self, depth: int = 4):
         self.depth = depth
-        self._held: dict[tuple[tuple[int, ...], torch.dtype], list[Tensor]] = {}
+        #: per (shape, dtype): [tensor, its storage object, the storage's handle]
+        self._held: dict[tuple[tuple[int, ...], torch.dtype], list[list[Any]]] = {}
 
     def empty(self, *shape: int, dtype: torch.dtype = torch.float32) -> Tensor:
         key = (shape, dtype)
-        held = self._held.setdefault(key, [])
-        if _UNHELD is not None:
-            for i in range(len(held)):
+        held = self._held.get(key)
+        if held is None:
+            held = self._held[key] = []
+        if _KEPT is not None:
+            refs, uses, storage_refs, storage_uses = _KEPT
+            for entry in held:
                 # the Python references first: they rule out a held tensor cheaply
-                if sys.getrefcount(held[i]) == _UNHELD[0] and _references(held, i) == _UNHELD:
-                    tensor = held[i]
-                    torch.autograd.graph.increment_version(tensor)
-                    return tensor
+                tensor = entry[0]
+                if (sys.getrefcount(tensor) == refs and tensor._use_count() == uses
+                        and sys.getrefcount(entry[1]) == storage_refs
+                        and _storage_use_count(entry[2]) == storage_uses):
+                    _increment_version(tensor)
+                    return tensor  # type: ignore[no-any-return]
         tensor = torch.empty(shape, dtype=dtype)
-        if _UNHELD is not None:
+        if _KEPT is not None:
             if len(held) >= self.depth:
                 held.pop(0)
-            held.append(tensor)
+            storage = tensor.untyped_storage()
+            held.append([tensor, storage, storage._cdata])
         return tensor
+
+
+def _kept_baseline() -> tuple[int, int, int, int] | None:
+    """What ``Recycler.empty`` reads of a kept tensor that nothing else holds (its Python
+    references, its uses, its storage object's Python references, the storage's uses); None
+    where this torch has no way to tell (then nothing is recycled)."""
+    try:
+        tensor = torch.empty(1)
+        storage = tensor.untyped_storage()
+        entry = [tensor, storage, storage._cdata]
+        del tensor, storage
+        held: list[list[Any]] = [entry]
+        for kept in held:
+            t = kept[0]
+            found = (sys.getrefcount(t), t._use_count(), sys.getrefcount(kept[1]),
+                     _storage_use_count(kept[2]))
+            del t
+            return found
+    except (AttributeError, RuntimeError, TypeError):  # pragma: no cover (another torch)
+        return None
+    return None  # pragma: no cover
+
+
+def _no_storage_count(cdata: int) -> int:  # pragma: no cover (another torch)
+    raise AttributeError("this torch cannot count a storage's uses")
+
+
+_storage_use_count: Callable[[int], int] = getattr(torch._C, "_storage_Use_Count",
+                                                   _no_storage_count)
+_increment_version = torch.autograd.graph.increment_version
+_KEPT = _kept_baseline()
 
 
 def _ptr(t: Tensor | None) -> int | None:
@@ -199,15 +216,19 @@ def _ptr(t: Tensor | None) -> int | None:
 
 
 class Step(NamedTuple):
-    """``physics``'s answer: ``physics_step``'s outputs, the envs per ``TerminationReason``
-    code, and the extras asked for (else None): the observation of the next state, the
-    gymnasium flags (done, terminated, truncated) and the ended envs, ascending (int64)."""
+    """``physics``'s answer: ``physics_step``'s outputs (``h_hard_min`` None unless asked
+    for), the envs per ``TerminationReason`` code, and the extras asked for (else None): the
+    observation of the next state, the gymnasium flags (done, terminated, truncated) and the
+    ended envs, ascending (int64); ``kept`` and ``kept_h_min``: the envs not ``idle`` and
+    the smallest ``h_hard`` among them (``amin``'s: NaN wins; +inf where none is kept)."""
 
     outputs: Tensors
     counts: list[int]
     obs: Tensor | None
     flags: tuple[Tensor, Tensor, Tensor, Tensor] | None
     obs_copy: Tensor | None = None
+    kept: int = 0
+    kept_h_min: float = float("inf")
 
 
 def physics(position: Tensor, velocity: Tensor, goal: Tensor, obstacle_position: Tensor,
@@ -215,12 +236,15 @@ def physics(position: Tensor, velocity: Tensor, goal: Tensor, obstacle_position:
             t: Tensor, action: Tensor, arena_low: Tensor, arena_high: Tensor,
             robot_radius: float, dt: float, accel_limit: float, max_steps: int,
             goal_radius: float, empty: Empty | None = None, observe: bool = False,
-            flags: bool = False, observe_twice: bool = False) -> Step:
-    """``toy2d.physics_step`` in the kernel (same arguments, the module's constants passed in),
-    its output tensors from ``empty`` (a ``Recycler``'s; default ``torch.empty``); with
-    ``observe``, also ``toy2d.observe`` of the next state (true obstacles; with
-    ``observe_twice`` into a second tensor too), with ``flags`` the flags of the reasons, in
-    the same pass."""
+            flags: bool = False, observe_twice: bool = False, idle: Tensor | None = None,
+            h_min: bool = True) -> Step:
+    """``toy2d.physics_step`` in the kernel (same arguments, the module's constants passed in;
+    a non-finite action entry counts as 0, as ``batched.as_action`` makes it), its output
+    tensors from ``empty`` (a ``Recycler``'s; default ``torch.empty``); with ``observe``,
+    also ``toy2d.observe`` of the next state (true obstacles; with ``observe_twice`` into a
+    second tensor too), with ``flags`` the flags of the reasons, in the same pass, and always
+    the smallest ``h_hard`` of the envs not ``idle`` ((N,) bool; ``h_min=False``: without
+    the (N,) tensor of every env's)."""
     lib = native._loaded()
     mode = norm_mode()
     assert mode is not None
@@ -232,26 +256,33 @@ def physics(position: Tensor, velocity: Tensor, goal: Tensor, obstacle_position:
     empty = empty or torch.empty
     outputs = (empty(n, d), empty(n, d), empty(n, m, d), empty(n, m, d),
                empty(n, dtype=torch.int32), empty(n), empty(n, dtype=torch.long),
-               empty(n, dtype=torch.bool), empty(n, dtype=torch.bool), empty(n))
+               empty(n, dtype=torch.bool), empty(n, dtype=torch.bool),
+               empty(n) if h_min else None)
     width = 3 * d + (2 * d + 2) * m
     obs = empty(n, width) if observe else None
     obs_copy = empty(n, width) if observe and observe_twice else None
     flag_tensors = ((empty(n, dtype=torch.bool), empty(n, dtype=torch.bool),
                      empty(n, dtype=torch.bool), torch.empty(n, dtype=torch.long))
                     if flags else None)
+    idle_mask = None if idle is None else idle.contiguous()
     threads = _threads(n)
     counts = (ctypes.c_int64 * (5 * threads))()
+    summary = (ctypes.c_double * 2)()
     ended = int(lib.toy2d_physics_f32(
         0, n, threads, m, d, mode, *(x.data_ptr() for x in inputs), robot_radius, dt,
-        0.5 * dt * dt, accel_limit, max_steps, goal_radius, *(x.data_ptr() for x in outputs),
-        counts, _ptr(obs), _ptr(obs_copy), *((None,) * 4 if flag_tensors is None else
-                             (x.data_ptr() for x in flag_tensors))))
+        0.5 * dt * dt, accel_limit, max_steps, goal_radius,
+        *(_ptr(x) for x in outputs), counts, _ptr(obs), _ptr(obs_copy),
+        *((None,) * 4 if flag_tensors is None else (x.data_ptr() for x in flag_tensors)),
+        _ptr(idle_mask), summary))
     if ended < 0:
         raise ValueError(f"the env kernel cannot step M = {m} obstacles in D = {d}")
     if flag_tensors is not None:
         done, terminated, truncated, ended_envs = flag_tensors
         flag_tensors = (done, terminated, truncated, ended_envs[:ended])
-    return Step(outputs, [sum(counts[c::5]) for c in range(5)], obs, flag_tensors, obs_copy)
+    per_code = ([sum(counts[c::5]) for c in range(5)] if threads > 1 else
+                [counts[0], counts[1], counts[2], counts[3], counts[4]])
+    return Step(outputs, per_code, obs, flag_tensors, obs_copy,  # type: ignore[arg-type]
+                int(summary[0]), summary[1])
 
 
 def observe(position: Tensor, velocity: Tensor, goal: Tensor, obstacle_position: Tensor,
@@ -321,6 +352,34 @@ def place_layouts(rows: Tensor, scene_ids: Tensor, draws: SpawnDraws, consts: La
         n, m, d, ctypes.byref(consts), inputs[0].data_ptr(), inputs[1].data_ptr(), *draw_ptrs,
         *(x.data_ptr() for x in state), *derived_ptrs, low.data_ptr(), high.data_ptr(),
         scene_id.data_ptr(), t.data_ptr()))
+    if status < 0:
+        raise ValueError(f"the env kernel cannot lay out M = {m} obstacles in D = {d}")
+    return status
+
+
+def spawn(rows: Tensor, scene_ids: Tensor | None, scene: int, stream: CounterStream,
+          consts: LayoutConsts, state: Tensors, derived: Tensors | None, arena_low: Tensor,
+          arena_high: Tensor, scene_id: Tensor, t: Tensor) -> int:
+    """``place_layouts`` of ``scenes.draw_spawns(len(rows), ..., uniforms=stream.uniforms)``
+    in one call: the kernel makes each draw of the stream where the layout uses it (the same
+    numbers, at the same positions of the stream) and advances ``stream`` by the spawn's
+    draws (``scenes.spawn_draw_count``). ``scene_ids`` (int64, one per row), or None: every
+    row's scene is ``scene``. Arguments and answer otherwise ``place_layouts``'s."""
+    lib = native._loaded()
+    n = int(rows.numel())
+    m, d = state[3].shape[1], state[3].shape[2]
+    for x in (*state, *(derived or ()), scene_id, t):
+        if not x.is_contiguous():
+            raise ValueError("spawn writes into contiguous tensors only")
+    index = rows if rows.dtype == torch.long and rows.is_contiguous() else \
+        rows.to(torch.long).contiguous()
+    ids = None if scene_ids is None else scene_ids.to(torch.long).contiguous()
+    counter = stream.take(int(lib.toy2d_spawn_draws(n, m, d)))
+    derived_ptrs = [None, None, None] if derived is None else [x.data_ptr() for x in derived]
+    status = int(lib.toy2d_spawn_f32(
+        n, m, d, ctypes.byref(consts), stream.key, counter, index.data_ptr(), _ptr(ids), scene,
+        *(x.data_ptr() for x in state), *derived_ptrs, arena_low.data_ptr(),
+        arena_high.data_ptr(), scene_id.data_ptr(), t.data_ptr()))
     if status < 0:
         raise ValueError(f"the env kernel cannot lay out M = {m} obstacles in D = {d}")
     return status

@@ -32,6 +32,9 @@ SCENE_IDS: dict[str, int] = {name: i for i, name in enumerate(SCENES)}
 _CANDIDATES = 16
 #: candidates per slot checked first (``_place``)
 _HEAD = 4
+#: points of the cube per moving slot, the first inside the unit ball its heading, where a
+#: spawn draws from a ``CounterStream`` (``_ball_heading``)
+HEADING_TRIES = 16
 
 
 def _pair(value: Any) -> Any:
@@ -139,7 +142,7 @@ class SpawnDraws(NamedTuple):
 
     uniform: Tensor  # start (n, D), goal (n, C, D), along (n, 1), offset (n, 1),
     #                  static radius (n, M), moving radius (n, M), candidates (n, M, C, D)
-    heading: Tensor  # (n, M, D) standard normal
+    heading: Tensor  # (n, M, D): standard normal (generator), in the unit ball (stream)
     speed: Tensor  # (n, M, 1) uniform
     multi_count: Tensor  # (n, 1) int64 in [3, M]
     moving_count: Tensor  # (n, 1) int64 in [1, 3]
@@ -157,6 +160,43 @@ class SpawnDraws(NamedTuple):
 def _uniform_shapes(n: int, cfg: SceneConfig) -> tuple[tuple[int, ...], ...]:
     d, m = cfg.dim, cfg.max_obstacles
     return ((n, d), (n, _CANDIDATES, d), (n, 1), (n, 1), (n, m), (n, m), (n, m, _CANDIDATES, d))
+
+
+def _stream_shapes(n: int, cfg: SceneConfig) -> tuple[tuple[int, ...], ...]:
+    """The fields of a spawn's draws from a ``CounterStream``, in stream order: the seven
+    uniform fields, then the heading candidates (n, M, HEADING_TRIES, D), the speeds
+    (n, M, 1) and one draw for each of the three counts (n, 1)."""
+    d, m = cfg.dim, cfg.max_obstacles
+    return (*_uniform_shapes(n, cfg), (n, m, HEADING_TRIES, d), (n, m, 1), (n, 1), (n, 1),
+            (n, 1))
+
+
+def spawn_draw_count(n: int, cfg: SceneConfig) -> int:
+    """How many draws a spawn of n envs takes from a ``CounterStream`` (the Toy2D env's C
+    kernel takes as many: ``toy2d_spawn_draws``)."""
+    return sum(math.prod(shape) for shape in _stream_shapes(n, cfg))
+
+
+def _ball_heading(u: Tensor) -> Tensor:
+    """(n, M, D) headings from (n, M, HEADING_TRIES, D) uniform draws: per slot the first
+    point ``2 u - 1`` of the cube inside the unit ball and not at its centre (else the first
+    point), a uniform direction once normalised (as a normal draw's is), in float
+    arithmetic that the C kernel repeats exactly (about 1 slot in 10^10 in 2-D, 10^5 in 3-D
+    keeps its first point)."""
+    points = 2.0 * u - 1.0
+    r2 = points[..., 0] * points[..., 0]
+    for i in range(1, points.shape[-1]):
+        r2 = r2 + points[..., i] * points[..., i]
+    first = _first_true((r2 <= 1.0) & (r2 > 0.0))
+    index = first[..., None, None].expand(-1, -1, 1, points.shape[-1])
+    return torch.gather(points, 2, index).squeeze(2)
+
+
+def _counts(u: Tensor, low: int, span: int) -> Tensor:
+    """Counts uniform in [low, low + span) from draws u (multiples of 2^-24, their 24 bits
+    exact in int64): ``low + (bits * span) >> 24``."""
+    bits = (u * 2.0**24).to(torch.int64)
+    return low + ((bits * span) >> 24)
 
 
 _MASK64 = (1 << 64) - 1
@@ -233,16 +273,27 @@ def draw_spawns(n: int, cfg: SceneConfig, generator: torch.Generator, dtype: tor
                 device: torch.device, uniforms: Callable[[int], Tensor] | None = None
                 ) -> SpawnDraws:
     """The random draws ``sample_layouts`` makes for n envs (the same calls of the generator,
-    in the same order, whatever the scenes). ``uniforms``: where the seven uniform draws come
-    from, a function of their total count returning them flat (a ``CounterStream``'s, as the
-    Toy2D env draws them); default the generator."""
+    in the same order, whatever the scenes). ``uniforms``: where the draws come from instead,
+    a function of a count returning that many uniform draws flat (a ``CounterStream``'s, as
+    the Toy2D env draws them): then every draw is one of them (``_stream_shapes``: the
+    headings from points in the unit ball, ``_ball_heading``, and the counts from their
+    bits, ``_counts``), and the generator is not used."""
     d, m = cfg.dim, cfg.max_obstacles
     shapes = _uniform_shapes(n, cfg)
     if uniforms is not None:
-        flat = uniforms(sum(math.prod(shape) for shape in shapes))
+        stream_shapes = _stream_shapes(n, cfg)
+        sizes = [math.prod(shape) for shape in stream_shapes]
+        flat = uniforms(sum(sizes))
         if flat.dtype != dtype or flat.device != torch.device(device):
             flat = flat.to(device=device, dtype=dtype)
-    elif generator.device.type == "cpu":
+        fields = [part.view(shape) for part, shape in
+                  zip(torch.split(flat, sizes), stream_shapes, strict=True)]
+        seven = sum(sizes[:7])
+        heading_u, speed, multi_u, moving_u, static_u = fields[7:]
+        return SpawnDraws(flat[:seven], _ball_heading(heading_u), speed,
+                          _counts(multi_u, 3, m - 2), _counts(moving_u, 1, 3),
+                          _counts(static_u, 0, 3))
+    if generator.device.type == "cpu":
         # Torch's CPU generator fills a float tensor element by element, one draw each, so
         # consecutive rand calls are one call of their total size: the same numbers, six
         # calls fewer (a respawn of a few envs is mostly fixed costs)

@@ -324,20 +324,32 @@ class Toy2DWorld:
             return
         if self._fused is not None:  # the kernel writes behind the version counters
             self._fused = self._fused._replace(obs=None)
-        ids = (sample_scene_ids(self.weights, count, self.generator) if self._only_scene is None
-               else torch.full((count,), self._only_scene, dtype=torch.long, device=self.device))
+        # the kernel draws from the stream itself (``native_step.spawn``); the scenes' ids are
+        # made only where they are needed
+        in_kernel = self.native and self._spawn_uniforms is not None
+        ids: Tensor | None = None
+        if self._only_scene is None:
+            ids = sample_scene_ids(self.weights, count, self.generator)
+        elif not in_kernel:
+            ids = torch.full((count,), self._only_scene, dtype=torch.long, device=self.device)
         if not self.native:  # the kernel writes the ids (and zeroes t) with the layouts
+            assert ids is not None
             self.scene_id[idx] = ids
         pending = idx
         for _ in range(SPAWN_TRIES):
             scene_ids = ids if pending is idx else self.scene_id[pending]
-            draws = draw_spawns(int(pending.numel()), self.config, self.generator, self.dtype,
-                                self.device, uniforms=self._spawn_uniforms)
-            if self.native:
-                if self._place_native(pending, scene_ids, draws) == 0:
+            if in_kernel:
+                if self._spawn_native(pending, scene_ids) == 0:
                     break  # nothing to certify
             else:
-                self._place(pending, layouts_from_draws(scene_ids, self.config, draws))
+                assert scene_ids is not None  # made where the kernel does not draw
+                draws = draw_spawns(int(pending.numel()), self.config, self.generator,
+                                    self.dtype, self.device, uniforms=self._spawn_uniforms)
+                if self.native:
+                    if self._place_native(pending, scene_ids, draws) == 0:
+                        break  # nothing to certify
+                else:
+                    self._place(pending, layouts_from_draws(scene_ids, self.config, draws))
             pending = pending[~self._spawn_certified(pending)]
             if pending.numel() == 0:
                 break
@@ -356,6 +368,24 @@ class Toy2DWorld:
         if self.native:
             return native_step.uniforms(self.spawn_stream, count)
         return self.spawn_stream.uniforms(count, self.device, self.dtype)
+
+    def _spawn_native(self, idx: Tensor, scene_ids: Tensor | None) -> int:
+        """New spawns in the envs ``idx`` drawn from ``spawn_stream`` and laid out in the C
+        kernel (``native_step.spawn``: the draws of ``_spawn_uniforms``, never held; scene
+        ``_only_scene`` where ``scene_ids`` is None), in place as ``_place_native``; returns
+        how many have moving obstacles to certify."""
+        cached = self._derived_fresh()
+        state = (self.position, self.velocity, self.goal, self.obstacle_position,
+                 self.obstacle_velocity, self.obstacle_radius, self.obstacle_mask)
+        assert self._layout_consts is not None
+        moving = native_step.spawn(idx, scene_ids, -1 if self._only_scene is None
+                                   else self._only_scene, self.spawn_stream,
+                                   self._layout_consts, state,
+                                   self._derived if cached else None, self.arena_low,
+                                   self.arena_high, self.scene_id, self.t)
+        self._derived_of = (self.obstacle_radius, self.obstacle_mask, self._versions()) \
+            if cached else None
+        return moving
 
     def _place_native(self, idx: Tensor, scene_ids: Tensor, draws: Any) -> int:
         """``_place`` of the layouts of ``draws`` in the C kernel (in place, the kept derived
@@ -428,7 +458,8 @@ class Toy2DWorld:
             step = native_step.physics(*state, DT, ACCEL_LIMIT, MAX_STEPS, GOAL_RADIUS,
                                        empty=self._recycler.empty,
                                        observe=not self.perception.active, flags=True,
-                                       observe_twice=self.observation_copies)
+                                       observe_twice=self.observation_copies, idle=idle,
+                                       h_min=False)
             outputs = step.outputs
         else:
             outputs = self._physics(*state)
@@ -443,13 +474,23 @@ class Toy2DWorld:
                            step.obs_copy)
         self._fused = fused
         self.last_violations = ConstraintViolations(collision=collision, out_of_arena=out)
-        kept = h_min if idle is None else h_min[~idle]
-        if kept.numel():
-            self.h_hard_min = min(self.h_hard_min, float(kept.amin()))
+        if self._native_step:  # the kernel's amin of the kept envs' h_hard
+            if step.kept:
+                self.h_hard_min = min(self.h_hard_min, step.kept_h_min)
+        else:
+            kept = h_min if idle is None else h_min[~idle]
+            if kept.numel():
+                self.h_hard_min = min(self.h_hard_min, float(kept.amin()))
         if self.perception.active:
             self.perception.observe(self.obstacle_position, self.obstacle_velocity,
                                     self.obstacle_mask)
         return reward, reason
+
+    @property
+    def zeroes_nonfinite_actions(self) -> bool:
+        """Whether ``advance`` itself counts a non-finite action entry as 0 (the C kernel
+        does), so that ``batched.as_action`` need not (``finite=False``)."""
+        return self._native_step
 
     def record(self, reason: Tensor) -> None:
         """Add finished episodes to the running counts."""

@@ -222,7 +222,7 @@ def _declare(lib: ctypes.CDLL) -> None:
     physics = lib.toy2d_physics_f32
     physics.restype = i64
     physics.argtypes = [i64, i64, i32, i32, i32, i32, *([ptr] * 11), f64, f64, f64, f64, i32,
-                        f64, *([ptr] * 17)]
+                        f64, *([ptr] * 19)]
     observe = lib.toy2d_observe_f32
     observe.restype = i64
     observe.argtypes = [i64, i64, i32, i32, i32, *([ptr] * 9), f64, ptr]
@@ -232,6 +232,13 @@ def _declare(lib: ctypes.CDLL) -> None:
     layouts = lib.toy2d_layouts_f32
     layouts.restype = i64
     layouts.argtypes = [i64, i32, i32, *([ptr] * 29)]
+    spawn = lib.toy2d_spawn_f32
+    spawn.restype = i64
+    spawn.argtypes = [i64, i32, i32, ptr, ctypes.c_uint64, ctypes.c_uint64, ptr, ptr, i64,
+                      *([ptr] * 14)]
+    draws = lib.toy2d_spawn_draws
+    draws.restype = i64
+    draws.argtypes = [i64, i32, i32]
 
 
 def library() -> ctypes.CDLL | None:

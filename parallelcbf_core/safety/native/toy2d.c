@@ -89,6 +89,9 @@ typedef struct {
     uint8_t *done, *terminated, *truncated;
     int64_t *ended;
     int64_t ended_count;
+    const uint8_t *idle; /* envs left out of the running minimum of h_hard (or NULL: none) */
+    int64_t kept;        /* the envs not idle, and their smallest h_hard (amin: NaN wins) */
+    float h_min;
 } StepExtras;
 
 /* observe() of one env from its (next) state; o points at its row. */
@@ -129,12 +132,15 @@ static inline INLINE void physics_range(int64_t start, int64_t end, int d, int m
                           float *h_min_out, int64_t *counts, StepExtras *x) {
     int64_t tally[5] = {0, 0, 0, 0, 0};
     const int64_t width = 3 * d + (2 * d + 2) * m;
-    int64_t ended = 0;
+    int64_t ended = 0, kept = 0;
+    float kept_min = INFINITY;
+    const uint8_t *idle = x->idle;
     for (int64_t k = start; k < end; k++) {
         const float *p = position + k * d, *v = velocity + k * d, *g = goal + k * d;
         float a[T2D_MAX_DIM], diff[T2D_MAX_DIM], np_[T2D_MAX_DIM];
         for (int i = 0; i < d; i++) {
-            a[i] = clamp_f(action[k * d + i], -accel_limit, accel_limit);
+            const float u = action[k * d + i]; /* as_action's nan_to_num: non-finite -> 0 */
+            a[i] = clamp_f(isfinite(u) ? u : 0.0f, -accel_limit, accel_limit);
             diff[i] = g[i] - p[i];
         }
         float dist_before = norm(diff, d, fused);
@@ -184,7 +190,11 @@ static inline INLINE void physics_range(int64_t start, int64_t end, int d, int m
         tally[code]++;
         collision_out[k] = collision;
         out_out[k] = out;
-        h_min_out[k] = h_min;
+        if (h_min_out) h_min_out[k] = h_min;
+        if (!idle || !idle[k]) {
+            kept++;
+            kept_min = min_nan(kept_min, h_min);
+        }
         reward[k] = ((dist_before - dist) + (success ? 1.0f : 0.0f)) -
                     ((collision | out) ? 1.0f : 0.0f);
         if (x->obs) {
@@ -203,6 +213,8 @@ static inline INLINE void physics_range(int64_t start, int64_t end, int d, int m
     }
     for (int c = 0; c < 5; c++) counts[c] = tally[c];
     x->ended_count = ended;
+    x->kept = kept;
+    x->h_min = kept_min;
 }
 
 #define PHYSICS_ARGS \
@@ -251,8 +263,8 @@ int64_t toy2d_physics_f32(int64_t start, int64_t end, int threads, int m, int d,
                           float *opos_out, float *ovel_out, int32_t *t_out, float *reward,
                           int64_t *reason, uint8_t *collision_out, uint8_t *out_out,
                           float *h_min_out, int64_t *counts, float *obs, float *obs_copy,
-                          uint8_t *done,
-                          uint8_t *terminated, uint8_t *truncated, int64_t *ended) {
+                          uint8_t *done, uint8_t *terminated, uint8_t *truncated,
+                          int64_t *ended, const uint8_t *idle, double *h_summary) {
     if (d < 2 || d > T2D_MAX_DIM || m < 0 || m > T2D_MAX_SLOTS) return -1;
     if (done && (!terminated || !truncated || !ended)) return -1;
     const int team_max = threads > 1 ? threads : 1;
@@ -270,7 +282,8 @@ int64_t toy2d_physics_f32(int64_t start, int64_t end, int threads, int m, int d,
     int64_t bounds[T2D_MAX_TEAM + 1];
     int team = 1;
     for (int q = 0; q < T2D_MAX_TEAM; q++)
-        extras[q] = (StepExtras){obs, obs_copy, done, terminated, truncated, ended, 0};
+        extras[q] = (StepExtras){obs, obs_copy, done, terminated, truncated, ended, 0, idle, 0,
+                                 INFINITY};
     bounds[0] = start;
     bounds[1] = end;
 #ifdef _OPENMP
@@ -292,12 +305,19 @@ int64_t toy2d_physics_f32(int64_t start, int64_t end, int threads, int m, int d,
         CALL_RANGE(start, end, counts, &extras[0]);
     }
 #undef CALL_RANGE
-    int64_t total_ended = 0;
+    int64_t total_ended = 0, kept = 0;
+    float h_min = INFINITY;
     for (int q = 0; q < team; q++) { /* each thread wrote its ended envs from its lo on */
+        kept += extras[q].kept;
+        h_min = min_nan(h_min, extras[q].h_min);
         if (ended && total_ended != bounds[q] - start)
             memmove(ended + start + total_ended, ended + bounds[q],
                     sizeof(int64_t) * extras[q].ended_count);
         total_ended += extras[q].ended_count;
+    }
+    if (h_summary) { /* (envs kept, their amin of h_hard) */
+        h_summary[0] = (double)kept;
+        h_summary[1] = (double)h_min;
     }
     return total_ended;
 }
@@ -399,57 +419,123 @@ static inline float sq_dist(const float *a, const float *b, int d) {
     return total;
 }
 
+/* Where a layout's draws come from (``Draws``): the tensors torch drew (``arrays``), or the
+ * world's counter stream itself (``key``, ``counter``), each draw made where it is used, at
+ * its flat position in the stream (``scenes.draw_spawns`` with ``uniforms``, whose order is:
+ * the seven uniform fields of ``SpawnDraws``, then per slot T2D_HEADING_TRIES heading
+ * candidates of d draws, the speeds (n, M), and one draw for each of the three counts). A
+ * ``single`` spawn uses 40 of its ~440 draws, so it makes only those. */
+#define T2D_HEADING_TRIES 16
+enum { F_START, F_GOAL, F_ALONG, F_OFFSET, F_STATIC_R, F_MOVING_R, F_CANDS, F_HEADING, F_SPEED,
+       F_MULTI, F_MOVING, F_STATIC, F_FIELDS };
+
+typedef struct {
+    int stream;
+    /* arrays: the seven uniform fields and the speeds (n, M) by field, the headings
+     * (n, M, D) and the counts */
+    const float *u[F_FIELDS];
+    const float *heading;
+    const int64_t *count[3];
+    /* stream: the key, the counter the call's draws start at, each field's offset */
+    uint64_t key, counter;
+    uint64_t offset[F_FIELDS + 1];
+} Draws;
+
+static inline float stream_uniform(const Draws *s, int field, int64_t i) {
+    const uint64_t z = t2d_mix64(s->key + 0x9E3779B97F4A7C15ULL *
+                                              (s->counter + s->offset[field] + (uint64_t)i + 1u));
+    return (float)(z >> 40) * 0x1p-24f;
+}
+
+static inline float draw_u(const Draws *s, int field, int64_t i) {
+    return s->stream ? stream_uniform(s, field, i) : s->u[field][i];
+}
+
+/* A count in [low, low + span): torch's randint in the arrays; from a stream draw u (24 bits),
+ * low + (bits(u) * span) >> 24 (``scenes._counts``). */
+static inline int64_t draw_count(const Draws *s, int which, int64_t q, int64_t low,
+                                 int64_t span) {
+    if (!s->stream) return s->count[which][q];
+    const int64_t bits = (int64_t)(stream_uniform(s, F_MULTI + which, q) * 0x1p24f);
+    return low + ((bits * span) >> 24);
+}
+
+/* The heading of slot s (flat q * M + j): torch's normal draw in the arrays; from the stream,
+ * the first of T2D_HEADING_TRIES points 2u - 1 of the cube inside the unit ball (not at its
+ * centre), else the first (``scenes._ball_heading``): a uniform direction. */
+static inline void draw_heading(const Draws *s, int64_t slot, int d, float *h) {
+    if (!s->stream) {
+        for (int i = 0; i < d; i++) h[i] = s->heading[slot * d + i];
+        return;
+    }
+    int pick = -1;
+    for (int q = 0; q < T2D_HEADING_TRIES && pick < 0; q++) {
+        float r2 = 0.0f;
+        for (int i = 0; i < d; i++) {
+            h[i] = 2.0f * stream_uniform(s, F_HEADING, (slot * T2D_HEADING_TRIES + q) * d + i)
+                   - 1.0f;
+            r2 = i == 0 ? h[0] * h[0] : r2 + h[i] * h[i];
+        }
+        if ((r2 <= 1.0f) & (r2 > 0.0f)) pick = q;
+    }
+    if (pick < 0)
+        for (int i = 0; i < d; i++)
+            h[i] = 2.0f * stream_uniform(s, F_HEADING, slot * T2D_HEADING_TRIES * d + i) - 1.0f;
+}
+
 /* scenes._place for one slot: the first of the 16 candidates clear of start and goal (the
  * first candidate when none is); returns whether one is, its position in pos. */
-static int place_slot(const float *raw, float radius, const float *start, const float *goal,
-                      int d, float start_gap, const LayoutConsts *c, float *pos) {
+static int place_slot(const Draws *src, int64_t slot, float radius, const float *start,
+                      const float *goal, int d, float start_gap, const LayoutConsts *c,
+                      float *pos) {
     const float clear_r = radius + c->robot_radius;
     const float start_r = clear_r + start_gap, goal_r = clear_r + c->clearance;
     const float start_sq = start_r * start_r, goal_sq = goal_r * goal_r;
+    const int64_t base = slot * T2D_CANDIDATES * d;
     int first = -1;
     for (int q = 0; q < T2D_CANDIDATES && first < 0; q++) {
         float cand[T2D_MAX_DIM];
-        for (int i = 0; i < d; i++) cand[i] = raw[q * d + i] * c->arena2 - c->arena;
+        for (int i = 0; i < d; i++)
+            cand[i] = draw_u(src, F_CANDS, base + q * d + i) * c->arena2 - c->arena;
         const float to_start = sq_dist(cand, start, d), to_goal = sq_dist(cand, goal, d);
         if ((to_goal >= goal_sq) & (to_start >= start_sq)) first = q;
     }
     const int q = first < 0 ? 0 : first;
-    for (int i = 0; i < d; i++) pos[i] = raw[q * d + i] * c->arena2 - c->arena;
+    for (int i = 0; i < d; i++)
+        pos[i] = draw_u(src, F_CANDS, base + q * d + i) * c->arena2 - c->arena;
     return first >= 0;
 }
 
-/* sample_layouts after its draws (the u_* and raw tensors, as drawn there), for n respawned
- * envs, written in place (``Toy2DWorld._place``) into row rows[q] of the world's (N, ...)
- * tensors, with the derived clearance radii and reflection boxes when clearance is not NULL,
- * and the scene id and a zero step count (scene_out, t_out).
- * Scene ids: 0 open, 1 single, 2 multi, 3 dynamic, 4 dynamic_fast. Returns how many of the
- * rows have a moving obstacle outside dynamic_fast (the spawns the backup certificate
- * checks), or -1 for dimensions it does not hold. */
-int64_t toy2d_layouts_f32(
+/* sample_layouts after its draws (src), for n respawned envs, written in place
+ * (``Toy2DWorld._place``) into row rows[q] of the world's (N, ...) tensors, with the derived
+ * clearance radii and reflection boxes when clearance is not NULL, and the scene id and a
+ * zero step count (scene_out, t_out); the scene of env q is scene_ids[q], or scene where
+ * scene_ids is NULL. Scene ids: 0 open, 1 single, 2 multi, 3 dynamic, 4 dynamic_fast.
+ * Returns how many of the rows have a moving obstacle outside dynamic_fast (the spawns the
+ * backup certificate checks). */
+static int64_t layouts(
     int64_t n, int m, int d, const LayoutConsts *c, const int64_t *rows,
-    const int64_t *scene_ids, const float *u_start, const float *u_goal, const float *u_along,
-    const float *u_offset, const float *u_static_r, const float *u_moving_r,
-    const float *raw_cands, const float *heading_raw, const float *u_speed,
-    const int64_t *multi_count, const int64_t *moving_count, const int64_t *static_count,
-    float *position, float *velocity, float *goal_out, float *opos, float *ovel, float *orad,
-    uint8_t *omask, float *clearance, float *box_low, float *box_high, const float *arena_low,
+    const int64_t *scene_ids, int64_t scene, const Draws *src, float *position,
+    float *velocity, float *goal_out, float *opos, float *ovel, float *orad, uint8_t *omask,
+    float *clearance, float *box_low, float *box_high, const float *arena_low,
     const float *arena_high, int64_t *scene_out, int32_t *t_out) {
-    if (d < 2 || d > T2D_MAX_DIM || m < 1 || m > T2D_MAX_SLOTS) return -1;
     const int fused = c->fused;
     int64_t moving_rows = 0;
     for (int64_t q = 0; q < n; q++) {
-        const int64_t k = rows[q], sid = scene_ids[q];
+        const int64_t k = rows[q], sid = scene_ids ? scene_ids[q] : scene;
         const int single = sid == 1, multi = sid == 2, fast = sid == 4, dyn = sid == 3 || fast;
         float start[T2D_MAX_DIM], goal[T2D_MAX_DIM];
-        for (int i = 0; i < d; i++) start[i] = c->spawn_low + c->spawn_span * u_start[q * d + i];
+        for (int i = 0; i < d; i++)
+            start[i] = c->spawn_low + c->spawn_span * draw_u(src, F_START, q * d + i);
         /* the goal: the first candidate far enough from the start, else the farthest */
         int pick = -1, far = 0;
         float far_sq = 0.0f;
+        float cands[T2D_CANDIDATES][T2D_MAX_DIM];
         for (int s = 0; s < T2D_CANDIDATES; s++) {
-            float cand[T2D_MAX_DIM];
             for (int i = 0; i < d; i++)
-                cand[i] = c->spawn_low + c->spawn_span * u_goal[(q * T2D_CANDIDATES + s) * d + i];
-            const float sq = sq_dist(cand, start, d);
+                cands[s][i] = c->spawn_low +
+                              c->spawn_span * draw_u(src, F_GOAL, (q * T2D_CANDIDATES + s) * d + i);
+            const float sq = sq_dist(cands[s], start, d);
             if (pick < 0 && sq >= c->min_goal_sq) pick = s;
             if (s == 0 || sq > far_sq) { /* argmax: the first largest */
                 far_sq = sq;
@@ -457,8 +543,7 @@ int64_t toy2d_layouts_f32(
             }
         }
         if (pick < 0) pick = far;
-        for (int i = 0; i < d; i++)
-            goal[i] = c->spawn_low + c->spawn_span * u_goal[(q * T2D_CANDIDATES + pick) * d + i];
+        for (int i = 0; i < d; i++) goal[i] = cands[pick][i];
         /* slot 0 of single and multi: near the start-goal line (scenes._perpendicular) */
         float line[T2D_MAX_DIM], perp[T2D_MAX_DIM], near[T2D_MAX_DIM];
         for (int i = 0; i < d; i++) line[i] = goal[i] - start[i];
@@ -471,8 +556,8 @@ int64_t toy2d_layouts_f32(
             perp[2] = line[0] * 0.0f - line[1] * 0.0f;
         }
         const float perp_len = clamp_min_f(norm(perp, d, fused), 1e-6f);
-        const float along = c->along_low + c->along_span * u_along[q];
-        const float offset = c->offset_low + c->offset_span * u_offset[q];
+        const float along = c->along_low + c->along_span * draw_u(src, F_ALONG, q);
+        const float offset = c->offset_low + c->offset_span * draw_u(src, F_OFFSET, q);
         for (int i = 0; i < d; i++)
             near[i] = (start[i] + along * line[i]) + offset * (perp[i] / perp_len);
         scene_out[k] = sid;
@@ -482,35 +567,38 @@ int64_t toy2d_layouts_f32(
             velocity[k * d + i] = 0.0f;
             goal_out[k * d + i] = goal[i];
         }
+        /* the counts, drawn for every env (the arrays hold them so), used where they apply */
+        const int64_t multi_count = multi ? draw_count(src, 0, q, 3, m - 2) : 0;
+        const int64_t moving_count = dyn ? draw_count(src, 1, q, 1, 3) : 0;
+        const int64_t static_count = dyn ? draw_count(src, 2, q, 0, 3) : 0;
         int has_moving = 0;
         for (int j = 0; j < m; j++) {
             const int64_t s = q * m + j, w = k * m + j;
-            const float static_r = c->static_low + c->static_span * u_static_r[s];
-            const float moving_r = c->moving_low + c->moving_span * u_moving_r[s];
-            const float *raw = raw_cands + s * T2D_CANDIDATES * d;
-            const int moving = dyn && j < moving_count[q];
+            const int moving = dyn && j < moving_count;
             float pos[T2D_MAX_DIM] = {0.0f, 0.0f, 0.0f}, vel[T2D_MAX_DIM] = {0.0f, 0.0f, 0.0f};
             float radius = 0.0f;
             int on = 0;
             if (j == 0 && (single || multi)) {
                 on = 1;
                 for (int i = 0; i < d; i++) pos[i] = near[i];
-                radius = static_r;
-            } else if (multi && j < multi_count[q]) {
-                on = place_slot(raw, static_r, start, goal, d, c->clearance, c, pos);
-                radius = static_r;
+                radius = c->static_low + c->static_span * draw_u(src, F_STATIC_R, s);
+            } else if (multi && j < multi_count) {
+                radius = c->static_low + c->static_span * draw_u(src, F_STATIC_R, s);
+                on = place_slot(src, s, radius, start, goal, d, c->clearance, c, pos);
             } else if (moving) {
-                on = place_slot(raw, moving_r, start, goal, d, c->moving_clearance, c, pos);
-                radius = moving_r;
-            } else if (dyn && j >= 3 && j < 3 + static_count[q]) {
-                on = place_slot(raw, static_r, start, goal, d, c->clearance, c, pos);
-                radius = static_r;
+                radius = c->moving_low + c->moving_span * draw_u(src, F_MOVING_R, s);
+                on = place_slot(src, s, radius, start, goal, d, c->moving_clearance, c, pos);
+            } else if (dyn && j >= 3 && j < 3 + static_count) {
+                radius = c->static_low + c->static_span * draw_u(src, F_STATIC_R, s);
+                on = place_slot(src, s, radius, start, goal, d, c->clearance, c, pos);
             }
             if (on && moving) {
-                const float *h = heading_raw + s * d;
+                float h[T2D_MAX_DIM];
+                draw_heading(src, s, d, h);
                 const float h_len = clamp_min_f(norm(h, d, fused), 1e-6f);
-                const float speed = fast ? c->fast_low + c->fast_span * u_speed[s]
-                                         : c->speed_low + c->speed_span * u_speed[s];
+                const float u = draw_u(src, F_SPEED, s);
+                const float speed = fast ? c->fast_low + c->fast_span * u
+                                         : c->speed_low + c->speed_span * u;
                 for (int i = 0; i < d; i++) {
                     vel[i] = (h[i] / h_len) * speed;
                     has_moving |= vel[i] != 0.0f;
@@ -537,4 +625,59 @@ int64_t toy2d_layouts_f32(
         moving_rows += has_moving && !fast;
     }
     return moving_rows;
+}
+
+/* The layouts of draws torch made (``SpawnDraws``: the seven uniform fields, the normal
+ * headings, the speeds, the counts), as ``layouts`` (-1 for dimensions it does not hold). */
+int64_t toy2d_layouts_f32(
+    int64_t n, int m, int d, const LayoutConsts *c, const int64_t *rows,
+    const int64_t *scene_ids, const float *u_start, const float *u_goal, const float *u_along,
+    const float *u_offset, const float *u_static_r, const float *u_moving_r,
+    const float *raw_cands, const float *heading_raw, const float *u_speed,
+    const int64_t *multi_count, const int64_t *moving_count, const int64_t *static_count,
+    float *position, float *velocity, float *goal_out, float *opos, float *ovel, float *orad,
+    uint8_t *omask, float *clearance, float *box_low, float *box_high, const float *arena_low,
+    const float *arena_high, int64_t *scene_out, int32_t *t_out) {
+    if (d < 2 || d > T2D_MAX_DIM || m < 1 || m > T2D_MAX_SLOTS) return -1;
+    Draws src = {0, {0}, heading_raw, {multi_count, moving_count, static_count}, 0, 0, {0}};
+    const float *fields[7] = {u_start, u_goal, u_along, u_offset, u_static_r, u_moving_r,
+                              raw_cands};
+    for (int f = 0; f < 7; f++) src.u[f] = fields[f];
+    src.u[F_SPEED] = u_speed;
+    return layouts(n, m, d, c, rows, scene_ids, 0, &src, position, velocity, goal_out, opos,
+                   ovel, orad, omask, clearance, box_low, box_high, arena_low, arena_high,
+                   scene_out, t_out);
+}
+
+/* The draws of a spawn of n envs in a stream, per env (``scenes.spawn_draw_count``). */
+static void stream_offsets(int64_t n, int m, int d, uint64_t *offset) {
+    const int64_t sizes[F_FIELDS] = {
+        n * d, n * T2D_CANDIDATES * d, n, n, n * m, n * m, n * m * T2D_CANDIDATES * d,
+        n * m * T2D_HEADING_TRIES * d, n * m, n, n, n};
+    offset[0] = 0;
+    for (int f = 0; f < F_FIELDS; f++) offset[f + 1] = offset[f] + (uint64_t)sizes[f];
+}
+
+/* The layouts of n spawns drawn from the counter stream (key, counter): ``draw_spawns`` with
+ * the stream's uniforms, then ``layouts_from_draws``, without the draws ever held. Returns
+ * as ``layouts``; the stream's draws of the call number ``stream_offsets``'s total. */
+int64_t toy2d_spawn_f32(
+    int64_t n, int m, int d, const LayoutConsts *c, uint64_t key, uint64_t counter,
+    const int64_t *rows, const int64_t *scene_ids, int64_t scene, float *position,
+    float *velocity, float *goal_out, float *opos, float *ovel, float *orad, uint8_t *omask,
+    float *clearance, float *box_low, float *box_high, const float *arena_low,
+    const float *arena_high, int64_t *scene_out, int32_t *t_out) {
+    if (d < 2 || d > T2D_MAX_DIM || m < 1 || m > T2D_MAX_SLOTS) return -1;
+    Draws src = {1, {0}, 0, {0}, key, counter, {0}};
+    stream_offsets(n, m, d, src.offset);
+    return layouts(n, m, d, c, rows, scene_ids, scene, &src, position, velocity, goal_out,
+                   opos, ovel, orad, omask, clearance, box_low, box_high, arena_low,
+                   arena_high, scene_out, t_out);
+}
+
+/* How many draws toy2d_spawn_f32 takes from the stream for n envs. */
+int64_t toy2d_spawn_draws(int64_t n, int m, int d) {
+    uint64_t offset[F_FIELDS + 1];
+    stream_offsets(n, m, d, offset);
+    return (int64_t)offset[F_FIELDS];
 }

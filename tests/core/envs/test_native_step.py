@@ -110,10 +110,22 @@ def _state(seed: int, n: int, m: int, d: int, specials: bool) -> tuple[Any, ...]
        d=st.sampled_from([2, 3]), specials=st.booleans())
 def test_physics_is_physics_step_bit_for_bit(seed: int, n: int, m: int, d: int,
                                              specials: bool) -> None:
+    """The kernel's step is ``physics_step`` of the action ``as_action`` makes (non-finite
+    entries 0, which the kernel does itself), and its running minimum of ``h_hard`` over the
+    envs not idle is ``amin``'s (NaN wins)."""
     state = _state(seed, n, m, d, specials)
-    expected = physics_step(*state)
+    action = state[8]
+    finite = torch.nan_to_num(action, nan=0.0, posinf=0.0, neginf=0.0)
+    expected = physics_step(*state[:8], finite, *state[9:])
+    idle = torch.rand(n, generator=torch.Generator().manual_seed(seed)) < 0.3
     step = native_step.physics(*state, DT, ACCEL_LIMIT, MAX_STEPS, GOAL_RADIUS, observe=True,
-                               flags=True)
+                               flags=True, idle=idle if seed % 2 else None)
+    kept = expected[9][~idle] if seed % 2 else expected[9]
+    assert step.kept == kept.numel()
+    if kept.numel():
+        assert same_bits(torch.tensor([step.kept_h_min]), kept.amin().reshape(1))
+    else:
+        assert step.kept_h_min == float("inf")
     for name, want, got in zip(("position", "velocity", "obstacle_position",
                                 "obstacle_velocity", "t", "reward", "reason", "collision",
                                 "out_of_arena", "h_hard_min"), expected, step.outputs,
@@ -213,6 +225,85 @@ def test_layouts_are_layouts_from_draws_bit_for_bit(seed: int, n: int, m: int, d
     assert moving == int((moves & (ids != scenes.SCENE_IDS["dynamic_fast"])).sum())
 
 
+@needs_kernel
+@settings(max_examples=30 * SCALE, deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 120), m=st.integers(3, 9),
+       d=st.sampled_from([2, 3]), weights=st.lists(st.integers(0, 3), min_size=5, max_size=5),
+       tight=st.booleans(), one_scene=st.booleans())
+def test_spawns_from_the_stream_are_torchs_bit_for_bit(seed: int, n: int, m: int, d: int,
+                                                       weights: list[int], tight: bool,
+                                                       one_scene: bool) -> None:
+    """``native_step.spawn`` (the kernel drawing from the counter stream where it uses a
+    draw) lays out what ``layouts_from_draws(draw_spawns(uniforms=stream.uniforms))`` does,
+    bit for bit, in every scene (one scene for all rows too), and leaves the stream where
+    the torch draws leave it."""
+    if sum(weights) == 0:
+        weights = [1, 1, 1, 1, 1]
+    extra: dict[str, Any] = ({"spawn_half_width": 1.2, "arena_half_width": 1.4,
+                              "min_goal_distance": 2.5, "static_radius": (0.3, 0.6),
+                              "clearance": 0.5} if tight else {})
+    cfg = SceneConfig(dim=d, max_obstacles=m, **extra)
+    g = torch.Generator().manual_seed(seed)
+    scene = seed % len(scenes.SCENES)
+    ids = (torch.full((n,), scene, dtype=torch.long) if one_scene else
+           scenes.sample_scene_ids(scenes.scene_weights(dict(zip(
+               scenes.SCENES, map(float, weights), strict=True))), n, g))
+    reference, kernel = CounterStream(seed), CounterStream(seed)
+    reference.counter = kernel.counter = seed * 977
+    draws = draw_spawns(n, cfg, g, torch.float32, torch.device("cpu"),
+                        uniforms=reference.uniforms)
+    want = layouts_from_draws(ids, cfg, draws)
+    total = n + 5
+    rows = torch.randperm(total, generator=g)[:n]
+    state = _world_tensors(total, cfg)
+    half = cfg.arena_half_width
+    low, high = torch.full((d,), -half), torch.full((d,), half)
+    derived = (torch.full((total, m), 9.0), torch.full((total, m, d), 9.0),
+               torch.full((total, m, d), 9.0))
+    scene_id, t = torch.full((total,), -1, dtype=torch.long), torch.full((total,), 5,
+                                                                          dtype=torch.int32)
+    consts = native_step.layout_consts(cfg, native_step.norm_mode() or 0)
+    moving = native_step.spawn(rows, None if one_scene else ids, scene, kernel, consts, state,
+                               derived, low, high, scene_id, t)
+    assert kernel.counter == reference.counter == seed * 977 + scenes.spawn_draw_count(n, cfg)
+    position, velocity, goal, obstacle_position, obstacle_velocity, radius, mask = state
+    assert same_bits(position[rows], want.start) and same_bits(goal[rows], want.goal)
+    assert same_bits(obstacle_position[rows], want.obstacle_position)
+    assert same_bits(obstacle_velocity[rows], want.obstacle_velocity)
+    assert same_bits(radius[rows], want.obstacle_radius)
+    assert torch.equal(mask[rows], want.obstacle_mask)
+    r = want.obstacle_radius.unsqueeze(-1)
+    assert same_bits(derived[1][rows], low + r) and same_bits(derived[2][rows], high - r)
+    assert torch.equal(scene_id[rows], ids) and bool((t[rows] == 0).all())
+    moves = ((want.obstacle_velocity != 0).any(-1) & want.obstacle_mask).any(1)
+    assert moving == int((moves & (ids != scenes.SCENE_IDS["dynamic_fast"])).sum())
+
+
+def test_stream_headings_and_counts_are_uniform() -> None:
+    """The stream's headings point in a uniform direction (in the plane: the angle's
+    histogram flat; in space: the mean direction near 0) and its counts cover their ranges
+    uniformly (those of the generator's ``randint``)."""
+    n = 20_000
+    for d in (2, 3):
+        cfg = SceneConfig(dim=d)
+        draws = draw_spawns(n, cfg, torch.Generator(), torch.float32, torch.device("cpu"),
+                            uniforms=CounterStream(d).uniforms)
+        unit = draws.heading / torch.linalg.vector_norm(draws.heading, dim=-1, keepdim=True)
+        assert float(unit.mean((0, 1)).norm()) < 0.01
+        if d == 2:
+            angle = torch.atan2(unit[..., 1], unit[..., 0]).flatten()
+            counts = torch.histc(angle, bins=12, min=-torch.pi, max=torch.pi)
+            expected = angle.numel() / 12
+            assert float(((counts - expected) ** 2 / expected).sum()) < 32.9  # chi2(11) .9995
+        assert float(draws.speed.min()) >= 0 and float(draws.speed.max()) < 1
+        m = cfg.max_obstacles
+        for count, low, high in ((draws.multi_count, 3, m), (draws.moving_count, 1, 3),
+                                 (draws.static_count, 0, 2)):
+            seen = torch.bincount(count.flatten() - low, minlength=high - low + 1)
+            assert seen.numel() == high - low + 1 and int(count.min()) == low
+            assert float((seen.float() / n - 1 / (high - low + 1)).abs().max()) < 0.02
+
+
 @pytest.mark.parametrize("n", [1, 3, 16, 17, 250, 4096])
 def test_spawn_draws_are_the_stream_of_separate_calls(n: int) -> None:
     """``draw_spawns`` draws its seven uniform tensors in one call on CPU: the same numbers
@@ -272,17 +363,18 @@ GOLDEN = {
     ("curriculum", "SAME_STEP"): "59ac2abaa3fd720b",
     ("curriculum", "NEXT_STEP"): "b7306016f588de9c",
 }
-#: The same rollouts with the spawns' uniforms from the world's ``CounterStream`` (the
-#: default since commit "envfast2"), from the torch path (``native=False``).
+#: The same rollouts with every spawn draw from the world's ``CounterStream`` (the default
+#: since commit "envfast3": the uniforms since "envfast2", the headings, speeds and counts
+#: too), from the torch path (``native=False``).
 GOLDEN_COUNTER = {
-    ("single", "SAME_STEP"): "66f75b7037c04718",
-    ("single", "NEXT_STEP"): "406d17d6c9b95898",
-    ("multi", "SAME_STEP"): "831f8c74d7951b86",
-    ("multi", "NEXT_STEP"): "d24befcb6c5af74d",
-    ("dynamic", "SAME_STEP"): "881f3828f1ca572a",
-    ("dynamic", "NEXT_STEP"): "25c8815e4ad2106b",
-    ("curriculum", "SAME_STEP"): "8245c0dc2a014c1a",
-    ("curriculum", "NEXT_STEP"): "10bb5d97b2e4c7e7",
+    ("single", "SAME_STEP"): "eb5cc00db0c5ee60",
+    ("single", "NEXT_STEP"): "8bfc9891e699937b",
+    ("multi", "SAME_STEP"): "cbd1078f6a025626",
+    ("multi", "NEXT_STEP"): "98241ed91fe703ce",
+    ("dynamic", "SAME_STEP"): "66dc4f5e93286b14",
+    ("dynamic", "NEXT_STEP"): "c3d46c8f30c7c6f0",
+    ("curriculum", "SAME_STEP"): "1db72c9b5419644b",
+    ("curriculum", "NEXT_STEP"): "0b6b800042484d60",
 }
 CURRICULUM = {"open": 1, "single": 1, "multi": 2, "dynamic": 2}
 
