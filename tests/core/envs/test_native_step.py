@@ -268,6 +268,7 @@ def test_spawns_from_the_stream_are_torchs_bit_for_bit(seed: int, n: int, m: int
     assert kernel.counter == reference.counter == seed * 977 + scenes.spawn_draw_count(n, cfg)
     position, velocity, goal, obstacle_position, obstacle_velocity, radius, mask = state
     assert same_bits(position[rows], want.start) and same_bits(goal[rows], want.goal)
+    assert bool((velocity[rows] == 0).all())
     assert same_bits(obstacle_position[rows], want.obstacle_position)
     assert same_bits(obstacle_velocity[rows], want.obstacle_velocity)
     assert same_bits(radius[rows], want.obstacle_radius)
