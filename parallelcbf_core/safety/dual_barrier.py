@@ -207,6 +207,8 @@ class DualBarrierCBF(SafetyFilter):
         #: the backup maneuvers committed to at the last call (``filter_state``)
         self._memory: GateMemory | native_kernel.GateMemory | None = None
         self._osqp = OSQPBatchSolver() if cfg.backend == "osqp" else None
+        #: the kernel's answers, reused once no one holds them (``native.Recycler``)
+        self._answers = native_kernel.Recycler()
         compile_ = cfg.compile
         self._screen: Callable[..., Any] = _compiled(screen_nominal) if compile_ else screen_nominal
         self._linearise: Callable[..., Any] = (
@@ -434,7 +436,7 @@ class DualBarrierCBF(SafetyFilter):
             st.position, st.velocity, st.obstacle_position, st.obstacle_velocity,
             st.obstacle_radius, st.obstacle_mask, st.arena_low, st.arena_high, nominal,
             st.accel_limit, st.dt, self.gamma, self.refinements, FEAS_TOL[torch.float32],
-            obstacle_planar=st.obstacle_planar,
+            obstacle_planar=st.obstacle_planar, empty=self._answers.empty,
         )
         if out.invalid_envs:
             validate_values(st)  # raises, naming the field

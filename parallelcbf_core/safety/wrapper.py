@@ -98,12 +98,20 @@ class SafetyWrapper(SafetyAPI):
     def _count(self, result: SafetyFilterResult) -> None:
         c = self._counters
         c["filter_calls"] += result.action.shape[0]
-        # count_nonzero: a third less than sum's promotion of bools to int64 (65,536 envs)
-        c["interventions"] += int(torch.count_nonzero(result.intervened))
-        c["fallbacks"] += int(torch.count_nonzero(result.fallback))
+        c["interventions"] += _count_true(result.intervened)
+        c["fallbacks"] += _count_true(result.fallback)
         total = max(c["filter_calls"], 1.0)
         c["intervention_rate"] = c["interventions"] / total
         c["fallback_rate"] = c["fallbacks"] / total
+
+
+def _count_true(flags: Tensor) -> int:
+    """How many of the (N,) bool ``flags`` are set: through NumPy on the CPU (~1 us against
+    torch's ~5 at 4,096 envs, one thread), else torch's ``count_nonzero`` (a third less than
+    sum's promotion of bools to int64 at 65,536 envs)."""
+    if flags.device.type == "cpu" and not flags.requires_grad:
+        return int(np.count_nonzero(flags.numpy()))
+    return int(torch.count_nonzero(flags))
 
 
 class VectorSafetyWrapper(SafetyWrapper, VectorWrapper):

@@ -32,13 +32,14 @@ import os
 import platform
 import shutil
 import subprocess
+import sys
 import tempfile
 import threading
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from concurrent.futures import ThreadPoolExecutor
 from itertools import pairwise
 from pathlib import Path
-from typing import NamedTuple
+from typing import Any, NamedTuple
 
 import torch
 from torch import Tensor
@@ -290,6 +291,84 @@ def _pool(threads: int) -> ThreadPoolExecutor:
     return _pools[key]
 
 
+class Recycler:
+    """Output tensors of a kernel, reused once nothing but the recycler holds them (the
+    Toy2D env's step, ``envs.native_step``, and the filter's answers, ``dual_barrier_filter``).
+
+    A step hands out fresh tensors (the next state, the observation, reward, flags; the
+    filter's action, flags and barriers): the caller may keep any of them. Fresh multi-megabyte
+    tensors cost page faults: glibc returns the freed heap top to the system between steps and
+    every page of the next step's outputs faults in again (on the 2-core VM the benchmarks ran
+    on, 65,536 envs stepped in 30 ms instead of 7 for that alone). So ``empty`` hands out a
+    tensor it made before when no Python reference, no other tensor (a view, an autograd
+    graph's saved tensor) and no storage object or array export holds it any more, and a
+    fresh one otherwise; its contents are overwritten by the kernel, its version counter
+    bumped. ``depth`` tensors are kept per
+    shape and dtype (a step's outputs are still held during the next one: the caller's
+    variables, the wrapper's last observation, the world's last flags). Each kept tensor keeps
+    its storage object beside it, so the check is four integer reads (~0.2 us).
+    """
+
+    def __init__(self, depth: int = 4):
+        self.depth = depth
+        #: per (shape, dtype): [tensor, its storage object, the storage's handle]
+        self._held: dict[tuple[tuple[int, ...], torch.dtype], list[list[Any]]] = {}
+
+    def empty(self, *shape: int, dtype: torch.dtype = torch.float32) -> Tensor:
+        key = (shape, dtype)
+        held = self._held.get(key)
+        if held is None:
+            held = self._held[key] = []
+        if _KEPT is not None:
+            refs, uses, storage_refs, storage_uses = _KEPT
+            for entry in held:
+                # the Python references first: they rule out a held tensor cheaply
+                tensor = entry[0]
+                if (sys.getrefcount(tensor) == refs and tensor._use_count() == uses
+                        and sys.getrefcount(entry[1]) == storage_refs
+                        and _storage_use_count(entry[2]) == storage_uses):
+                    _increment_version(tensor)
+                    return tensor  # type: ignore[no-any-return]
+        tensor = torch.empty(shape, dtype=dtype)
+        if _KEPT is not None:
+            if len(held) >= self.depth:
+                held.pop(0)
+            storage = tensor.untyped_storage()
+            held.append([tensor, storage, storage._cdata])
+        return tensor
+
+
+def _kept_baseline() -> tuple[int, int, int, int] | None:
+    """What ``Recycler.empty`` reads of a kept tensor that nothing else holds (its Python
+    references, its uses, its storage object's Python references, the storage's uses); None
+    where this torch has no way to tell (then nothing is recycled)."""
+    try:
+        tensor = torch.empty(1)
+        storage = tensor.untyped_storage()
+        entry = [tensor, storage, storage._cdata]
+        del tensor, storage
+        held: list[list[Any]] = [entry]
+        for kept in held:
+            t = kept[0]
+            found = (sys.getrefcount(t), t._use_count(), sys.getrefcount(kept[1]),
+                     _storage_use_count(kept[2]))
+            del t
+            return found
+    except (AttributeError, RuntimeError, TypeError):  # pragma: no cover (another torch)
+        return None
+    return None  # pragma: no cover
+
+
+def _no_storage_count(cdata: int) -> int:  # pragma: no cover (another torch)
+    raise AttributeError("this torch cannot count a storage's uses")
+
+
+_storage_use_count: Callable[[int], int] = getattr(torch._C, "_storage_Use_Count",
+                                                   _no_storage_count)
+_increment_version = torch.autograd.graph.increment_version
+_KEPT = _kept_baseline()
+
+
 def dual_barrier_filter(
     position: Tensor,
     velocity: Tensor,
@@ -306,9 +385,11 @@ def dual_barrier_filter(
     refinements: int,
     feas_tol: float,
     obstacle_planar: Tensor | None = None,
+    empty: Callable[..., Tensor] | None = None,
 ) -> NativeResult:
     """Run the kernel on a float32 CPU batch (shapes as ``SafetyState``; arena bounds (D,) or
-    (N, D); ``nominal`` (N, D) float32; ``obstacle_planar`` (N, M) bool or None)."""
+    (N, D); ``nominal`` (N, D) float32; ``obstacle_planar`` (N, M) bool or None); the answer's
+    tensors from ``empty`` (a ``Recycler``'s; default ``torch.empty``)."""
     lib = library()
     if lib is None:
         raise RuntimeError(f"the native filter kernel is unavailable: {_reason}")
@@ -323,11 +404,12 @@ def dual_barrier_filter(
     if inputs[7].dim() != inputs[6].dim():
         inputs[6], inputs[7] = (x.expand(n, d).contiguous() for x in inputs[6:8])
         arena_stride = d
-    action = torch.empty(n, d, dtype=torch.float32)
-    intervened = torch.empty(n, dtype=torch.bool)
-    fallback = torch.empty(n, dtype=torch.bool)
-    h_hard = torch.empty(n, dtype=torch.float32)
-    h_soft = torch.empty(n, dtype=torch.float32)
+    empty = empty or torch.empty
+    action = empty(n, d, dtype=torch.float32)
+    intervened = empty(n, dtype=torch.bool)
+    fallback = empty(n, dtype=torch.bool)
+    h_hard = empty(n, dtype=torch.float32)
+    h_soft = empty(n, dtype=torch.float32)
     pointers: list[int | None] = [t.data_ptr() for t in inputs[:8]]
     if obstacle_planar is not None:
         planar = obstacle_planar.contiguous()  # kept alive beside the call

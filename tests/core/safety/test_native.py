@@ -429,3 +429,28 @@ def test_one_bad_value_in_a_large_batch_raises_naming_the_field(
     state = replace(state, obstacle_mask=mask, **{field: bad})
     with pytest.raises(ValueError, match=rf"safety_state\.{field}"):
         DualBarrierCBF(native=True).filter_action(None, random_actions(state, gen), state)
+
+
+@needs_kernel
+def test_answers_held_are_never_overwritten() -> None:
+    """The kernel's answers are recycled from call to call only once nothing holds them:
+    answers kept (tensors, views, arrays) keep their values, and an answer no one kept is
+    reused (the same tensor, its version counter bumped)."""
+    f = DualBarrierCBF(native=True)
+    gen = torch.Generator().manual_seed(3)
+    state = random_certified_states(64, 3, dim=2, generator=gen)
+    kept: list[tuple[torch.Tensor, torch.Tensor]] = []
+    for k in range(12):
+        result = f.filter_action(None, toward_nearest_obstacle(state) * (k % 3), state)
+        if k % 4 == 0:
+            kept.append((result.action, result.action.clone()))
+            kept.append((result.barriers["h_hard"][5:9], result.barriers["h_hard"][5:9].clone()))
+            array = result.intervened.numpy()
+            kept.append((torch.from_numpy(array), torch.from_numpy(array.copy())))
+    for tensor, copy in kept:
+        assert torch.equal(tensor, copy)
+    for _ in range(3):  # held by no one: a tensor made before, overwritten (version bumped)
+        again = f.filter_action(None, torch.zeros(64, 2), state)
+    assert again.action._version > 0
+    assert torch.equal(again.action, DualBarrierCBF(native=True).filter_action(
+        None, torch.zeros(64, 2), state).action)
