@@ -33,6 +33,7 @@ from __future__ import annotations
 import argparse
 import copy
 import itertools
+import json
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -46,6 +47,7 @@ if __package__ in (None, ""):
     sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from common import (
+    RESULTS_DIR,
     code_version,
     format_table,
     load1,
@@ -470,6 +472,31 @@ def build_payload(
     return payload
 
 
+def merged_public_only(payload: dict[str, Any]) -> dict[str, Any]:
+    """A ``--public-only`` run's document: the earlier ``env.json``'s per-scene cases, their
+    config and targets kept (``cases_from`` names the run they came from), the side-by-side
+    comparison and its targets this run's."""
+    path = RESULTS_DIR / f"{RESULT_NAME}.json"
+    try:
+        earlier = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return payload
+    cases = earlier.get("cases") or []
+    if not cases:
+        return payload
+    side = payload["public_side_by_side"]
+    return {
+        **payload,
+        "config": earlier.get("config", payload["config"]),
+        "quick": earlier.get("quick", payload["quick"]),
+        "cases": cases,
+        "cases_from": earlier.get("cases_from") or {
+            "timestamp": earlier.get("timestamp"), "code": earlier.get("code")},
+        "public_baseline_comparison": baseline_comparison(cases),
+        "targets": check_targets(cases) + public_targets(side),
+    }
+
+
 def log(started: float, message: str) -> None:
     print(f"[env {time.perf_counter() - started:6.1f}s] {message}", flush=True)
 
@@ -487,7 +514,8 @@ def parse_args(argv: Sequence[str] | None) -> argparse.Namespace:
     parser.add_argument("--scenes", nargs="+", choices=SCENES, default=list(SCENES))
     parser.add_argument("--no-write", action="store_true", help="do not write the JSON")
     parser.add_argument("--public-only", action="store_true",
-                        help="only the side-by-side comparison with the public package")
+                        help="only the side-by-side comparison with the public package (the "
+                             "earlier env.json's per-scene cases are kept)")
     parser.add_argument("--no-public", action="store_true",
                         help="skip the side-by-side comparison with the public package")
     return parser.parse_args(argv)
@@ -536,6 +564,8 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     side = None if args.no_public else public_side_by_side(
         tuple(args.ns) if args.ns and args.public_only else PUBLIC_NS, started)
     payload = build_payload(args, ns, thread_list, cases, started, complete=True, side=side)
+    if args.public_only:
+        payload = merged_public_only(payload)
     targets = payload["targets"]
     print()
     print_cases(cases)
