@@ -20,7 +20,6 @@ stays on the torch path (``unavailable_reason()`` says why).
 from __future__ import annotations
 
 import ctypes
-import sys
 import threading
 from collections.abc import Callable
 from typing import NamedTuple
@@ -135,63 +134,8 @@ def _threads(n: int) -> int:
 Empty = Callable[..., Tensor]
 
 
-def _storage_uses(t: Tensor) -> int:
-    return int(torch._C._storage_Use_Count(t.untyped_storage()._cdata))
-
-
-def _references(held: list[Tensor], i: int) -> tuple[int, int, int]:
-    """(Python references, tensor uses, storage uses) of ``held[i]`` as seen from here."""
-    uses: int = held[i]._use_count()  # type: ignore[attr-defined]  # (torch's, untyped)
-    return sys.getrefcount(held[i]), uses, _storage_uses(held[i])
-
-
-def _baseline() -> tuple[int, int, int] | None:
-    """What ``_references`` says of a tensor nothing else holds; None where this torch has no
-    way to tell (then nothing is recycled)."""
-    try:
-        return _references([torch.empty(1)], 0)
-    except (AttributeError, RuntimeError, TypeError):  # pragma: no cover (another torch)
-        return None
-
-
-_UNHELD = _baseline()
-
-
-class Recycler:
-    """Output tensors of the kernel, reused once nothing but the recycler holds them.
-
-    A step hands out fresh tensors (the next state, the observation, reward, flags): the
-    caller may keep any of them. Fresh multi-megabyte tensors cost page faults: glibc returns
-    the freed heap top to the system between steps and every page of the next step's outputs
-    faults in again (on the 2-core VM the benchmarks ran on, 65,536 envs stepped in 30 ms
-    instead of 7 for that alone). So ``empty`` hands out a tensor it made before when no
-    Python reference, no other tensor (a view, an autograd graph's saved tensor) and no
-    storage object or array export holds it any more, and a fresh one otherwise; its contents
-    are overwritten by the kernel, its version counter bumped. ``depth`` tensors are kept per
-    shape and dtype (a step's outputs are still held during the next one: the caller's
-    variables, the wrapper's last observation, the world's last flags).
-    """
-
-    def __init__(self, depth: int = 4):
-        self.depth = depth
-        self._held: dict[tuple[tuple[int, ...], torch.dtype], list[Tensor]] = {}
-
-    def empty(self, *shape: int, dtype: torch.dtype = torch.float32) -> Tensor:
-        key = (shape, dtype)
-        held = self._held.setdefault(key, [])
-        if _UNHELD is not None:
-            for i in range(len(held)):
-                # the Python references first: they rule out a held tensor cheaply
-                if sys.getrefcount(held[i]) == _UNHELD[0] and _references(held, i) == _UNHELD:
-                    tensor = held[i]
-                    torch.autograd.graph.increment_version(tensor)
-                    return tensor
-        tensor = torch.empty(shape, dtype=dtype)
-        if _UNHELD is not None:
-            if len(held) >= self.depth:
-                held.pop(0)
-            held.append(tensor)
-        return tensor
+#: the kernel's output tensors, reused once no one holds them (the filter's kernel shares it)
+Recycler = native.Recycler
 
 
 def _ptr(t: Tensor | None) -> int | None:
@@ -199,15 +143,19 @@ def _ptr(t: Tensor | None) -> int | None:
 
 
 class Step(NamedTuple):
-    """``physics``'s answer: ``physics_step``'s outputs, the envs per ``TerminationReason``
-    code, and the extras asked for (else None): the observation of the next state, the
-    gymnasium flags (done, terminated, truncated) and the ended envs, ascending (int64)."""
+    """``physics``'s answer: ``physics_step``'s outputs (``h_hard_min`` None unless asked
+    for), the envs per ``TerminationReason`` code, and the extras asked for (else None): the
+    observation of the next state, the gymnasium flags (done, terminated, truncated) and the
+    ended envs, ascending (int64); ``kept`` and ``kept_h_min``: the envs not ``idle`` and
+    the smallest ``h_hard`` among them (``amin``'s: NaN wins; +inf where none is kept)."""
 
     outputs: Tensors
     counts: list[int]
     obs: Tensor | None
     flags: tuple[Tensor, Tensor, Tensor, Tensor] | None
     obs_copy: Tensor | None = None
+    kept: int = 0
+    kept_h_min: float = float("inf")
 
 
 def physics(position: Tensor, velocity: Tensor, goal: Tensor, obstacle_position: Tensor,
@@ -215,12 +163,15 @@ def physics(position: Tensor, velocity: Tensor, goal: Tensor, obstacle_position:
             t: Tensor, action: Tensor, arena_low: Tensor, arena_high: Tensor,
             robot_radius: float, dt: float, accel_limit: float, max_steps: int,
             goal_radius: float, empty: Empty | None = None, observe: bool = False,
-            flags: bool = False, observe_twice: bool = False) -> Step:
-    """``toy2d.physics_step`` in the kernel (same arguments, the module's constants passed in),
-    its output tensors from ``empty`` (a ``Recycler``'s; default ``torch.empty``); with
-    ``observe``, also ``toy2d.observe`` of the next state (true obstacles; with
-    ``observe_twice`` into a second tensor too), with ``flags`` the flags of the reasons, in
-    the same pass."""
+            flags: bool = False, observe_twice: bool = False, idle: Tensor | None = None,
+            h_min: bool = True) -> Step:
+    """``toy2d.physics_step`` in the kernel (same arguments, the module's constants passed in;
+    a non-finite action entry counts as 0, as ``batched.as_action`` makes it), its output
+    tensors from ``empty`` (a ``Recycler``'s; default ``torch.empty``); with ``observe``,
+    also ``toy2d.observe`` of the next state (true obstacles; with ``observe_twice`` into a
+    second tensor too), with ``flags`` the flags of the reasons, in the same pass, and always
+    the smallest ``h_hard`` of the envs not ``idle`` ((N,) bool; ``h_min=False``: without
+    the (N,) tensor of every env's)."""
     lib = native._loaded()
     mode = norm_mode()
     assert mode is not None
@@ -232,26 +183,33 @@ def physics(position: Tensor, velocity: Tensor, goal: Tensor, obstacle_position:
     empty = empty or torch.empty
     outputs = (empty(n, d), empty(n, d), empty(n, m, d), empty(n, m, d),
                empty(n, dtype=torch.int32), empty(n), empty(n, dtype=torch.long),
-               empty(n, dtype=torch.bool), empty(n, dtype=torch.bool), empty(n))
+               empty(n, dtype=torch.bool), empty(n, dtype=torch.bool),
+               empty(n) if h_min else None)
     width = 3 * d + (2 * d + 2) * m
     obs = empty(n, width) if observe else None
     obs_copy = empty(n, width) if observe and observe_twice else None
     flag_tensors = ((empty(n, dtype=torch.bool), empty(n, dtype=torch.bool),
                      empty(n, dtype=torch.bool), torch.empty(n, dtype=torch.long))
                     if flags else None)
+    idle_mask = None if idle is None else idle.contiguous()
     threads = _threads(n)
     counts = (ctypes.c_int64 * (5 * threads))()
+    summary = (ctypes.c_double * 2)()
     ended = int(lib.toy2d_physics_f32(
         0, n, threads, m, d, mode, *(x.data_ptr() for x in inputs), robot_radius, dt,
-        0.5 * dt * dt, accel_limit, max_steps, goal_radius, *(x.data_ptr() for x in outputs),
-        counts, _ptr(obs), _ptr(obs_copy), *((None,) * 4 if flag_tensors is None else
-                             (x.data_ptr() for x in flag_tensors))))
+        0.5 * dt * dt, accel_limit, max_steps, goal_radius,
+        *(_ptr(x) for x in outputs), counts, _ptr(obs), _ptr(obs_copy),
+        *((None,) * 4 if flag_tensors is None else (x.data_ptr() for x in flag_tensors)),
+        _ptr(idle_mask), summary))
     if ended < 0:
         raise ValueError(f"the env kernel cannot step M = {m} obstacles in D = {d}")
     if flag_tensors is not None:
         done, terminated, truncated, ended_envs = flag_tensors
         flag_tensors = (done, terminated, truncated, ended_envs[:ended])
-    return Step(outputs, [sum(counts[c::5]) for c in range(5)], obs, flag_tensors, obs_copy)
+    per_code = ([sum(counts[c::5]) for c in range(5)] if threads > 1 else
+                [counts[0], counts[1], counts[2], counts[3], counts[4]])
+    return Step(outputs, per_code, obs, flag_tensors, obs_copy,  # type: ignore[arg-type]
+                int(summary[0]), summary[1])
 
 
 def observe(position: Tensor, velocity: Tensor, goal: Tensor, obstacle_position: Tensor,
@@ -321,6 +279,34 @@ def place_layouts(rows: Tensor, scene_ids: Tensor, draws: SpawnDraws, consts: La
         n, m, d, ctypes.byref(consts), inputs[0].data_ptr(), inputs[1].data_ptr(), *draw_ptrs,
         *(x.data_ptr() for x in state), *derived_ptrs, low.data_ptr(), high.data_ptr(),
         scene_id.data_ptr(), t.data_ptr()))
+    if status < 0:
+        raise ValueError(f"the env kernel cannot lay out M = {m} obstacles in D = {d}")
+    return status
+
+
+def spawn(rows: Tensor, scene_ids: Tensor | None, scene: int, stream: CounterStream,
+          consts: LayoutConsts, state: Tensors, derived: Tensors | None, arena_low: Tensor,
+          arena_high: Tensor, scene_id: Tensor, t: Tensor) -> int:
+    """``place_layouts`` of ``scenes.draw_spawns(len(rows), ..., uniforms=stream.uniforms)``
+    in one call: the kernel makes each draw of the stream where the layout uses it (the same
+    numbers, at the same positions of the stream) and advances ``stream`` by the spawn's
+    draws (``scenes.spawn_draw_count``). ``scene_ids`` (int64, one per row), or None: every
+    row's scene is ``scene``. Arguments and answer otherwise ``place_layouts``'s."""
+    lib = native._loaded()
+    n = int(rows.numel())
+    m, d = state[3].shape[1], state[3].shape[2]
+    for x in (*state, *(derived or ()), scene_id, t):
+        if not x.is_contiguous():
+            raise ValueError("spawn writes into contiguous tensors only")
+    index = rows if rows.dtype == torch.long and rows.is_contiguous() else \
+        rows.to(torch.long).contiguous()
+    ids = None if scene_ids is None else scene_ids.to(torch.long).contiguous()
+    counter = stream.take(int(lib.toy2d_spawn_draws(n, m, d)))
+    derived_ptrs = [None, None, None] if derived is None else [x.data_ptr() for x in derived]
+    status = int(lib.toy2d_spawn_f32(
+        n, m, d, ctypes.byref(consts), stream.key, counter, index.data_ptr(), _ptr(ids), scene,
+        *(x.data_ptr() for x in state), *derived_ptrs, arena_low.data_ptr(),
+        arena_high.data_ptr(), scene_id.data_ptr(), t.data_ptr()))
     if status < 0:
         raise ValueError(f"the env kernel cannot lay out M = {m} obstacles in D = {d}")
     return status
