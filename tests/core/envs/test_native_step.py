@@ -226,7 +226,7 @@ def test_layouts_are_layouts_from_draws_bit_for_bit(seed: int, n: int, m: int, d
 
 
 @needs_kernel
-@settings(max_examples=30 * SCALE, deadline=None)
+@settings(max_examples=examples(30), deadline=None)
 @given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 120), m=st.integers(3, 9),
        d=st.sampled_from([2, 3]), weights=st.lists(st.integers(0, 3), min_size=5, max_size=5),
        tight=st.booleans(), one_scene=st.booleans())
