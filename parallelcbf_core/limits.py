@@ -27,13 +27,18 @@ MAX_PARAMETERS = 10**8
 
 def parameter_estimate(backbone: str, hidden_sizes: tuple[int, ...] | list[int],
                        hidden_size: int, num_layers: int, d_model: int,
-                       io_width: int = 0) -> int:
+                       io_width: int = 0, num_heads: int = 1, context: int = 1) -> int:
     """The weight count of one network's hidden layers, ``io_width`` (the input plus output
-    sizes) added to the first and last: what a config asks memory for."""
+    sizes) added to the first and last: what a config asks memory for.
+
+    For the Transformer it bounds the real count of the actor and of the critic each: per
+    layer ``12 d^2 + 13 d`` (attention, feed-forward, norms) plus a ``num_heads x context``
+    age bias, and the input, final norm and heads."""
     if backbone == "mlp":
         widths = [int(h) for h in hidden_sizes]
         inner = sum(a * b for a, b in itertools.pairwise(widths)) + sum(widths)
         return inner + io_width * (widths[0] + widths[-1] if widths else 1)
     if backbone == "gru":
         return 6 * hidden_size * (hidden_size + io_width) * num_layers
-    return 12 * d_model * d_model * num_layers + io_width * d_model
+    per_layer = 12 * d_model * d_model + 13 * d_model + num_heads * context
+    return per_layer * num_layers + io_width * (d_model + 2) + 3 * d_model + 1

@@ -106,5 +106,8 @@ def load(path: str | os.PathLike[str]) -> Algorithm:
         algorithm = _REGISTRY[name].from_config(config)
     except (TypeError, ValueError) as err:
         raise ValueError(f"{path}: invalid {name} config: {err}") from None
-    algorithm.load_state_dict(state)
+    try:
+        algorithm.load_state_dict(state)
+    except ValueError as err:  # weights that do not fit the config, named in one line
+        raise ValueError(f"{path}: {err}") from None
     return algorithm

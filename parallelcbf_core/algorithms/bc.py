@@ -233,7 +233,7 @@ class BehaviorCloning:
         started = time.perf_counter()
         for batch in loader:
             obs, action, mask, episode_start = self._to_device(batch)
-            mean = self.network.forward_sequence(obs, episode_start).mean
+            mean = self.network.actor_sequence(obs, episode_start)
             loss = masked_mse(mean, action, mask)
             if not bool(torch.isfinite(loss)):
                 total = math.nan
@@ -257,7 +257,7 @@ class BehaviorCloning:
         total, count = 0.0, 0
         for batch in loader:
             obs, action, mask, episode_start = self._to_device(batch)
-            mean = self.network.forward_sequence(obs, episode_start).mean
+            mean = self.network.actor_sequence(obs, episode_start)
             steps = batch.num_steps
             total += float(masked_mse(mean, action, mask)) * steps
             count += steps

@@ -35,6 +35,7 @@ from __future__ import annotations
 
 import itertools
 import math
+from collections.abc import Mapping
 from typing import Annotated, Any, Literal, NamedTuple, Self
 
 import torch
@@ -104,7 +105,8 @@ class NetworkSettings(Settings):
         """The weight count of the backbone's layers (``limits.parameter_estimate``): what the
         settings ask memory for, bounded before anything is allocated."""
         return parameter_estimate(self.backbone, self.hidden_sizes, self.hidden_size,
-                                  self.num_layers, self.d_model, self._io_width())
+                                  self.num_layers, self.d_model, self._io_width(),
+                                  self.num_heads, self.context)
 
 
 class PolicyConfig(NetworkSettings):
@@ -240,65 +242,122 @@ class _GRUBackbone(nn.Module):
         return torch.cat(outputs, dim=1), h.transpose(0, 1)
 
 
+#: queries per block of the banded attention: a block of Q queries reads Q + context - 1 keys,
+#: so the scores of a long sequence take O(T * (Q + context)) memory, not O(T^2)
+_QUERY_BLOCK = 64
+
+
+class _TransformerBlock(nn.Module):
+    """One pre-norm layer: ``x + MHA(LN(x))``, then ``x + FF(LN(x))`` (ReLU, 4 d_model wide).
+
+    The attention adds a learned bias per head and per age (query step minus key step,
+    0 .. context - 1) to the logits; nothing positional enters the keys or values, so a
+    token's key and value never depend on who queries them and can be cached."""
+
+    def __init__(self, d_model: int, num_heads: int, context: int) -> None:
+        super().__init__()
+        self.num_heads = num_heads
+        self.norm1 = nn.LayerNorm(d_model)
+        self.qkv = nn.Linear(d_model, 3 * d_model)  # queries, keys, values; heads in order
+        nn.init.xavier_uniform_(self.qkv.weight)
+        nn.init.zeros_(self.qkv.bias)
+        self.out = nn.Linear(d_model, d_model)
+        nn.init.zeros_(self.out.bias)
+        self.norm2 = nn.LayerNorm(d_model)
+        self.ff1 = nn.Linear(d_model, 4 * d_model)
+        self.ff2 = nn.Linear(4 * d_model, d_model)
+        #: (heads, context): the logit bias of a key ``age`` steps older than its query
+        self.age_bias = nn.Parameter(torch.empty(num_heads, context))
+        nn.init.normal_(self.age_bias, std=0.02)
+
+    def forward(
+        self, x: Tensor, cache: Tensor | None, allowed: Tensor, age: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """x (B, T, d); cache (B, 2, H, S, d / H): keys and values of the S carried-in tokens,
+        or None; allowed (B, T, S + T) bool and age (T, S + T) long over [cache, new tokens]
+        -> (new x, keys and values (B, H, S + T, d / H) each)."""
+        batch, steps, d_model = x.shape
+        heads = self.num_heads
+        dh = d_model // heads
+        # one copy into head-major (3, B, H, T, dh): q, k, v are contiguous views of it
+        qkv = self.qkv(self.norm1(x)).view(batch, steps, 3, heads, dh).permute(2, 0, 3, 1, 4)
+        q, k, v = qkv.contiguous().unbind(0)
+        if cache is not None:
+            k = torch.cat([cache[:, 0], k], dim=2)
+            v = torch.cat([cache[:, 1], v], dim=2)
+        length = k.shape[2]
+        carried = length - steps
+        window = self.age_bias.shape[1]
+        bias = self.age_bias[:, age.clamp(0, window - 1)]  # (H, T, S + T)
+        block = max(_QUERY_BLOCK, window)
+        outputs = []
+        for begin in range(0, steps, block):
+            end = min(begin + block, steps)
+            # the keys a query in [begin, end) may reach: ages 0 .. window - 1
+            lo, hi = max(0, begin + carried - (window - 1)), end + carried
+            mask = torch.where(allowed[:, None, begin:end, lo:hi], bias[:, begin:end, lo:hi],
+                               float("-inf"))  # every query may read itself: no empty row
+            outputs.append(nn.functional.scaled_dot_product_attention(
+                q[:, :, begin:end], k[:, :, lo:hi], v[:, :, lo:hi], attn_mask=mask))
+        attended = outputs[0] if len(outputs) == 1 else torch.cat(outputs, dim=2)
+        x = x + self.out(attended.transpose(1, 2).reshape(batch, steps, d_model))
+        x = x + self.ff2(torch.relu(self.ff1(self.norm2(x))))
+        return x, k, v
+
+
 class _TransformerBackbone(nn.Module):
-    """Causal pre-norm Transformer over each step's window of its own episode."""
+    """Causal pre-norm Transformer, banded to the last ``context`` steps of each step's own
+    episode, with a key/value cache per layer (see the module docstring)."""
 
     def __init__(self, config: PolicyConfig) -> None:
         super().__init__()
         self.context = config.context
+        self.num_heads = config.num_heads
         self.input = nn.Linear(config.obs_dim, config.d_model)
-        self.position = nn.Embedding(config.context, config.d_model)  # by age; current = C-1
-        nn.init.normal_(self.position.weight, std=0.02)
-        layer = nn.TransformerEncoderLayer(
-            config.d_model,
-            config.num_heads,
-            dim_feedforward=4 * config.d_model,
-            dropout=0.0,
-            batch_first=True,
-            norm_first=True,
+        self.layers = nn.ModuleList(
+            _TransformerBlock(config.d_model, config.num_heads, config.context)
+            for _ in range(config.num_layers)
         )
-        self.encoder = nn.TransformerEncoder(layer, config.num_layers, enable_nested_tensor=False)
         self.norm = nn.LayerNorm(config.d_model)
         self.features = config.d_model
 
-    def forward(self, history: Tensor, counts: Tensor) -> Tensor:
-        """history (B, C + T, D): the state's window then the new observations; counts (B, T):
-        how many of the last steps (the current one included) each step's window holds.
-        -> features (B, T, d_model)."""
-        batch, length, _ = history.shape
-        steps, context = counts.shape[1], self.context
-        width = int(counts.max())  # no window is longer; shorter ones are padded at the end
-        tokens = self.input(history)  # (B, C + T, d)
-        d_model = tokens.shape[-1]
+    def forward(
+        self, obs: Tensor, starts: Tensor, cache: Tensor, valid: Tensor
+    ) -> tuple[Tensor, Tensor, Tensor]:
+        """obs (B, T, D), starts (B, T) bool; cache (B, layers, 2, H, context - 1, d / H):
+        each layer's keys and values of the last ``context - 1`` tokens, oldest first, of
+        which the trailing ``valid`` (B,) belong to the episode going on before ``obs[:, 0]``
+        -> features (B, T, d_model), the cache and ``valid`` after ``obs[:, -1]``."""
+        steps = obs.shape[1]
+        slots = self.context - 1
+        device = obs.device
+        t = torch.arange(steps, device=device)
+        episode = starts.long().cumsum(dim=1)  # episode 0 continues the carried-in one
+        use_cache = slots > 0 and bool((valid > 0).any())
+        if use_cache:  # the carried-in entries: the trailing `valid` are episode 0, the rest none
+            slot = torch.arange(slots, device=device)
+            carried = torch.where(slot >= slots - valid[:, None], 0, -1)
+            key_episode = torch.cat([carried, episode], dim=1)
+        else:
+            key_episode = episode
+        carried_len = key_episode.shape[1] - steps
+        age = t[:, None] + carried_len - torch.arange(key_episode.shape[1], device=device)
+        allowed = ((key_episode[:, None, :] == episode[:, :, None])
+                   & ((age >= 0) & (age < self.context))[None])
 
-        # Left-aligned windows: slot j of step t's window holds history[C + t - n + 1 + j],
-        # j < n = counts[t]. Slots j >= n are filler that the causal mask hides from slot n - 1.
-        slot = torch.arange(width, device=history.device)
-        now = context + torch.arange(steps, device=history.device)  # step t's history index
-        first = now[None, :] - counts + 1  # (B, T)
-        index = (first[..., None] + slot).clamp(max=length - 1)  # (B, T, W)
-        windows = tokens.gather(1, index.reshape(batch, steps * width, 1).expand(-1, -1, d_model))
-        age = (counts[..., None] - 1 - slot).clamp(min=0)  # filler slots: age 0, never read
-        windows = windows + self.position(context - 1 - age).reshape(batch, steps * width, d_model)
-        windows = windows.reshape(batch * steps, width, d_model)
-
-        causal = torch.ones(width, width, dtype=torch.bool, device=history.device).triu(1)
-        out: Tensor = self.encoder(windows, mask=causal, is_causal=True)
-        out = out.reshape(batch, steps, width, d_model)
-        last = (counts - 1)[..., None, None].expand(-1, -1, 1, d_model)
-        normed: Tensor = self.norm(out.gather(2, last).squeeze(2))
-        return normed
-
-
-def _episode_counts(starts: Tensor, valid: Tensor, context: int) -> Tensor:
-    """(B, T) steps of its own episode that each step's window holds, in [1, context].
-
-    ``valid`` (B,) is how many such steps the state carried in before the sequence."""
-    steps = starts.shape[1]
-    t = torch.arange(steps, device=starts.device)
-    last_start = torch.cummax(torch.where(starts, t, -1), dim=1).values
-    count = torch.where(last_start >= 0, t - last_start + 1, valid[:, None] + t + 1)
-    return count.clamp(max=context)
+        x = self.input(obs)
+        kept: list[Tensor] = []  # each layer's keys, values of the last `slots` tokens
+        for index, layer in enumerate(self.layers):
+            x, keys, values = layer(x, cache[:, index] if use_cache else None, allowed, age)
+            short = slots - keys.shape[2]
+            for part in (keys, values):  # fewer tokens than slots: invalid zeros in front
+                kept.append(nn.functional.pad(part, (0, 0, short, 0)) if short > 0
+                            else part[:, :, part.shape[2] - slots :])
+        new_cache = torch.stack(kept, dim=1).view(cache.shape)  # one copy for all layers
+        last_start = torch.where(starts, t, -1).max(dim=1).values  # -1: no start in obs
+        count = torch.where(last_start >= 0, steps - last_start, valid + steps)
+        features: Tensor = self.norm(x)
+        return features, new_cache, count.clamp(max=slots)
 
 
 Backbone = _MLPBackbone | _GRUBackbone | _TransformerBackbone
@@ -331,6 +390,16 @@ class PolicyNetwork(nn.Module):
     def device(self) -> torch.device:
         return self.log_std.device
 
+    def load_state_dict(
+        self, state_dict: Mapping[str, Any], strict: bool = True, assign: bool = False
+    ) -> Any:
+        """``nn.Module.load_state_dict``; with ``strict``, weights that do not fit this network
+        (other names or shapes, e.g. a checkpoint of the former per-window Transformer) are
+        refused first with one ``ValueError`` line naming what differs."""
+        if strict:
+            _check_layout(self.state_dict(), state_dict, self.config.backbone)
+        return super().load_state_dict(state_dict, strict=strict, assign=assign)
+
     def actor_parameters(self) -> list[nn.Parameter]:
         return [*self.actor_backbone.parameters(), *self.mean_head.parameters(), self.log_std]
 
@@ -344,14 +413,19 @@ class PolicyNetwork(nn.Module):
         return sum(p.numel() for p in self.critic_parameters())
 
     def initial_state(self, batch: int) -> PolicyState:
-        """The state before any observation: zero GRU hidden states, an empty attention window."""
-        c, device = self.config, self.device
-        hidden = (batch, c.num_layers, c.hidden_size) if c.backbone == "gru" else (batch, 0)
-        window = c.context if c.backbone == "transformer" else 0
+        """The state before any observation: zero GRU hidden states, an empty key/value cache
+        (``valid`` 0), in the network's dtype and on its device."""
+        c, device, dtype = self.config, self.device, self.log_std.dtype
+        hidden: tuple[int, ...] = (batch, 0)
+        if c.backbone == "gru":
+            hidden = (batch, c.num_layers, c.hidden_size)
+        elif c.backbone == "transformer":
+            hidden = (batch, c.num_layers, 2, c.num_heads, c.context - 1,
+                      c.d_model // c.num_heads)
         return PolicyState(
-            actor_hidden=torch.zeros(hidden, device=device),
-            critic_hidden=torch.zeros(hidden, device=device),
-            window=torch.zeros(batch, window, c.obs_dim, device=device),
+            actor_hidden=torch.zeros(hidden, device=device, dtype=dtype),
+            critic_hidden=torch.zeros(hidden, device=device, dtype=dtype),
+            window=torch.zeros(batch, 0, c.obs_dim, device=device, dtype=dtype),
             valid=torch.zeros(batch, dtype=torch.long, device=device),
         )
 
@@ -362,9 +436,19 @@ class PolicyNetwork(nn.Module):
         ``obs[:, 0]`` (None = ``initial_state``) -> mean (B, T, A), log_std (A,), value (B, T),
         and the state after ``obs[:, -1]``."""
         self._check_sequence(obs, episode_start)
-        mean, value, new_state = self._run(obs, episode_start, state, with_value=True)
-        assert value is not None
+        mean, value, new_state = self._run(obs, episode_start, state, critic="value")
+        assert value is not None and new_state is not None
         return SequenceOutput(mean, self.log_std, value, new_state)
+
+    def actor_sequence(
+        self, obs: Tensor, episode_start: Tensor, state: PolicyState | None = None
+    ) -> Tensor:
+        """``forward_sequence``'s mean (B, T, A) alone, for losses of the actor only (BC, the
+        KL anchor): the critic does not run, so no state comes back (its critic part would
+        not have moved on)."""
+        self._check_sequence(obs, episode_start)
+        mean, _, _ = self._run(obs, episode_start, state, critic="skip")
+        return mean
 
     def step(self, obs: Tensor, episode_start: Tensor, state: PolicyState | None) -> SequenceOutput:
         """One step: obs (B, obs_dim), episode_start (B,) -> mean (B, A), log_std (A,),
@@ -377,11 +461,13 @@ class PolicyNetwork(nn.Module):
         self, obs: Tensor, episode_start: Tensor, state: PolicyState | None
     ) -> tuple[Tensor, PolicyState]:
         """``step`` without the value: (mean (B, A), new state). The critic is skipped where
-        its output is not part of the state (MLP, Transformer): half the cost of ``step``."""
+        nothing of it is part of the state (MLP: half the cost of ``step``); the GRU's hidden
+        state and the Transformer's key/value cache of the critic are kept up to date."""
         self._check_step(obs, episode_start)
         mean, _, new_state = self._run(
-            obs.unsqueeze(1), episode_start.unsqueeze(1), state, with_value=False
+            obs.unsqueeze(1), episode_start.unsqueeze(1), state, critic="state"
         )
+        assert new_state is not None
         return mean[:, 0], new_state
 
     def _check_sequence(self, obs: Tensor, episode_start: Tensor) -> None:
@@ -404,46 +490,86 @@ class PolicyNetwork(nn.Module):
             )
 
     def _run(
-        self, obs: Tensor, episode_start: Tensor, state: PolicyState | None, with_value: bool
-    ) -> tuple[Tensor, Tensor | None, PolicyState]:
-        """The forward pass over (B, T, obs_dim) -> mean, value (None if skipped), state."""
+        self, obs: Tensor, episode_start: Tensor, state: PolicyState | None,
+        critic: Literal["value", "state", "skip"],
+    ) -> tuple[Tensor, Tensor | None, PolicyState | None]:
+        """The forward pass over (B, T, obs_dim) -> mean, value, state. ``critic``: "value"
+        runs it with its head; "state" only where its state is part of the state (no value);
+        "skip" never (no value, no state)."""
         c = self.config
         batch = obs.shape[0]
         if state is None:
             state = self.initial_state(batch)
         elif state.batch_size != batch:
             raise ValueError(f"state is for {state.batch_size} envs, obs for {batch}")
-        obs = obs.to(device=self.device, dtype=torch.float32)
+        obs = obs.to(device=self.device, dtype=self.log_std.dtype)
         starts = episode_start.to(self.device).bool()
 
         actor = self.actor_backbone
-        critic = self.critic_backbone
+        net = self.critic_backbone
         critic_features: Tensor | None = None
-        if isinstance(actor, _MLPBackbone) and isinstance(critic, _MLPBackbone):
+        new_state: PolicyState | None = None
+        if isinstance(actor, _MLPBackbone) and isinstance(net, _MLPBackbone):
             actor_features = actor(obs)
-            if with_value:
-                critic_features = critic(obs)
+            if critic == "value":
+                critic_features = net(obs)
             new_state = state
-        elif isinstance(actor, _GRUBackbone) and isinstance(critic, _GRUBackbone):
-            # the critic's hidden state is part of the state: it always runs
+        elif isinstance(actor, _GRUBackbone) and isinstance(net, _GRUBackbone):
             actor_features, actor_hidden = actor(obs, starts, state.actor_hidden)
-            critic_features, critic_hidden = critic(obs, starts, state.critic_hidden)
-            new_state = state._replace(actor_hidden=actor_hidden, critic_hidden=critic_hidden)
-        elif isinstance(actor, _TransformerBackbone) and isinstance(critic, _TransformerBackbone):
-            history = torch.cat([state.window.to(obs), obs], dim=1)
-            counts = _episode_counts(starts, state.valid.to(self.device), c.context)
-            actor_features = actor(history, counts)
-            if with_value:
-                critic_features = critic(history, counts)
-            new_state = state._replace(window=history[:, -c.context :], valid=counts[:, -1])
+            if critic != "skip":  # the critic's hidden state is part of the state
+                critic_features, critic_hidden = net(obs, starts, state.critic_hidden)
+                new_state = state._replace(actor_hidden=actor_hidden,
+                                           critic_hidden=critic_hidden)
+        elif isinstance(actor, _TransformerBackbone) and isinstance(net, _TransformerBackbone):
+            valid = state.valid.to(self.device)
+            actor_features, actor_cache, new_valid = actor(obs, starts, state.actor_hidden, valid)
+            if critic != "skip":  # the critic's key/value cache is part of the state
+                critic_features, critic_cache, _ = net(obs, starts, state.critic_hidden, valid)
+                new_state = state._replace(actor_hidden=actor_cache, critic_hidden=critic_cache,
+                                           valid=new_valid)
         else:  # pragma: no cover - the constructor builds both from the same config
             raise TypeError("actor and critic backbones differ")
 
         mean = c.accel_limit * torch.tanh(self.mean_head(actor_features))
         value = None
-        if with_value and critic_features is not None:
+        if critic == "value" and critic_features is not None:
             value = self.value_head(critic_features).squeeze(-1)
         return mean, value, new_state
+
+
+def _check_layout(own: Mapping[str, Tensor], saved: Mapping[str, Any], backbone: str) -> None:
+    """One line naming the missing, unexpected and misshapen weights of ``saved``, if any."""
+    if backbone == "transformer" and any(
+        key.startswith(("actor_backbone.encoder.", "critic_backbone.encoder."))
+        or key.endswith("backbone.position.weight") for key in saved
+    ):
+        raise ValueError(
+            "the saved weights are of the per-window Transformer layout (nn.TransformerEncoder "
+            "run over every step's window, positions as input embeddings), which the banded, "
+            "key/value-cached Transformer replaced (#23); they cannot be converted: retrain "
+            "the policy")
+
+    def some(names: list[str]) -> str:
+        more = f" (+{len(names) - 3} more)" if len(names) > 3 else ""
+        return ", ".join(names[:3]) + more
+
+    problems = []
+    missing = [k for k in own if k not in saved]
+    unexpected = [k for k in saved if k not in own]
+    misshapen = [
+        f"{k} has shape {tuple(saved[k].shape)}, not {tuple(v.shape)}"
+        for k, v in own.items()
+        if isinstance(saved.get(k), Tensor) and saved[k].shape != v.shape
+    ]
+    if missing:
+        problems.append(f"missing {some(missing)}")
+    if unexpected:
+        problems.append(f"unexpected {some(unexpected)}")
+    if misshapen:
+        problems.append(some(misshapen))
+    if problems:
+        raise ValueError(f"the saved weights do not fit this {backbone} policy: "
+                         + "; ".join(problems))
 
 
 class PolicyAlgorithm(Algorithm):

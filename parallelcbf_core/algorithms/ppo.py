@@ -60,7 +60,7 @@ from parallelcbf_core.algorithms.rollout import (
     gaussian_entropy,
     gaussian_kl,
     gaussian_log_prob,
-    recompute,
+    recompute_means,
     reset_rollout_inputs,
     scene_split,
 )
@@ -293,7 +293,7 @@ class KLAnchoredPPO:
         #    start, so the anchor's initial state is its state there)
         env_major = _EnvMajor(rollout, advantages, returns)
         anchor_net = self.anchor.network
-        anchor_mean, anchor_log_std, _ = recompute(
+        anchor_mean, anchor_log_std = recompute_means(
             anchor_net, env_major.obs, env_major.starts, anchor_net.initial_state(rollout.num_envs)
         )
         kl_before = gaussian_kl(
@@ -305,7 +305,7 @@ class KLAnchoredPPO:
         stats = self._update(env_major, anchor_mean, anchor_log_std, beta, generator)
 
         # 4. where the update took the policy: approx KL to the rollout policy, KL to the anchor
-        new_mean, new_log_std, _ = recompute(
+        new_mean, new_log_std = recompute_means(
             network, env_major.obs, env_major.starts, rollout.initial_state
         )
         new_logprob = gaussian_log_prob(env_major.actions, new_mean, new_log_std)

@@ -255,7 +255,6 @@ def recompute(
     time (bounds peak memory): obs (N, T, obs_dim), episode_start (N, T), ``state`` before
     ``obs[:, 0]`` -> mean (N, T, A), log_std (A,), value (N, T)."""
     means, values = [], []
-    log_std: Tensor = network.log_std
     with torch.no_grad():
         for begin in range(0, int(obs.shape[0]), chunk_envs):
             part = slice(begin, begin + chunk_envs)
@@ -264,8 +263,23 @@ def recompute(
             )
             means.append(out.mean)
             values.append(out.value)
-            log_std = out.log_std
-    return torch.cat(means), log_std.detach().clone(), torch.cat(values)
+    return torch.cat(means), network.log_std.detach().clone(), torch.cat(values)
+
+
+def recompute_means(
+    network: PolicyNetwork,
+    obs: Tensor,
+    episode_start: Tensor,
+    state: PolicyState,
+    chunk_envs: int = 256,
+) -> tuple[Tensor, Tensor]:
+    """``recompute`` without the critic (``actor_sequence``): mean (N, T, A), log_std (A,)."""
+    with torch.no_grad():
+        means = [
+            network.actor_sequence(obs[part], episode_start[part], select_state(state, part))
+            for part in (slice(b, b + chunk_envs) for b in range(0, int(obs.shape[0]), chunk_envs))
+        ]
+    return torch.cat(means), network.log_std.detach().clone()
 
 
 # --------------------------------------------------------------------- advantages

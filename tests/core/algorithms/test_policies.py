@@ -86,8 +86,11 @@ def test_shapes(backbone: str) -> None:
     if backbone == "gru":
         assert initial.actor_hidden.shape == (3, 2, 12)
     if backbone == "transformer":
-        assert initial.window.shape == (3, CONTEXT, OBS)
-        assert out.state.valid.max() <= CONTEXT
+        # the key/value cache: (B, layers, keys and values, heads, context - 1 tokens, d / H)
+        assert initial.actor_hidden.shape == (3, 2, 2, 2, CONTEXT - 1, 8)
+        assert initial.critic_hidden.shape == initial.actor_hidden.shape
+        assert initial.window.shape == (3, 0, OBS)
+        assert out.state.valid.max() <= CONTEXT - 1
 
 
 @pytest.mark.parametrize("backbone", BACKBONES)
@@ -111,6 +114,12 @@ def test_step_by_step_equals_sequence(backbone: str) -> None:
         assert_states_close(actor_state, full.state)
 
         first = network.forward_sequence(obs[:, :6], starts[:, :6])
+        # the actor alone (BC's and the anchor's path) computes the same means
+        actor_only = network.actor_sequence(obs, starts)
+        torch.testing.assert_close(actor_only, full.mean, atol=1e-5, rtol=1e-5)
+        actor_only = network.actor_sequence(obs[:, 6:], starts[:, 6:], first.state)
+        torch.testing.assert_close(actor_only, full.mean[:, 6:], atol=1e-5, rtol=1e-5)
+
         second = network.forward_sequence(obs[:, 6:], starts[:, 6:], first.state)
         torch.testing.assert_close(second.mean, full.mean[:, 6:], atol=1e-5, rtol=1e-5)
         torch.testing.assert_close(second.value, full.value[:, 6:], atol=1e-5, rtol=1e-5)
@@ -148,17 +157,19 @@ def test_resets_isolate_episodes(backbone: str) -> None:
 @pytest.mark.parametrize("backbone", ["gru", "transformer"])
 def test_memory_reaches_back_within_the_episode(backbone: str) -> None:
     """Without a reset, earlier observations do matter (the state is really used); for the
-    Transformer only the last ``context`` of them."""
+    Transformer only the last ``num_layers * (context - 1) + 1`` of them (its banded layers)."""
     network = small_network(backbone)
-    obs, starts = random_batch(1, 10)
+    steps = 12
+    reach = SMALL["num_layers"] * (CONTEXT - 1) + 1
+    obs, starts = random_batch(1, steps)
     starts[:] = False
     with torch.no_grad():
         base = network.forward_sequence(obs, starts).mean[0, -1]
         recent = obs.clone()
-        recent[0, -2] += 3.0  # inside the last `context` steps
+        recent[0, steps - reach] += 3.0  # the oldest step the Transformer still reaches
         assert not torch.allclose(network.forward_sequence(recent, starts).mean[0, -1], base)
         old = obs.clone()
-        old[0, : 10 - CONTEXT] += 3.0  # all older than the last `context` steps
+        old[0, : steps - reach] += 3.0  # all older than that
         moved = network.forward_sequence(old, starts).mean[0, -1]
     if backbone == "transformer":
         torch.testing.assert_close(moved, base, atol=1e-6, rtol=0)
@@ -277,7 +288,8 @@ def test_config_accepts_lists() -> None:
 
 
 def test_paper_parameter_counts() -> None:
-    """GRU hidden 128 on obs 42 ~ 65 k; Transformer 256 wide, 4 layers, 8 heads, ~ 3.17 M."""
+    """GRU hidden 128 on obs 42 ~ 65 k; Transformer 256 wide, 4 layers, 8 heads, ~ 3.17 M
+    (an age bias of 8 heads x 64 per layer in place of the former 64 x 256 position table)."""
     gru = PolicyNetwork(PolicyConfig(obs_dim=42, action_dim=2, backbone="gru", hidden_size=128))
     transformer = PolicyNetwork(
         PolicyConfig(
@@ -291,7 +303,7 @@ def test_paper_parameter_counts() -> None:
         )
     )
     assert gru.num_actor_parameters() == 66_308
-    assert transformer.num_actor_parameters() == 3_187_460
+    assert transformer.num_actor_parameters() == 3_173_124
     assert abs(gru.num_actor_parameters() / 65_000 - 1) < 0.05
     assert abs(transformer.num_actor_parameters() / 3_170_000 - 1) < 0.05
     # the critic is a backbone of the same size with a scalar head
