@@ -9,8 +9,16 @@ wall times, and the paper profile's wall time extrapolated from measured rates.
   and of the rollout alone.
 * Stages: the smoke pipeline's flows (``collect`` then ``train``) on Prefect's ephemeral API,
   each stage's wall time from the task runs.
+* Policy step: ms per ``PolicyNetwork.step`` (actor and critic, no grad) of 256 envs with a
+  warm state (a full attention cache for the Transformer): the policy's share of a rollout step.
 * Paper estimate: each paper stage's work (rows x epochs, env-steps) divided by the rate
   measured here for the paper's backbone and sizes. An extrapolation, labelled as one.
+* The paper's Transformer (d_model 256, 4 layers, 8 heads, context 64, ~3.17 M parameters):
+  BC samples/s on a small dataset (``PAPER_TRANSFORMER_EPISODES``) and the policy step; no PPO
+  iteration (``ppo_env_steps_per_s`` null), to keep the run short.
+* ``before``: the Transformer figures of the per-window backbone that the banded, key/value
+  cached one replaced (#23), carried over from the results file this run replaces (taken from
+  its Transformer cases the first time), so the two can be shown side by side.
 
 Run: ``python benchmarks/bench_training.py [--quick]``; writes ``results/training.json``.
 """
@@ -18,6 +26,7 @@ Run: ``python benchmarks/bench_training.py [--quick]``; writes ``results/trainin
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import sys
 import tempfile
@@ -47,6 +56,10 @@ RESULT_NAME = "training"
 REPO = Path(__file__).resolve().parents[1]
 #: the paper's dataset: 50,000 attempts of ~82 steps
 PAPER_ROWS = 4.1e6
+#: episodes per scene of the paper-size Transformer's BC epoch (a few batches of 256 windows)
+PAPER_TRANSFORMER_EPISODES = 48
+#: envs of the policy-step timing
+STEP_ENVS = 256
 
 
 def sizes(spec: PreRegistration, backbone: str) -> dict[str, Any]:
@@ -69,6 +82,25 @@ def bc_rate(shards: list[str], config: dict[str, Any], work: Path) -> tuple[floa
     return rate or 1.0 / seconds, policy.network.num_actor_parameters()
 
 
+def step_ms(config: dict[str, Any], num_envs: int = STEP_ENVS, repeats: int = 20) -> float:
+    """ms per ``step`` of ``num_envs`` envs (actor and critic, no grad), after as many warm-up
+    steps as the context (a Transformer's cache full), best of three runs."""
+    network = PolicyAlgorithm(**config).network
+    obs = torch.randn(num_envs, int(config["obs_dim"]))
+    starts = torch.zeros(num_envs, dtype=torch.bool)
+    best = float("inf")
+    with torch.no_grad():
+        state = network.initial_state(num_envs)
+        for _ in range(int(config["context"])):
+            state = network.step(obs, starts, state).state
+        for _ in range(3):
+            started = time.perf_counter()
+            for _ in range(repeats):
+                state = network.step(obs, starts, state).state
+            best = min(best, (time.perf_counter() - started) / repeats)
+    return 1e3 * best
+
+
 def ppo_rate(config: dict[str, Any], num_envs: int, steps: int, work: Path) -> float:
     """Env-steps/s of one PPO iteration (rollout with policy and filter, then the update)."""
     policy = PolicyAlgorithm(**config)
@@ -79,6 +111,22 @@ def ppo_rate(config: dict[str, Any], num_envs: int, steps: int, work: Path) -> f
     started = time.perf_counter()
     ppo.learn()
     return num_envs * steps / (time.perf_counter() - started)
+
+
+#: #23's targets for the smoke-size Transformer on one thread
+TARGETS = {"bc_samples_per_s": 20e3, "ppo_env_steps_per_s": 5e3}
+
+
+def targets(cases: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Each target of ``TARGETS`` with the smoke Transformer's measured value."""
+    case = next((c for c in cases if c["profile"] == "smoke" and c["backbone"] == "transformer"),
+                None)
+    if case is None:
+        return []
+    return [{"description": f"smoke transformer (#23): {metric} >= {target:g}, 1 thread",
+             "value": case[metric], "threshold": target,
+             "status": "pass" if case[metric] is not None and case[metric] >= target else "fail"}
+            for metric, target in TARGETS.items()]
 
 
 def stage_times(quick: bool, tmp: Path) -> dict[str, float]:
@@ -99,9 +147,43 @@ def stage_times(quick: bool, tmp: Path) -> dict[str, float]:
             started = time.perf_counter()
             summary = train_flow(str(spec), runs_dir=str(runs))
             timings["train_total"] = time.perf_counter() - started
-            for stage, result in summary["stages"].items():
-                timings[stage] = float(result.get("seconds", float("nan")))
+            for stage, result in summary["stages"].items():  # tasks.train.StageResult
+                timings[stage] = float(getattr(result, "seconds", float("nan")))
     return timings
+
+
+#: the paper's Transformer (``campaigns/paper.yaml``'s comment: backbone transformer, 4 layers)
+PAPER_TRANSFORMER = {"backbone": "transformer", "num_layers": 4}
+
+
+def _shards(folder: Path, per_scene: int) -> list[str]:
+    """Teacher episodes of the open, single and multi scenes, one shard each."""
+    paths = []
+    for i, scene in enumerate(("open", "single", "multi")):
+        result = collect_episodes(scene, per_scene, seed=i, first_episode_id=i * 10**6)
+        paths.append(write_shard(result.table, shard_path(folder, scene, "s"), scene).path)
+    return paths
+
+
+def _before() -> dict[str, Any] | None:
+    """The per-window Transformer's figures (#23): the ``before`` entry of the results file
+    this run replaces, or, the first time, that file's Transformer cases."""
+    path = REPO / "benchmarks" / "results" / f"{RESULT_NAME}.json"
+    try:
+        previous = json.loads(path.read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return None
+    if "before" in previous:
+        before: dict[str, Any] | None = previous["before"]
+        return before
+    return {
+        "note": "the per-window Transformer (nn.TransformerEncoder over every step's own "
+                "window, every rollout step re-encoding its window) before #23",
+        "timestamp": previous.get("timestamp"),
+        "code": previous.get("code"),
+        "load1": previous.get("load1"),
+        "cases": [c for c in previous.get("cases", []) if c.get("backbone") == "transformer"],
+    }
 
 
 def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
@@ -116,28 +198,33 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     cases: list[dict[str, Any]] = []
     with tempfile.TemporaryDirectory(prefix="bench-training-") as tmpdir:
         tmp = Path(tmpdir)
-        shards = []
-        for i, scene in enumerate(("open", "single", "multi")):
-            result = collect_episodes(scene, episodes // 3, seed=i, first_episode_id=i * 10**6)
-            shards.append(write_shard(result.table, shard_path(tmp / "data", scene, "s"),
-                                      scene).path)
-        # every backbone at the smoke sizes; at the paper's sizes only the paper's backbone
-        # (the paper-size Transformer recomputes a 64-step window per step: BC at batch 256
-        # needs ~100 GB of activations, far beyond this machine)
+        shards = _shards(tmp / "data", episodes // 3)
+        # every backbone at the smoke sizes; at the paper's sizes the paper's backbone and the
+        # paper's Transformer (BC on a small dataset, no PPO iteration: see the docstring)
         profiles = [("smoke", smoke, ("mlp", "gru", "transformer"))]
         if not args.quick:
-            profiles.append(("paper", paper, (paper.policy.backbone,)))
+            profiles.append(("paper", paper, (paper.policy.backbone, "transformer")))
+        small: list[str] = []
         for profile, spec, backbones in profiles:
             for backbone in backbones:
                 config = sizes(spec, backbone)
-                rate, params = bc_rate(shards, config, tmp / f"bc-{profile}-{backbone}")
+                paper_transformer = profile == "paper" and backbone == "transformer"
+                if paper_transformer:
+                    config.update(PAPER_TRANSFORMER)
+                    if not small:
+                        small = _shards(tmp / "small", PAPER_TRANSFORMER_EPISODES)
+                rate, params = bc_rate(small if paper_transformer else shards, config,
+                                       tmp / f"bc-{profile}-{backbone}")
                 n_envs = 64 if args.quick else 256
-                ppo = ppo_rate(config, n_envs, 32, tmp / f"ppo-{profile}-{backbone}")
+                ppo = (None if paper_transformer
+                       else ppo_rate(config, n_envs, 32, tmp / f"ppo-{profile}-{backbone}"))
+                step = step_ms(config)
                 cases.append({"profile": profile, "backbone": backbone, "params": params,
                               "bc_samples_per_s": rate, "ppo_env_steps_per_s": ppo,
-                              "ppo_num_envs": n_envs})
+                              "ppo_num_envs": n_envs, "policy_step_ms": step,
+                              "policy_step_envs": STEP_ENVS})
                 print(f"{profile:6s} {backbone:12s} params {params:>9,}  BC {si(rate)}/s  "
-                      f"PPO {si(ppo)} env-steps/s", flush=True)
+                      f"PPO {si(ppo)} env-steps/s  step {step:.2f} ms", flush=True)
         stages = stage_times(args.quick, tmp)
     estimate: dict[str, float] = {}
     paper_case = next((c for c in cases if c["profile"] == "paper"
@@ -167,12 +254,15 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "paper_estimate_s": estimate,
         "paper_estimate_note": "extrapolated: each paper stage's rows x epochs and env-steps "
         "divided by the rates measured here for the paper's backbone and sizes",
-        "targets": [],
+        "targets": targets(cases),
+        "before": _before(),
     }
     path = write_result(RESULT_NAME, payload)
-    print(format_table(["profile", "backbone", "params", "BC samples/s", "PPO env-steps/s"],
+    print(format_table(["profile", "backbone", "params", "BC samples/s", "PPO env-steps/s",
+                        "step ms"],
                        [[c["profile"], c["backbone"], f"{c['params']:,}",
-                         si(c["bc_samples_per_s"]), si(c["ppo_env_steps_per_s"])]
+                         si(c["bc_samples_per_s"]), si(c["ppo_env_steps_per_s"]),
+                         f"{c['policy_step_ms']:.2f}"]
                         for c in cases]))
     print("smoke stage wall times (s):", {k: round(v, 1) for k, v in stages.items()})
     if estimate:

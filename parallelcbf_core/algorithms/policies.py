@@ -11,7 +11,9 @@ Two ways to run it, with equal results on the same history:
 
 * ``forward_sequence(obs (B, T, obs_dim), episode_start (B, T), state)`` for training on
   sequences (BC, PPO), and
-* ``step(obs (B, obs_dim), episode_start (B,), state)`` for rollouts.
+* ``step(obs (B, obs_dim), episode_start (B,), state)`` for rollouts;
+* ``actor_sequence`` / ``actor_step``: the actor's means without the value, for losses and
+  rollouts that need no critic (BC, the KL anchor, ``predict``).
 
 ``episode_start`` is True where a new episode begins; the recurrent state (GRU) or the attention
 history (Transformer) is reset there, never carried across episodes.
@@ -20,12 +22,21 @@ Backbones:
 
 * ``mlp``: Linear + Tanh layers over the current observation only.
 * ``gru``: ``torch.nn.GRU`` over the sequence; the hidden state is zeroed where an episode starts.
-* ``transformer``: each step's features are the output at the last position of a causal
-  pre-norm Transformer run over that step's window: the last ``context`` observations of its own
-  episode (fewer at the start of an episode). Positions carry a learned embedding of their age
-  (the current step is always position ``context - 1``), so a step's output depends on exactly
-  its window, whatever came before. The step-wise state is that rolling window of raw
-  observations plus how many of its entries are valid.
+* ``transformer``: a causal pre-norm Transformer (LN -> multi-head attention -> residual,
+  LN -> ReLU MLP of 4 d_model -> residual; a final LN) in which each step attends to the
+  steps of its own episode at most ``context - 1`` steps older than itself, itself included:
+  a banded (sliding-window, as in Longformer or Mistral), episode-blocked causal mask.
+  Positions enter as a learned bias per head and per age (0 .. context - 1) on the attention
+  logits, never in the keys or values, so a token's keys and values do not depend on who
+  reads them: ``forward_sequence`` is one pass over [carried-in cache + new tokens], and
+  ``step`` costs one token per layer, reading the cache of each layer's keys and values of the
+  last ``context - 1`` steps (``PolicyState.actor_hidden`` / ``critic_hidden``).
+
+  With one layer a step's features depend on exactly its last ``context`` steps, as in the
+  former model (which ran the whole encoder over each step's own window). With L layers the
+  band compounds: a step reaches ``L * (context - 1) + 1`` steps back within its episode, and
+  never across an episode start. (The former per-window multi-layer semantics cannot be
+  computed in one pass or cached.) Checkpoints of that former layout are refused on load.
 
 ``PolicyState`` is a NamedTuple of batch-first tensors; ``select_state`` slices it by env index
 and ``concat_states`` joins states along the batch.
@@ -77,8 +88,9 @@ class NetworkSettings(Settings):
     num_heads: int = Field(default=4, gt=0, le=MAX_WIDTH,
                            description="Transformer attention heads (must divide d_model)")
     context: int = Field(default=16, gt=0, le=MAX_STEPS,
-                         description="Transformer attention window; the GRU's BPTT window; "
-                                     "ignored by the MLP")
+                         description="Transformer attention band: each layer reads a "
+                                     "step and its context - 1 predecessors in the episode; "
+                                     "the GRU's BPTT window; ignored by the MLP")
     init_log_std: float = Field(default=-1.0, description="initial log std of the Gaussian")
 
     def _io_width(self) -> int:
@@ -132,18 +144,20 @@ class PolicyState(NamedTuple):
     """Recurrent state of actor and critic; every field is batch first (B, ...).
 
     Unused fields have size zero after the batch dimension, so every backbone's state slices
-    the same way.
+    the same way (``select_state``, ``concat_states``, ``detach``, ``to`` work field-wise).
+    ``actor_hidden`` / ``critic_hidden`` hold each network's own state, whatever its kind.
     """
 
-    #: GRU: actor hidden state (B, num_layers, hidden_size); other backbones (B, 0)
+    #: actor state. GRU: hidden state (B, num_layers, hidden_size). Transformer: key/value
+    #: cache (B, num_layers, 2 (keys, values), num_heads, context - 1, d_model / num_heads),
+    #: oldest token first. MLP: (B, 0)
     actor_hidden: Tensor
-    #: GRU: critic hidden state (B, num_layers, hidden_size); other backbones (B, 0)
+    #: critic state, as ``actor_hidden``
     critic_hidden: Tensor
-    #: Transformer: the last ``context`` observations, oldest first (B, context, obs_dim);
-    #: other backbones (B, 0, obs_dim)
+    #: (B, 0, obs_dim) for every backbone (the former Transformer's observation window)
     window: Tensor
-    #: Transformer: how many trailing entries of ``window`` belong to the current episode (B,)
-    #: int64 in [0, context]; zeros for other backbones
+    #: Transformer: how many trailing cache entries belong to the current episode (B,) int64
+    #: in [0, context - 1]; zeros for other backbones
     valid: Tensor
 
     @property
@@ -247,6 +261,24 @@ class _GRUBackbone(nn.Module):
 _QUERY_BLOCK = 64
 
 
+def _attention(q: Tensor, k: Tensor, v: Tensor, mask: Tensor) -> Tensor:
+    """softmax(q k^T / sqrt(dh) + mask) v over (B, H, T, dh) queries and (B, H, K, dh) keys and
+    values. Without autograd torch's fused kernel; with it the plain product, softmax and
+    product (torch falls back to a slower generic path when the mask needs a gradient)."""
+    if not torch.is_grad_enabled():
+        return nn.functional.scaled_dot_product_attention(q, k, v, attn_mask=mask)
+    batch, heads, steps, dh = q.shape
+    length = k.shape[2]
+    scores = torch.baddbmm(
+        mask.reshape(batch * heads, steps, length),
+        q.reshape(batch * heads, steps, dh),
+        k.reshape(batch * heads, length, dh).transpose(1, 2),
+        alpha=dh**-0.5,
+    )
+    weights = torch.softmax(scores, dim=-1).view(batch, heads, steps, length)
+    return weights @ v
+
+
 class _TransformerBlock(nn.Module):
     """One pre-norm layer: ``x + MHA(LN(x))``, then ``x + FF(LN(x))`` (ReLU, 4 d_model wide).
 
@@ -271,20 +303,26 @@ class _TransformerBlock(nn.Module):
         nn.init.normal_(self.age_bias, std=0.02)
 
     def forward(
-        self, x: Tensor, cache: Tensor | None, allowed: Tensor, age: Tensor
+        self, x: Tensor, cache: Tensor | None, allowed: Tensor, age: Tensor,
+        into: Tensor | None = None,
     ) -> tuple[Tensor, Tensor, Tensor]:
         """x (B, T, d); cache (B, 2, H, S, d / H): keys and values of the S carried-in tokens,
         or None; allowed (B, T, S + T) bool and age (T, S + T) long over [cache, new tokens]
-        -> (new x, keys and values (B, H, S + T, d / H) each)."""
+        -> (new x, keys and values (B, H, S + T, d / H) each). Without autograd, ``into``
+        (B, 2, H, S + T, d / H), its first S tokens already the cache, may take the place of
+        ``cache``: the new keys and values are written into it in place."""
         batch, steps, d_model = x.shape
         heads = self.num_heads
         dh = d_model // heads
-        # one copy into head-major (3, B, H, T, dh): q, k, v are contiguous views of it
         qkv = self.qkv(self.norm1(x)).view(batch, steps, 3, heads, dh).permute(2, 0, 3, 1, 4)
-        q, k, v = qkv.contiguous().unbind(0)
-        if cache is not None:
-            k = torch.cat([cache[:, 0], k], dim=2)
-            v = torch.cat([cache[:, 1], v], dim=2)
+        if into is not None:
+            into[:, :, :, into.shape[3] - steps :] = qkv[1:].transpose(0, 1)
+            q, k, v = qkv[0], into[:, 0], into[:, 1]
+        else:  # one copy into head-major (3, B, H, T, dh): q, k, v are contiguous views of it
+            q, k, v = qkv.contiguous().unbind(0)
+            if cache is not None:
+                k = torch.cat([cache[:, 0], k], dim=2)
+                v = torch.cat([cache[:, 1], v], dim=2)
         length = k.shape[2]
         carried = length - steps
         window = self.age_bias.shape[1]
@@ -297,11 +335,10 @@ class _TransformerBlock(nn.Module):
             lo, hi = max(0, begin + carried - (window - 1)), end + carried
             mask = torch.where(allowed[:, None, begin:end, lo:hi], bias[:, begin:end, lo:hi],
                                float("-inf"))  # every query may read itself: no empty row
-            outputs.append(nn.functional.scaled_dot_product_attention(
-                q[:, :, begin:end], k[:, :, lo:hi], v[:, :, lo:hi], attn_mask=mask))
+            outputs.append(_attention(q[:, :, begin:end], k[:, :, lo:hi], v[:, :, lo:hi], mask))
         attended = outputs[0] if len(outputs) == 1 else torch.cat(outputs, dim=2)
         x = x + self.out(attended.transpose(1, 2).reshape(batch, steps, d_model))
-        x = x + self.ff2(torch.relu(self.ff1(self.norm2(x))))
+        x = x + self.ff2(torch.relu_(self.ff1(self.norm2(x))))
         return x, k, v
 
 
@@ -321,43 +358,75 @@ class _TransformerBackbone(nn.Module):
         self.norm = nn.LayerNorm(config.d_model)
         self.features = config.d_model
 
-    def forward(
-        self, obs: Tensor, starts: Tensor, cache: Tensor, valid: Tensor
-    ) -> tuple[Tensor, Tensor, Tensor]:
-        """obs (B, T, D), starts (B, T) bool; cache (B, layers, 2, H, context - 1, d / H):
-        each layer's keys and values of the last ``context - 1`` tokens, oldest first, of
-        which the trailing ``valid`` (B,) belong to the episode going on before ``obs[:, 0]``
-        -> features (B, T, d_model), the cache and ``valid`` after ``obs[:, -1]``."""
-        steps = obs.shape[1]
+    def forward(self, obs: Tensor, band: _Band, cache: Tensor) -> tuple[Tensor, Tensor]:
+        """obs (B, T, D); ``band`` (``_band``) says which keys each step may read; cache
+        (B, layers, 2, H, context - 1, d / H): each layer's keys and values of the last
+        ``context - 1`` tokens, oldest first -> features (B, T, d_model) and the cache after
+        ``obs[:, -1]``."""
         slots = self.context - 1
-        device = obs.device
-        t = torch.arange(steps, device=device)
-        episode = starts.long().cumsum(dim=1)  # episode 0 continues the carried-in one
-        use_cache = slots > 0 and bool((valid > 0).any())
-        if use_cache:  # the carried-in entries: the trailing `valid` are episode 0, the rest none
-            slot = torch.arange(slots, device=device)
-            carried = torch.where(slot >= slots - valid[:, None], 0, -1)
-            key_episode = torch.cat([carried, episode], dim=1)
-        else:
-            key_episode = episode
-        carried_len = key_episode.shape[1] - steps
-        age = t[:, None] + carried_len - torch.arange(key_episode.shape[1], device=device)
-        allowed = ((key_episode[:, None, :] == episode[:, :, None])
-                   & ((age >= 0) & (age < self.context))[None])
-
+        steps = obs.shape[1]
         x = self.input(obs)
-        kept: list[Tensor] = []  # each layer's keys, values of the last `slots` tokens
-        for index, layer in enumerate(self.layers):
-            x, keys, values = layer(x, cache[:, index] if use_cache else None, allowed, age)
-            short = slots - keys.shape[2]
-            for part in (keys, values):  # fewer tokens than slots: invalid zeros in front
-                kept.append(nn.functional.pad(part, (0, 0, short, 0)) if short > 0
-                            else part[:, :, part.shape[2] - slots :])
-        new_cache = torch.stack(kept, dim=1).view(cache.shape)  # one copy for all layers
-        last_start = torch.where(starts, t, -1).max(dim=1).values  # -1: no start in obs
-        count = torch.where(last_start >= 0, steps - last_start, valid + steps)
+        if band.use_cache and not torch.is_grad_enabled():
+            # rollouts: one buffer [cache, new tokens] of every layer, written in place; the
+            # new cache is a view of it (a step copies the cache once, not three times)
+            shape = list(cache.shape)
+            shape[4] += steps
+            buffer = cache.new_empty(shape)
+            buffer[:, :, :, :, :slots] = cache
+            for index, layer in enumerate(self.layers):
+                x, _, _ = layer(x, None, band.allowed, band.age, into=buffer[:, index])
+            new_cache = buffer[:, :, :, :, steps:]
+            if steps > 1:  # keep only the last `slots` tokens alive
+                new_cache = new_cache.contiguous()
+        else:
+            kept: list[Tensor] = []  # each layer's keys, values of the last `slots` tokens
+            for index, layer in enumerate(self.layers):
+                past = cache[:, index] if band.use_cache else None
+                x, keys, values = layer(x, past, band.allowed, band.age)
+                short = slots - keys.shape[2]
+                for part in (keys, values):  # fewer tokens than slots: invalid zeros in front
+                    kept.append(nn.functional.pad(part, (0, 0, short, 0)) if short > 0
+                                else part[:, :, part.shape[2] - slots :])
+            new_cache = torch.stack(kept, dim=1).view(cache.shape)  # one copy for all layers
         features: Tensor = self.norm(x)
-        return features, new_cache, count.clamp(max=slots)
+        return features, new_cache
+
+
+class _Band(NamedTuple):
+    """Which keys each new token may read, shared by the actor and the critic."""
+
+    #: whether the carried-in cache holds any entry of a current episode (else it is skipped)
+    use_cache: bool
+    #: (B, T, S + T) bool over [cache (S = context - 1 entries, or none), new tokens]: the key
+    #: is of the query's episode and 0 <= age < context
+    allowed: Tensor
+    #: (T, S + T) long: query step minus key step
+    age: Tensor
+    #: (B,) the cached entries of the current episode after the last token, <= context - 1
+    valid: Tensor
+
+
+def _band(starts: Tensor, valid: Tensor, context: int) -> _Band:
+    """starts (B, T) bool; valid (B,): how many trailing cache entries belong to the episode
+    going on before ``starts[:, 0]``."""
+    steps = starts.shape[1]
+    slots = context - 1
+    device = starts.device
+    t = torch.arange(steps, device=device)
+    episode = starts.long().cumsum(dim=1)  # episode 0 continues the carried-in one
+    use_cache = slots > 0 and bool((valid > 0).any())
+    if use_cache:  # the carried-in entries: the trailing `valid` are episode 0, the rest none
+        slot = torch.arange(slots, device=device)
+        carried = torch.where(slot >= slots - valid[:, None], 0, -1)
+        key_episode = torch.cat([carried, episode], dim=1)
+    else:
+        key_episode = episode
+    length = key_episode.shape[1]
+    age = t[:, None] + (length - steps) - torch.arange(length, device=device)
+    allowed = (key_episode[:, None, :] == episode[:, :, None]) & ((age >= 0) & (age < context))
+    last_start = torch.where(starts, t, -1).max(dim=1).values  # -1: no start in this piece
+    count = torch.where(last_start >= 0, steps - last_start, valid + steps)
+    return _Band(use_cache, allowed, age, count.clamp(max=slots))
 
 
 Backbone = _MLPBackbone | _GRUBackbone | _TransformerBackbone
@@ -521,12 +590,12 @@ class PolicyNetwork(nn.Module):
                 new_state = state._replace(actor_hidden=actor_hidden,
                                            critic_hidden=critic_hidden)
         elif isinstance(actor, _TransformerBackbone) and isinstance(net, _TransformerBackbone):
-            valid = state.valid.to(self.device)
-            actor_features, actor_cache, new_valid = actor(obs, starts, state.actor_hidden, valid)
+            band = _band(starts, state.valid.to(self.device), c.context)
+            actor_features, actor_cache = actor(obs, band, state.actor_hidden)
             if critic != "skip":  # the critic's key/value cache is part of the state
-                critic_features, critic_cache, _ = net(obs, starts, state.critic_hidden, valid)
+                critic_features, critic_cache = net(obs, band, state.critic_hidden)
                 new_state = state._replace(actor_hidden=actor_cache, critic_hidden=critic_cache,
-                                           valid=new_valid)
+                                           valid=band.valid)
         else:  # pragma: no cover - the constructor builds both from the same config
             raise TypeError("actor and critic backbones differ")
 

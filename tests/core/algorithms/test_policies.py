@@ -127,6 +127,10 @@ def test_step_by_step_equals_sequence(backbone: str) -> None:
     graded = network.forward_sequence(obs, starts)
     torch.testing.assert_close(graded.mean.detach(), full.mean, atol=1e-5, rtol=1e-5)
     torch.testing.assert_close(graded.value.detach(), full.value, atol=1e-5, rtol=1e-5)
+    graded = network.forward_sequence(obs[:, 6:], starts[:, 6:], first.state)  # state carried in
+    torch.testing.assert_close(graded.mean.detach(), full.mean[:, 6:], atol=1e-5, rtol=1e-5)
+    torch.testing.assert_close(graded.value.detach(), full.value[:, 6:], atol=1e-5, rtol=1e-5)
+    assert_states_close(graded.state.detach(), full.state)
 
 
 @pytest.mark.parametrize("backbone", BACKBONES)
