@@ -20,7 +20,8 @@ wall times, and the paper profile's wall time extrapolated from measured rates.
   cached one replaced (#23), carried over from the results file this run replaces (taken from
   its Transformer cases the first time), so the two can be shown side by side.
 
-Run: ``python benchmarks/bench_training.py [--quick]``; writes ``results/training.json``.
+Run: ``python benchmarks/bench_training.py [--quick] [--backbones mlp,gru,...] [--no-stages]
+[--result NAME]``; writes ``results/training.json`` (``results/NAME.json`` with ``--result``).
 """
 
 from __future__ import annotations
@@ -46,7 +47,7 @@ import torch
 from common import code_version, format_table, load1, si, write_result
 
 from parallelcbf_core.algorithms.bc import BCConfig, BehaviorCloning
-from parallelcbf_core.algorithms.policies import PolicyAlgorithm
+from parallelcbf_core.algorithms.policies import BACKBONES, PolicyAlgorithm
 from parallelcbf_core.algorithms.ppo import KLAnchoredPPO, PPOConfig
 from parallelcbf_core.data.collection import collect_episodes
 from parallelcbf_core.data.shards import shard_path, write_shard
@@ -165,10 +166,10 @@ def _shards(folder: Path, per_scene: int) -> list[str]:
     return paths
 
 
-def _before() -> dict[str, Any] | None:
+def _before(name: str) -> dict[str, Any] | None:
     """The per-window Transformer's figures (#23): the ``before`` entry of the results file
-    this run replaces, or, the first time, that file's Transformer cases."""
-    path = REPO / "benchmarks" / "results" / f"{RESULT_NAME}.json"
+    this run replaces (``results/<name>.json``), or, the first time, its Transformer cases."""
+    path = REPO / "benchmarks" / "results" / f"{name}.json"
     try:
         previous = json.loads(path.read_text(encoding="utf-8"))
     except (OSError, ValueError):
@@ -190,7 +191,16 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="small dataset, no stage timing")
     parser.add_argument("--episodes", type=int, default=512)
+    parser.add_argument("--backbones", default=",".join(BACKBONES),
+                        help="comma-separated backbones at the smoke sizes (default: all)")
+    parser.add_argument("--no-stages", action="store_true",
+                        help="skip the smoke pipeline's stage timing")
+    parser.add_argument("--result", default=RESULT_NAME,
+                        help="the results file's name (results/NAME.json)")
     args = parser.parse_args(argv)
+    smoke_backbones = tuple(args.backbones.split(","))
+    if unknown := set(smoke_backbones) - set(BACKBONES):
+        parser.error(f"--backbones: unknown {sorted(unknown)}; choose from {list(BACKBONES)}")
     torch.set_num_threads(1)  # small-batch RL: one thread beats two contending ones
     smoke = PreRegistration.from_yaml(REPO / "campaigns" / "smoke.yaml")
     paper = PreRegistration.from_yaml(REPO / "campaigns" / "paper.yaml")
@@ -201,7 +211,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         shards = _shards(tmp / "data", episodes // 3)
         # every backbone at the smoke sizes; at the paper's sizes the paper's backbone and the
         # paper's Transformer (BC on a small dataset, no PPO iteration: see the docstring)
-        profiles = [("smoke", smoke, ("mlp", "gru", "transformer"))]
+        profiles = [("smoke", smoke, smoke_backbones)]
         if not args.quick:
             profiles.append(("paper", paper, (paper.policy.backbone, "transformer")))
         small: list[str] = []
@@ -225,7 +235,7 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
                               "policy_step_envs": STEP_ENVS})
                 print(f"{profile:6s} {backbone:12s} params {params:>9,}  BC {si(rate)}/s  "
                       f"PPO {si(ppo)} env-steps/s  step {step:.2f} ms", flush=True)
-        stages = stage_times(args.quick, tmp)
+        stages = {} if args.no_stages else stage_times(args.quick, tmp)
     estimate: dict[str, float] = {}
     paper_case = next((c for c in cases if c["profile"] == "paper"
                        and c["backbone"] == paper.policy.backbone), None)
@@ -255,9 +265,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
         "paper_estimate_note": "extrapolated: each paper stage's rows x epochs and env-steps "
         "divided by the rates measured here for the paper's backbone and sizes",
         "targets": targets(cases),
-        "before": _before(),
+        "before": _before(args.result),
     }
-    path = write_result(RESULT_NAME, payload)
+    path = write_result(args.result, payload)
     print(format_table(["profile", "backbone", "params", "BC samples/s", "PPO env-steps/s",
                         "step ms"],
                        [[c["profile"], c["backbone"], f"{c['params']:,}",

@@ -1,4 +1,5 @@
-"""Learned policies (Layer 3): an MLP, GRU or causal-Transformer actor-critic.
+"""Learned policies (Layer 3): an MLP, GRU, causal-Transformer or selective state-space
+(Mamba-style) actor-critic.
 
 ``PolicyNetwork`` holds two networks that share nothing but their input:
 
@@ -15,8 +16,8 @@ Two ways to run it, with equal results on the same history:
 * ``actor_sequence`` / ``actor_step``: the actor's means without the value, for losses and
   rollouts that need no critic (BC, the KL anchor, ``predict``).
 
-``episode_start`` is True where a new episode begins; the recurrent state (GRU) or the attention
-history (Transformer) is reset there, never carried across episodes.
+``episode_start`` is True where a new episode begins; the recurrent state (GRU, SSM) or the
+attention history (Transformer) is reset there, never carried across episodes.
 
 Backbones:
 
@@ -37,6 +38,12 @@ Backbones:
   band compounds: a step reaches ``L * (context - 1) + 1`` steps back within its episode, and
   never across an episode start. (The former per-window multi-layer semantics cannot be
   computed in one pass or cached.) Checkpoints of that former layout are refused on load.
+* ``ssm``: a Mamba-style selective state-space model (``algorithms.ssm``: Gu & Dao 2023, the
+  equations are in its docstring): ``num_layers`` pre-norm residual layers of width ``d_model``,
+  state size ``d_state``. Sequences run a chunked parallel scan, ``step`` the recurrence (O(1) in
+  history); both are equal to float tolerance. The scan state and the causal conv's window are
+  zeroed where an episode starts, also inside a training sequence; they are the state in
+  ``actor_hidden`` / ``critic_hidden`` (B, num_layers, ``ssm.state_width``).
 
 ``PolicyState`` is a NamedTuple of batch-first tensors; ``select_state`` slices it by env index
 and ``concat_states`` joins states along the batch.
@@ -54,16 +61,18 @@ from pydantic import BeforeValidator, Field, ValidationError, model_validator
 from torch import Tensor, nn
 
 from parallelcbf_core.algorithms.base import Algorithm
+from parallelcbf_core.algorithms.ssm import SSMBackbone
 from parallelcbf_core.limits import (
     MAX_LAYERS,
     MAX_PARAMETERS,
+    MAX_STATE,
     MAX_STEPS,
     MAX_WIDTH,
     parameter_estimate,
 )
 from parallelcbf_core.settings import Settings, settings_error
 
-BACKBONES = ("mlp", "gru", "transformer")
+BACKBONES = ("mlp", "gru", "transformer", "ssm")
 
 
 def _widths(value: Any) -> Any:
@@ -75,22 +84,26 @@ class NetworkSettings(Settings):
     """The policy network's settings: a campaign spec's ``policy`` section (swapping the
     backbone is a spec change only) and, with the env's sizes, ``PolicyConfig``."""
 
-    backbone: Literal["mlp", "gru", "transformer"] = Field(
+    backbone: Literal["mlp", "gru", "transformer", "ssm"] = Field(
         default="mlp", description="one of BACKBONES")
     hidden_sizes: Annotated[tuple[int, ...], BeforeValidator(_widths)] = Field(
         default=(128, 128), description="widths of the MLP trunk (Linear + Tanh each); "
                                         "empty: a linear policy")
     hidden_size: int = Field(default=128, gt=0, le=MAX_WIDTH, description="GRU hidden size")
     num_layers: int = Field(default=1, gt=0, le=MAX_LAYERS,
-                            description="GRU layers / Transformer layers")
+                            description="GRU layers / Transformer layers / SSM layers")
     d_model: int = Field(default=64, gt=0, le=MAX_WIDTH,
-                         description="Transformer width (the feed-forward width is 4 d_model)")
+                         description="Transformer width (the feed-forward width is 4 d_model); "
+                                     "SSM width (its inner width is 2 d_model)")
+    d_state: int = Field(default=16, gt=0, le=MAX_STATE,
+                         description="SSM state size per channel (the paper's N)")
     num_heads: int = Field(default=4, gt=0, le=MAX_WIDTH,
                            description="Transformer attention heads (must divide d_model)")
     context: int = Field(default=16, gt=0, le=MAX_STEPS,
                          description="Transformer attention band: each layer reads a "
                                      "step and its context - 1 predecessors in the episode; "
-                                     "the GRU's BPTT window; ignored by the MLP")
+                                     "the GRU's and the SSM's BPTT window; ignored by "
+                                     "the MLP")
     init_log_std: float = Field(default=-1.0, description="initial log std of the Gaussian")
 
     def _io_width(self) -> int:
@@ -103,7 +116,7 @@ class NetworkSettings(Settings):
         if len(self.hidden_sizes) > MAX_LAYERS or max(self.hidden_sizes, default=0) > MAX_WIDTH:
             raise ValueError(f"hidden_sizes: at most {MAX_LAYERS} layers of at most "
                              f"{MAX_WIDTH} units")
-        if self.d_model % self.num_heads:
+        if self.backbone == "transformer" and self.d_model % self.num_heads:
             raise ValueError(
                 f"d_model ({self.d_model}) must be divisible by num_heads ({self.num_heads})")
         weights = self.parameter_estimate()
@@ -118,7 +131,7 @@ class NetworkSettings(Settings):
         settings ask memory for, bounded before anything is allocated."""
         return parameter_estimate(self.backbone, self.hidden_sizes, self.hidden_size,
                                   self.num_layers, self.d_model, self._io_width(),
-                                  self.num_heads, self.context)
+                                  self.num_heads, self.context, self.d_state)
 
 
 class PolicyConfig(NetworkSettings):
@@ -148,7 +161,8 @@ class PolicyState(NamedTuple):
     ``actor_hidden`` / ``critic_hidden`` hold each network's own state, whatever its kind.
     """
 
-    #: actor state. GRU: hidden state (B, num_layers, hidden_size). Transformer: key/value
+    #: actor state. GRU: hidden state (B, num_layers, hidden_size). SSM: scan states and conv
+    #: windows (B, num_layers, ssm.state_width). Transformer: key/value
     #: cache (B, num_layers, 2 (keys, values), num_heads, context - 1, d_model / num_heads),
     #: oldest token first. MLP: (B, 0)
     actor_hidden: Tensor
@@ -429,7 +443,7 @@ def _band(starts: Tensor, valid: Tensor, context: int) -> _Band:
     return _Band(use_cache, allowed, age, count.clamp(max=slots))
 
 
-Backbone = _MLPBackbone | _GRUBackbone | _TransformerBackbone
+Backbone = _MLPBackbone | _GRUBackbone | _TransformerBackbone | SSMBackbone
 
 
 def _make_backbone(config: PolicyConfig) -> Backbone:
@@ -437,6 +451,8 @@ def _make_backbone(config: PolicyConfig) -> Backbone:
         return _MLPBackbone(config)
     if config.backbone == "gru":
         return _GRUBackbone(config)
+    if config.backbone == "ssm":
+        return SSMBackbone(config.obs_dim, config.d_model, config.num_layers, config.d_state)
     return _TransformerBackbone(config)
 
 
@@ -491,6 +507,8 @@ class PolicyNetwork(nn.Module):
         elif c.backbone == "transformer":
             hidden = (batch, c.num_layers, 2, c.num_heads, c.context - 1,
                       c.d_model // c.num_heads)
+        elif isinstance(self.actor_backbone, SSMBackbone):
+            hidden = (batch, *self.actor_backbone.state_shape)
         return PolicyState(
             actor_hidden=torch.zeros(hidden, device=device, dtype=dtype),
             critic_hidden=torch.zeros(hidden, device=device, dtype=dtype),
@@ -530,8 +548,8 @@ class PolicyNetwork(nn.Module):
         self, obs: Tensor, episode_start: Tensor, state: PolicyState | None
     ) -> tuple[Tensor, PolicyState]:
         """``step`` without the value: (mean (B, A), new state). The critic is skipped where
-        nothing of it is part of the state (MLP: half the cost of ``step``); the GRU's hidden
-        state and the Transformer's key/value cache of the critic are kept up to date."""
+        nothing of it is part of the state (MLP: half the cost of ``step``); the critic's state
+        of the GRU and the SSM and the Transformer's key/value cache are kept up to date."""
         self._check_step(obs, episode_start)
         mean, _, new_state = self._run(
             obs.unsqueeze(1), episode_start.unsqueeze(1), state, critic="state"
@@ -587,6 +605,12 @@ class PolicyNetwork(nn.Module):
             actor_features, actor_hidden = actor(obs, starts, state.actor_hidden)
             if critic != "skip":  # the critic's hidden state is part of the state
                 critic_features, critic_hidden = net(obs, starts, state.critic_hidden)
+                new_state = state._replace(actor_hidden=actor_hidden,
+                                           critic_hidden=critic_hidden)
+        elif isinstance(actor, SSMBackbone) and isinstance(net, SSMBackbone):
+            actor_features, actor_hidden = actor(obs, starts, state.actor_hidden.to(obs))
+            if critic != "skip":  # as the GRU: the critic's state is part of the state
+                critic_features, critic_hidden = net(obs, starts, state.critic_hidden.to(obs))
                 new_state = state._replace(actor_hidden=actor_hidden,
                                            critic_hidden=critic_hidden)
         elif isinstance(actor, _TransformerBackbone) and isinstance(net, _TransformerBackbone):
