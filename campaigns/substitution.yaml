@@ -1,8 +1,8 @@
 # The backbone substitution at smoke size (the paper's Table 3 experiment, docs/substitution.md):
 # one collection of 2,000 attempts and its audit gate, then behaviour cloning with every backbone
 # of `substitution.backbones` on that one dataset under the identical `stages.bc` settings and
-# seed, then each backbone's Stage-0. Sized for 2 cores: the Transformer is small (d_model 32,
-# 2 layers, context 8), because today each of its steps re-encodes its own window.
+# seed, then each backbone's Stage-0. Sized for 2 cores: the smoke sizes of each backbone
+# (the Transformer d_model 64, 2 layers, 4 heads, context 16; the SSM d_model 64, 2 layers).
 #
 #   parallelcbf run substitution --campaign campaigns/substitution.yaml
 #
@@ -63,8 +63,8 @@ substitution:
   # the backbones trained, in order: each one of parallelcbf_core.algorithms.policies.BACKBONES
   backbones: [mlp, gru, transformer, ssm]
   policies:
-    transformer: {d_model: 32, num_layers: 2, num_heads: 4, context: 8}
-    ssm: {d_model: 32, num_layers: 2, d_state: 16}
+    transformer: {d_model: 64, num_layers: 2, num_heads: 4, context: 16}
+    ssm: {d_model: 64, num_layers: 2, d_state: 16}
 stages:
   # bc and stage0 run here; critic and ppo are required by the spec model (the pipeline
   # flows could run this spec too) and unused by the substitution flow
