@@ -7,14 +7,16 @@
 #
 # The paper: GRU hidden 128 (~65 k parameters; ours 66,308) plateaus at BC loss 0.0595; the
 # causal Transformer d_model 256, 4 layers, 8 heads, context 64 (~3.17 M; ours 3,187,460)
-# reaches 0.00603. Device: the spec has no device field yet (every stage trains on the CPU); a
-# `device: cuda` belongs here once the stages take one. Not yet run: it waits for the faster
-# Transformer (branch tf) and the ssm backbone.
+# reaches 0.00603. Device: auto, so every stage (collection, each BC, each Stage-0) runs on CUDA
+# where torch.cuda.is_available(), else on the CPU; the ledger records which with each artifact
+# (metadata.device), and GPU and CPU runs give different shards and checkpoints. Not yet run:
+# it waits for the faster Transformer (branch tf) and the ssm backbone.
 name: substitution-paper
 seed: 42
 description: The paper's Layer-3 substitution (Table 3) on the paper campaign's dataset.
 environment:
   name: toy2d
+device: auto
 safety:
   filter: DualBarrierCBF
   gamma: 0.25

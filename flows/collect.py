@@ -57,7 +57,7 @@ def recorded_shards(ledger: Ledger, prereg_sha256: str) -> dict[str, dict[str, A
 
 def _shard_metadata(meta: dict[str, Any], prereg_sha256: str) -> dict[str, Any]:
     keep = ("bucket", "index", "attempts", "seed", "first_episode_id", "episodes",
-            "attempted", "accepted", "outcomes", "env_steps", "seconds")
+            "attempted", "accepted", "outcomes", "env_steps", "device", "seconds")
     return {"prereg_sha256": prereg_sha256, **{k: meta[k] for k in keep}}
 
 

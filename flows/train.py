@@ -71,6 +71,9 @@ def train_flow(campaign: str, runs_dir: str = "runs") -> dict[str, Any]:
     check_runs_dir(runs_dir)
     committed = commit_spec(campaign, runs_dir)
     spec, sha = committed.spec, committed.sha256
+    # the stages run in this process: `device: cuda` without CUDA is refused before any of them
+    logger.info("campaign %s: the stages compute on %s (device: %s)", spec.name,
+                spec.compute_device(), spec.device)
     ledger = Ledger.in_runs_dir(runs_dir)
     shards = audited_shards(ledger, sha)
     if not shards:

@@ -4,7 +4,10 @@ The plan is a pure function of the committed spec: every shard has a bucket, an 
 of attempts, a seed derived from the campaign seed, a range of episode ids and the spec's
 ``safety`` section (the task builds its own filter from it: a filter is not shared between
 threads). So any runner
-(threads, Dask, a resumed run) produces the same shards, byte for byte.
+(threads, Dask, a resumed run) produces the same shards, byte for byte, on one kind of device:
+the env and the filter compute where the spec's ``device`` resolves on the task's machine, and
+CUDA's kernels (and its random streams) differ from the CPU's, so a shard collected on CUDA is
+a different file (the ledger records the device with every shard).
 """
 
 from __future__ import annotations
@@ -20,8 +23,10 @@ from prefect import task
 from parallelcbf_core.algorithms import Algorithm, ScriptedTeacher, load
 from parallelcbf_core.data.collection import collect_episodes
 from parallelcbf_core.data.shards import shard_path, write_shard
+from parallelcbf_core.device import compute_device
 from parallelcbf_core.envs.factory import environment
 from parallelcbf_core.envs.scenes import SCENES
+from parallelcbf_core.envs.settings import DEVICE_TYPES
 from parallelcbf_core.ops.prereg import PreRegistration
 from parallelcbf_core.ops.safety_spec import build_filter, safety_section
 from parallelcbf_core.seeding import derive_seed
@@ -44,6 +49,8 @@ class ShardPlan:
     safety: dict[str, Any]
     #: the spec's ``environment`` section as plain JSON: the simulator and its settings
     environment: dict[str, Any]
+    #: the spec's ``device`` setting, resolved by the task on the machine it runs on
+    device: str = "cpu"
 
     def as_dict(self) -> dict[str, Any]:
         return asdict(self)
@@ -81,6 +88,7 @@ def plan_shards(spec: PreRegistration, prereg_sha256: str) -> list[ShardPlan]:
                     path=str(shard_path(root, bucket, f"shard-{index:05d}")),
                     safety=plain(spec.safety),
                     environment=plain(spec.environment),
+                    device=spec.device,
                 )
             )
             first_id += n
@@ -96,9 +104,11 @@ def _teacher(teacher_path: str | None, environment_name: str) -> Algorithm:
 def collect_shard_fn(
     plan: dict[str, Any], runs_dir: str, teacher_path: str | None = None
 ) -> dict[str, Any]:
-    """Collect one shard's attempts and write it; returns the metadata the flow records."""
+    """Collect one shard's attempts and write it; returns the metadata the flow records
+    (``device``: where the env, the teacher and the filter computed)."""
     shard = ShardPlan(**plan)
-    env = environment(shard.environment)
+    name = str(shard.environment["name"])
+    env = environment(shard.environment, compute_device(shard.device, DEVICE_TYPES[name]))
     started = time.perf_counter()
     result = collect_episodes(
         shard.bucket,
@@ -121,6 +131,7 @@ def collect_shard_fn(
         "accepted": result.accepted,
         "outcomes": result.outcomes,
         "env_steps": result.env_steps,
+        "device": result.device,
         "seconds": time.perf_counter() - started,
         "pid": os.getpid(),
     }

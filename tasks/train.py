@@ -7,6 +7,13 @@ critic's and PPO's rollouts and Stage-0 all run with the spec's filter; BC reads
 runs none), checkpoints atomically under a directory per spec and stage (so a stage
 interrupted mid-way restarts from its last checkpoint), saves the resulting policy and records
 it in the ledger with its lineage. It returns plain metrics; the flow's gate decides.
+
+Every stage computes where the spec's ``device`` resolves on the machine it runs on
+(``PreRegistration.compute_device``): its networks, and its envs and filter
+(``environment(spec.environment, device)``). The ledger records that device with what the stage
+produced (``metadata.device`` of the checkpoint, of DAgger's shards and of Stage-0's
+evaluation: the device the network's parameters were on). Policies are saved as CPU tensors
+(``Algorithm.save``) and load on the CPU (``algorithms.load``), whatever trained them.
 """
 
 from __future__ import annotations
@@ -61,6 +68,8 @@ class StageResult:
     rows: list[dict[str, Any]] = field(default_factory=list)
     #: Stage-0: the report's path
     report_path: str | None = None
+    #: where the stage's network (and envs) computed, e.g. ``cpu`` or ``cuda:0``
+    device: str = "cpu"
     #: wall-clock seconds (the flow sets it)
     seconds: float = 0.0
 
@@ -128,19 +137,26 @@ def verify_inputs(ledger: Ledger, paths: Iterable[str | os.PathLike[str]]) -> di
 
 def make_policy(spec: PreRegistration, network: NetworkSettings | None = None) -> PolicyAlgorithm:
     """The spec's policy network (``network``, default ``spec.policy``) for its environment's
-    observation and action spaces, initialised from ``derive_seed(spec.seed, "policy")`` (so a
-    rerun of the pipeline trains the same policy, and every backbone of a substitution starts
-    from the same generator state)."""
+    observation and action spaces, initialised on the CPU from ``derive_seed(spec.seed,
+    "policy")`` (so a rerun of the pipeline trains the same policy, and every backbone of a
+    substitution starts from the same generator state, on any device), then moved to the
+    spec's device (``spec.compute_device()``)."""
     env = environment(spec.environment)
     settings = spec.policy if network is None else network
     with torch.random.fork_rng(devices=[]):
         torch.manual_seed(derive_seed(spec.seed, "policy"))
-        return PolicyAlgorithm(obs_dim=env.obs_dim, action_dim=env.dim,
-                               accel_limit=env.accel_limit, **settings.model_dump())
+        policy = PolicyAlgorithm(obs_dim=env.obs_dim, action_dim=env.dim,
+                                 accel_limit=env.accel_limit, **settings.model_dump())
+    return policy.to(spec.compute_device())
 
 
-def _load_policy(path: str) -> PolicyAlgorithm:
-    return PolicyAlgorithm.load(path)
+def _load_policy(path: str, device: torch.device) -> PolicyAlgorithm:
+    return PolicyAlgorithm.load(path).to(device)
+
+
+def _device(policy: PolicyAlgorithm) -> str:
+    """Where ``policy``'s parameters are (what the ledger records as the stage's device)."""
+    return str(policy.network.device)
 
 
 def _record_policy(
@@ -151,7 +167,7 @@ def _record_policy(
     sha = policy.save(path)
     # JSON has no NaN: a diverged metric is recorded as null (its gate row keeps the NaN)
     metadata = {k: (None if isinstance(v, float) and not math.isfinite(v) else v)
-                for k, v in metadata.items()}
+                for k, v in {**metadata, "device": _device(policy)}.items()}
     with ctx.ledger().writer() as writer:
         writer.record_artifact(path, "checkpoint", sha256=sha, run_id=ctx.run_id, stage=stage,
                                parents=list(dict.fromkeys(parents)), metadata=dict(metadata))
@@ -211,7 +227,7 @@ def bc_stage_fn(
                                {"backbone": policy.network.config.backbone, **bc.metrics()})
     return StageResult(stage=stage, metrics=bc.metrics(), history=_plain(bc.history),
                        halt_reason=bc.halt_reason, policy_path=path, policy_sha256=sha,
-                       params=policy.network.num_actor_parameters())
+                       params=policy.network.num_actor_parameters(), device=_device(policy))
 
 
 def dagger_stage_fn(
@@ -220,11 +236,12 @@ def dagger_stage_fn(
     """DAgger rounds from the BC policy; every aggregated shard is recorded in the ledger."""
     spec = ctx.spec()
     hashes = verify_inputs(ctx.ledger(), [policy_path, *shard_paths])
-    policy = _load_policy(policy_path)
+    device = spec.compute_device()
+    policy = _load_policy(policy_path, device)
     d = spec.stages.dagger
     if d is None:
         raise ValueError(f"campaign {spec.name!r} has no stages.dagger section")
-    env = environment(spec.environment)
+    env = environment(spec.environment, device)
     ledger = ctx.ledger()
     recorded: list[str] = []
     shard_landed = _units("dagger", d.rounds * sum(w > 0 for w in d.scenes.values()))
@@ -235,7 +252,8 @@ def dagger_stage_fn(
                 info.path, "shard", sha256=info.sha256, rows=info.rows, run_id=ctx.run_id,
                 stage="dagger", parents=[hashes[policy_path]],
                 metadata={"prereg_sha256": ctx.prereg_sha256, "bucket": info.scene,
-                          "round": round_index, "episodes": info.episodes, "dagger": True},
+                          "round": round_index, "episodes": info.episodes, "dagger": True,
+                          "device": _device(policy)},
             )
         recorded.append(info.sha256)
         shard_landed()
@@ -254,23 +272,25 @@ def dagger_stage_fn(
     path, sha = _record_policy(ctx, policy, "dagger", parents, dagger.metrics())
     return StageResult(stage="dagger", metrics=dagger.metrics(),
                        history=_plain(dagger.history), halt_reason=dagger.halt_reason,
-                       policy_path=path, policy_sha256=sha)
+                       policy_path=path, policy_sha256=sha, device=_device(policy))
 
 
 def critic_stage_fn(ctx: StageContext, policy_path: str) -> StageResult:
     """Fit the value function on rollouts of the frozen policy."""
     spec = ctx.spec()
     hashes = verify_inputs(ctx.ledger(), [policy_path])
-    policy = _load_policy(policy_path)
+    device = spec.compute_device()
+    policy = _load_policy(policy_path, device)
     config = spec.stages.critic
-    result = warmup_critic(policy, config, make_env=environment(spec.environment).make,
+    result = warmup_critic(policy, config, make_env=environment(spec.environment, device).make,
                            progress=_units("critic", config.iterations),
                            safety_filter=build_filter(spec.safety),
                            seed=derive_seed(spec.seed, "critic"))
     metrics = result.metrics()
     path, sha = _record_policy(ctx, policy, "critic", [hashes[policy_path]], metrics)
     return StageResult(stage="critic", metrics=metrics, history=[],
-                       halt_reason=result.halt_reason, policy_path=path, policy_sha256=sha)
+                       halt_reason=result.halt_reason, policy_path=path, policy_sha256=sha,
+                       device=_device(policy))
 
 
 #: the PPO rollout env factory; tests swap it to inject faults (e.g. a collision)
@@ -281,13 +301,14 @@ def ppo_stage_fn(ctx: StageContext, policy_path: str) -> StageResult:
     """KL-anchored PPO from the warmed-up policy, anchored to a frozen copy of it."""
     spec = ctx.spec()
     hashes = verify_inputs(ctx.ledger(), [policy_path])
-    policy = _load_policy(policy_path)
-    anchor = copy.deepcopy(policy)
+    device = spec.compute_device()
+    policy = _load_policy(policy_path, device)
+    anchor = copy.deepcopy(policy)  # on the same device
     config = spec.stages.ppo
     monitors = DefaultWatchdogRegistry.from_preregistration(
         spec, "ppo", committed_sha256=ctx.prereg_sha256, during_training=True
     )
-    make_env = ppo_env_factory or environment(spec.environment).make
+    make_env = ppo_env_factory or environment(spec.environment, device).make
     ppo = KLAnchoredPPO(policy, anchor, config, ctx.stage_dir("ppo") / "checkpoints",
                         watchdogs=monitors, forensics=ctx.forensics("ppo"),
                         progress=_units("ppo", config.iterations), make_env=make_env,
@@ -296,7 +317,8 @@ def ppo_stage_fn(ctx: StageContext, policy_path: str) -> StageResult:
     metrics = {**ppo.metrics(), "ppo/monitor_halts": float(len(monitors.events))}
     path, sha = _record_policy(ctx, policy, "ppo", [hashes[policy_path]], metrics)
     return StageResult(stage="ppo", metrics=metrics, history=_plain(ppo.history),
-                       halt_reason=ppo.halt_reason, policy_path=path, policy_sha256=sha)
+                       halt_reason=ppo.halt_reason, policy_path=path, policy_sha256=sha,
+                       device=_device(policy))
 
 
 def stage0_stage_fn(ctx: StageContext, policy_path: str, stage: str = "stage0") -> StageResult:
@@ -306,10 +328,11 @@ def stage0_stage_fn(ctx: StageContext, policy_path: str, stage: str = "stage0") 
     substitution (the evaluations view then holds ``<stage>`` and ``<stage>-report`` rows)."""
     spec = ctx.spec()
     hashes = verify_inputs(ctx.ledger(), [policy_path])
-    policy = _load_policy(policy_path)
+    device = spec.compute_device()
+    policy = _load_policy(policy_path, device)
     seed = derive_seed(spec.seed, "stage0")
     settings = spec.stages.stage0
-    make_env = environment(spec.environment).make
+    make_env = environment(spec.environment, device).make
     with_report = sum(settings.report_episodes.values()) > 0
     evaluated = _units(stage, 2 if with_report else 1)  # the gated scenes, the reported
     shield = build_filter(spec.safety)
@@ -338,7 +361,7 @@ def stage0_stage_fn(ctx: StageContext, policy_path: str, stage: str = "stage0") 
             )
         writer.record_artifact(report_path, "evaluation", sha256=report_sha, run_id=ctx.run_id,
                                stage=stage, parents=[hashes[policy_path]],
-                               metadata={"seed": seed})
+                               metadata={"seed": seed, "device": _device(policy)})
     publish_table(f"{stage}-evaluation", rows,
                   "Stage-0 evaluation per scene (gated and reported)")
     total = sum(o.episodes for o in gated.values())
@@ -354,7 +377,7 @@ def stage0_stage_fn(ctx: StageContext, policy_path: str, stage: str = "stage0") 
     }
     return StageResult(stage=stage, metrics=metrics, history=[], halt_reason=None,
                        policy_path=policy_path, policy_sha256=hashes[policy_path], rows=rows,
-                       report_path=str(report_path))
+                       report_path=str(report_path), device=_device(policy))
 
 
 bc_stage = task(name="bc")(bc_stage_fn)

@@ -64,11 +64,14 @@ class Algorithm(ABC):
         return cls(**config)
 
     def save(self, path: str | os.PathLike[str]) -> str:
-        """Write the algorithm atomically; returns the file's SHA-256."""
+        """Write the algorithm atomically; returns the file's SHA-256. Tensors are written as
+        CPU tensors, wherever they live (a policy trained on CUDA loads on a CPU-only machine,
+        and its file does not name the device it trained on)."""
         buffer = io.BytesIO()
+        state = {k: v.detach().cpu() if isinstance(v, Tensor) else v
+                 for k, v in self.state_dict().items()}
         torch.save(
-            {"algorithm": self.algorithm_name, "config": self.config(),
-             "state_dict": self.state_dict()},
+            {"algorithm": self.algorithm_name, "config": self.config(), "state_dict": state},
             buffer,
         )
         return atomic_write_bytes(path, buffer.getvalue())
@@ -83,7 +86,9 @@ class Algorithm(ABC):
 
 
 def load(path: str | os.PathLike[str]) -> Algorithm:
-    """Load any saved algorithm, whatever its class, with ``weights_only=True``."""
+    """Load any saved algorithm, whatever its class, with ``weights_only=True``, on the CPU
+    (``map_location="cpu"``: a file with CUDA tensors loads on a machine without CUDA); move a
+    policy with ``PolicyAlgorithm.to``."""
     try:
         saved = torch.load(path, map_location="cpu", weights_only=True)
     except FileNotFoundError:

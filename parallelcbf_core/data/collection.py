@@ -36,6 +36,8 @@ class CollectionResult:
     accepted: int
     env_steps: int
     outcomes: dict[str, int]  # episodes per termination reason name (lower case)
+    #: where the env and the filter computed (``table`` is built from CPU copies, whatever it is)
+    device: str = "cpu"
 
 
 def collect_episodes(
@@ -58,7 +60,8 @@ def collect_episodes(
         teacher: the nominal policy (default ``ScriptedTeacher()``).
         safety_filter: the filter (default ``DualBarrierCBF()``; the pipeline passes its spec's,
             ``ops.safety_spec.build_filter(spec.safety)``).
-        make_env: ``(num_envs, scene, seed) -> vector env``.
+        make_env: ``(num_envs, scene, seed) -> vector env``; the teacher and the filter compute
+            on its device (``envs.factory.environment(settings, device).make``).
         progress: called with the number of episodes that finished at each step.
     """
     if attempts < 1:
@@ -86,4 +89,5 @@ def collect_episodes(
         accepted=int(success.sum()),
         env_steps=run.steps * n,
         outcomes=run.outcomes,
+        device=str(obs.device),
     )

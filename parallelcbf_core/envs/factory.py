@@ -1,16 +1,21 @@
 """Building vector envs from the environment's settings: the factory signature rollouts,
 collection and evaluation share, so tests can inject an env (a fault, a short horizon) without
 touching the algorithms, and a campaign spec's ``environment`` section (``envs.settings``: the
-simulator and every scene setting) is what every stage's envs are built from."""
+simulator and every scene setting) is what every stage's envs are built from, on the device
+the spec's ``device`` resolves to (``parallelcbf_core.device``)."""
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from functools import cache, partial
 from typing import Any
 
+import torch
+
 from parallelcbf_core.envs.settings import (
+    DEVICE_TYPES,
     ENVIRONMENTS,
     EnvironmentSection,
     Toy2DSettings,
@@ -25,10 +30,13 @@ SceneArg = str | Mapping[str, float]
 #: ``(num_envs, scene, seed) -> vector env``
 EnvFactory = Callable[[int, Any, int], Any]
 
+_CPU = torch.device("cpu")
 
-def _toy2d(settings: Toy2DSettings, num_envs: int, scene: SceneArg,
+
+def _toy2d(settings: Toy2DSettings, device: torch.device, num_envs: int, scene: SceneArg,
            seed: int) -> Toy2DAvoidanceVecEnv:
-    return Toy2DAvoidanceVecEnv(num_envs, scene=scene, seed=seed, **settings.env_kwargs())
+    return Toy2DAvoidanceVecEnv(num_envs, scene=scene, seed=seed, device=device,
+                                **settings.env_kwargs())
 
 
 def _mujoco_uav(settings: UAVSettings, num_envs: int, scene: SceneArg, seed: int) -> Any:
@@ -38,10 +46,17 @@ def _mujoco_uav(settings: UAVSettings, num_envs: int, scene: SceneArg, seed: int
     return MuJoCoUAVVecEnv(num_envs, scene=scene, seed=seed, **settings.env_kwargs())
 
 
-def make_factory(settings: EnvironmentSection) -> EnvFactory:
-    """``(num_envs, scene, seed) -> vector env`` of the simulator and settings ``settings``."""
+def make_factory(settings: EnvironmentSection,
+                 device: str | torch.device = "cpu") -> EnvFactory:
+    """``(num_envs, scene, seed) -> vector env`` of the simulator and settings ``settings``,
+    its tensors on ``device``; ``ValueError`` for a device type the simulator does not step on
+    (``DEVICE_TYPES``: the quadrotor is CPU physics)."""
+    where = torch.device(device)
+    if where.type not in DEVICE_TYPES[settings.name]:
+        raise ValueError(f"device: the {settings.name} simulator steps on "
+                         f"{'/'.join(DEVICE_TYPES[settings.name])} only, not {where}")
     if isinstance(settings, Toy2DSettings):
-        return partial(_toy2d, settings)
+        return partial(_toy2d, settings, where)
     return partial(_mujoco_uav, settings)
 
 
@@ -65,15 +80,23 @@ class EnvironmentInfo:
     accel_limit: float
     #: observation entries per obstacle slot (position, velocity, R, mask, then extras)
     slot_size: int
+    #: where ``make``'s envs keep their tensors (and so where the filter computes)
+    device: torch.device = _CPU
 
 
-def environment(settings: EnvironmentSection | Mapping[str, Any] | str) -> EnvironmentInfo:
+def environment(settings: EnvironmentSection | Mapping[str, Any] | str,
+                device: str | torch.device = "cpu") -> EnvironmentInfo:
     """The environment of ``settings`` (a spec's ``environment`` section, its plain form, or a
     simulator's name for its defaults: one of ``ENVIRONMENTS``), its spaces read from a one-env
-    instance."""
+    instance on the CPU; ``make`` builds its envs on ``device`` (a stage passes
+    ``spec.compute_device()``)."""
     if isinstance(settings, str) and settings not in ENVIRONMENTS:
         raise ValueError(f"environment must be one of {list(ENVIRONMENTS)}, got {settings!r}")
-    return _environment(environment_section(settings))
+    info = _environment(environment_section(settings))
+    where = torch.device(device)
+    if where == info.device:
+        return info
+    return dataclasses.replace(info, make=make_factory(info.settings, where), device=where)
 
 
 @cache

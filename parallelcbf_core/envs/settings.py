@@ -41,6 +41,13 @@ FIXED: dict[str, dict[str, float | int]] = {
     "toy2d": {"dt": 0.05, "episode_steps": 200, "accel_limit": 1.0},
     "mujoco_uav": {"dt": 0.05, "episode_steps": 200, "accel_limit": 1.0},
 }
+#: the torch device types each simulator steps on (a spec's ``device``, ``parallelcbf_core
+#: .device``): Toy2D's physics are tensor operations on any device; the quadrotor's are
+#: ``mujoco.batch``'s, on the CPU only
+DEVICE_TYPES: dict[str, tuple[str, ...]] = {
+    "toy2d": ("cpu", "cuda"),
+    "mujoco_uav": ("cpu",),
+}
 
 
 class _Environment(Settings):

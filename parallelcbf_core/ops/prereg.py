@@ -20,6 +20,7 @@ from collections.abc import Mapping
 from pathlib import Path
 from typing import Any, Literal
 
+import torch
 import yaml
 from pydantic import (
     BaseModel,
@@ -39,8 +40,9 @@ from parallelcbf_core.algorithms.dagger import DAggerConfig
 from parallelcbf_core.algorithms.policies import BACKBONES, NetworkSettings
 from parallelcbf_core.algorithms.ppo import PPOConfig
 from parallelcbf_core.data.integrity import atomic_write_text, canonical_json, sha256_bytes
+from parallelcbf_core.device import DeviceSetting, compute_device
 from parallelcbf_core.envs.scenes import SCENES
-from parallelcbf_core.envs.settings import ENVIRONMENTS, EnvironmentSpec
+from parallelcbf_core.envs.settings import DEVICE_TYPES, ENVIRONMENTS, EnvironmentSpec
 from parallelcbf_core.evaluation import Stage0Config
 from parallelcbf_core.limits import (
     MAX_ATTEMPTS,
@@ -511,6 +513,12 @@ class PreRegistration(_Section):
     description: str = ""
     #: the simulator and its settings (``envs.factory.environment(spec.environment)``)
     environment: EnvironmentSpec
+    #: where every stage computes (``parallelcbf_core.device``): ``cpu`` (the default; a spec
+    #: that says so hashes as one written before the field existed), ``cuda`` or ``auto``;
+    #: resolved where a stage runs (``compute_device``), recorded with what it produced
+    device: DeviceSetting = Field(
+        default="cpu", description="where the stages compute: cpu, cuda, or auto (cuda when "
+                                   "torch.cuda.is_available(), else cpu)")
     #: the safety filter every stage runs with (``safety_spec.build_filter``)
     safety: SafetySpec
     curriculum: Curriculum
@@ -521,6 +529,19 @@ class PreRegistration(_Section):
     #: a backbone-substitution experiment (the substitution flow); None: none. A spec without
     #: one hashes as it did before the field existed (``canonical_json`` leaves it out)
     substitution: Substitution | None = None
+
+    @field_validator("device")
+    @classmethod
+    def _device_fits_the_simulator(cls, value: str, info: ValidationInfo) -> str:
+        env = info.data.get("environment")
+        if env is None:  # the environment itself failed: its own error says why
+            return value
+        supported = DEVICE_TYPES[env.name]
+        if value not in ("cpu", "auto") and value not in supported:
+            raise ValueError(f"{value} requested but the {env.name} simulator steps on "
+                             f"{'/'.join(supported)} only (mujoco.batch physics); use cpu, or "
+                             "auto (which keeps it on the CPU)")
+        return value
 
     @model_validator(mode="after")
     def _check(self) -> PreRegistration:
@@ -537,12 +558,25 @@ class PreRegistration(_Section):
 
     @model_serializer(mode="wrap")
     def _without_unset_sections(self, handler: SerializerFunctionWrapHandler) -> Any:
-        """The dump leaves out an unset ``substitution``: a spec that does not use a section
-        added to the format later hashes as it did before the section existed."""
+        """The dump leaves out an unset ``substitution`` and the default ``device: cpu``: a spec
+        that does not use a setting added to the format later hashes as it did before the
+        setting existed."""
         data = handler(self)
         if isinstance(data, dict) and data.get("substitution") is None:
             data.pop("substitution", None)
+        if isinstance(data, dict) and data.get("device") == "cpu":
+            data.pop("device", None)
         return data
+
+    def compute_device(self) -> torch.device:
+        """Where this spec's stages compute on this machine (``device`` resolved by
+        ``parallelcbf_core.device.compute_device`` for the spec's simulator). ``SpecError``
+        (one line) for ``device: cuda`` on a machine without CUDA: ``device: cuda requested
+        but torch.cuda.is_available() is False``."""
+        try:
+            return compute_device(self.device, DEVICE_TYPES[self.environment.name])
+        except ValueError as err:
+            raise SpecError(f"campaign {self.name!r}: {err}") from None
 
     def backbone_policy(self, backbone: str) -> NetworkSettings:
         """The network of ``backbone`` in this spec's substitution: ``policy`` with that backbone
@@ -629,8 +663,12 @@ class PreRegistration(_Section):
 
     def changes(self, committed: PreRegistration) -> list[str]:
         """The settings in which this spec differs from ``committed``, one
-        ``"field: committed -> now"`` each (dotted fields, in spec order)."""
-        return _changes(committed.model_dump(mode="json"), self.model_dump(mode="json"), "")
+        ``"field: committed -> now"`` each (dotted fields, in spec order; ``device`` as set,
+        though its default is left out of the dump)."""
+        def dump(spec: PreRegistration) -> dict[str, Any]:
+            return {"device": spec.device, **spec.model_dump(mode="json")}
+
+        return _changes(dump(committed), dump(self), "")
 
     @classmethod
     def verify_against(cls, path: str | os.PathLike[str],

@@ -36,6 +36,9 @@ def test_smoke_campaign_completes_and_verifies(tmp_path: Path) -> None:
         "FROM artifacts WHERE kind = 'shard' GROUP BY 1"
     ).to_pylist()
     assert {r["bucket"]: r["n"] for r in recorded} == planned
+    devices = ledger.query("SELECT DISTINCT metadata->>'$.device' AS d FROM artifacts "
+                           "WHERE kind = 'shard'").column("d").to_pylist()
+    assert devices == ["cpu"]  # where each shard's env and filter ran
     tol = spec.predicted_yield.tolerance_pp
     for row in summary["yields"]:
         assert abs(row["delta_pp"]) <= tol, row

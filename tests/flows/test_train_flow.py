@@ -80,6 +80,14 @@ def test_every_backbone_runs_the_pipeline_through_ppo(collected: Path, tmp_path:
     stages = [r["stage"] for r in ledger.query(
         "SELECT stage FROM artifacts WHERE kind = 'checkpoint' ORDER BY seq").to_pylist()]
     assert stages == ["bc", "dagger", "critic", "ppo"]
+    # every stage records where it ran: the spec's default device, the CPU
+    devices = ledger.query(
+        "SELECT stage, metadata->>'$.device' AS device FROM artifacts "
+        "WHERE kind IN ('checkpoint', 'evaluation') OR (kind = 'shard' AND stage = 'dagger')"
+    ).to_pylist()
+    assert {d["stage"] for d in devices} == {"bc", "dagger", "critic", "ppo", "stage0"}
+    assert {d["device"] for d in devices} == {"cpu"}
+    assert {r.device for r in summary["stages"].values()} == {"cpu"}
     gates = {r["stage"] for r in ledger.query("SELECT stage FROM gates").to_pylist()}
     assert {"bc", "dagger", "critic", "ppo", "stage0"} <= gates
     evaluations = ledger.query(

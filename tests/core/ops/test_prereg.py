@@ -226,6 +226,10 @@ def test_top_level_must_be_a_mapping(tmp_path: Path) -> None:
         (lambda d: d["stages"]["stage0"]["episodes"].update(open=10**9),
          "episode counts must be in"),
         (lambda d: d["safety"].update(backup_slack=math.inf), "safety.backup_slack"),
+        (lambda d: d.update(device="gpu"), "device: Input should be 'cpu', 'cuda' or 'auto'"),
+        (lambda d: d.update(device=True), "device: Input should be 'cpu', 'cuda' or 'auto'"),
+        (lambda d: d.update(environment={"name": "mujoco_uav"}, device="cuda"),
+         "device: .*cuda requested but the mujoco_uav simulator steps on cpu only"),
     ],
 )
 def test_invalid_values_are_named(tmp_path: Path, edit, message: str) -> None:  # type: ignore[no-untyped-def]
@@ -383,6 +387,7 @@ def test_a_setting_has_one_definition() -> None:
          "policy.hidden_sizes: [128, 128] -> [64, 64]"),
         ("curriculum", lambda d: d["curriculum"].update(total_attempts=3000),
          "curriculum.total_attempts: 2000 -> 3000"),
+        ("device", lambda d: d.update(device="auto"), "device: 'cpu' -> 'auto'"),
     ],
 )
 def test_an_edit_after_commit_is_named_by_field(tmp_path: Path, section: str, edit,  # type: ignore[no-untyped-def]
@@ -397,3 +402,46 @@ def test_an_edit_after_commit_is_named_by_field(tmp_path: Path, section: str, ed
     with pytest.raises(SpecMismatchError) as err:
         PreRegistration.verify_against(edited, committed)
     assert str(err.value).endswith(f"changed since commit: {field}"), (section, str(err.value))
+
+
+# -- device (#23): where the stages compute ------------------------------------------------
+def test_device_is_cpu_by_default_and_a_cpu_spec_hashes_as_before(tmp_path: Path) -> None:
+    """``device: cpu`` (the default) is left out of the committed JSON, so every spec written
+    before the field existed keeps its hash; ``auto`` and ``cuda`` are committed, each its own
+    hash."""
+    smoke = _smoke()
+    assert smoke.device == "cpu" and "device" not in json.loads(smoke.canonical_json())
+    hashes = {}
+    for device in ("cpu", "auto", "cuda"):
+        spec = PreRegistration.from_mapping({**_smoke_dict(), "device": device})
+        assert spec.device == device
+        sha = spec.commit_to_artifact(tmp_path / f"{device}.json")
+        assert PreRegistration.verify(tmp_path / f"{device}.json", sha).device == device
+        hashes[device] = sha
+    assert hashes["cpu"] == smoke.sha256()
+    assert len(set(hashes.values())) == 3
+    assert json.loads((tmp_path / "auto.json").read_text())["device"] == "auto"
+
+
+def test_a_spec_resolves_its_device_on_this_machine(monkeypatch: pytest.MonkeyPatch) -> None:
+    import torch
+
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert _smoke().compute_device() == torch.device("cpu")
+    auto = PreRegistration.from_mapping({**_smoke_dict(), "device": "auto"})
+    assert auto.compute_device() == torch.device("cpu")
+    # a spec for a GPU machine loads and verifies anywhere; a stage refuses it in one line
+    cuda = PreRegistration.from_mapping({**_smoke_dict(), "device": "cuda"})
+    with pytest.raises(SpecError) as err:
+        cuda.compute_device()
+    assert str(err.value) == ("campaign 'smoke': device: cuda requested but "
+                              "torch.cuda.is_available() is False")
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    assert auto.compute_device() == cuda.compute_device() == torch.device("cuda")
+    uav = PreRegistration.from_yaml(CAMPAIGNS / "mujoco-smoke.yaml")
+    uav_auto = PreRegistration.from_mapping({**uav.model_dump(mode="json"), "device": "auto"})
+    assert uav_auto.compute_device() == torch.device("cpu")  # CPU physics: the run stays there
+
+
+def test_the_gpu_campaign_asks_for_auto() -> None:
+    assert PreRegistration.from_yaml(CAMPAIGNS / "substitution-paper.yaml").device == "auto"
