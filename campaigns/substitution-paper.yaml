@@ -6,7 +6,7 @@
 #   parallelcbf run substitution --campaign campaigns/substitution-paper.yaml
 #
 # The paper: GRU hidden 128 (~65 k parameters; ours 66,308) plateaus at BC loss 0.0595; the
-# causal Transformer d_model 256, 4 layers, 8 heads, context 64 (~3.17 M; ours 3,187,460)
+# causal Transformer d_model 256, 4 layers, 8 heads, context 64 (~3.17 M; ours 3,173,124)
 # reaches 0.00603. Device: auto, so every stage (collection, each BC, each Stage-0) runs on CUDA
 # where torch.cuda.is_available(), else on the CPU; the ledger records which with each artifact
 # (metadata.device), and GPU and CPU runs give different shards and checkpoints. Not yet run:

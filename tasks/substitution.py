@@ -201,6 +201,9 @@ def _sizes(network: NetworkSettings) -> str:
     if network.backbone == "transformer":
         return f"d_model {network.d_model}, {network.num_layers} layer(s), " \
                f"{network.num_heads} heads, context {network.context}"
+    if network.backbone == "ssm":
+        return f"d_model {network.d_model}, {network.num_layers} layer(s), " \
+               f"d_state {network.d_state}"
     return ", ".join(f"{k} {v}" for k, v in plain(network).items() if k != "backbone")
 
 
