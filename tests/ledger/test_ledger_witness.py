@@ -217,6 +217,7 @@ def _write_and_publish(runs_dir: str) -> None:
     publish_ledger_head(ledger)
 
 
+@pytest.mark.slow  # starts a Prefect test server
 @pytest.mark.usefixtures("prefect_harness")
 def test_a_consistent_rewrite_fails_against_the_head_published_to_prefect(
     tmp_path: Path, monkeypatch: pytest.MonkeyPatch

@@ -104,6 +104,7 @@ def cloned(
     return policy, bc, seen, forensics
 
 
+@pytest.mark.slow
 def test_mlp_clones_the_teacher_with_a_low_val_loss(
     cloned: tuple[PolicyAlgorithm, BehaviorCloning, list[dict[str, float]], FailureForensics],
     shards: list[Path],
@@ -138,6 +139,7 @@ def test_mlp_clones_the_teacher_with_a_low_val_loss(
                            fresh.network.actor_parameters()[0])
 
 
+@pytest.mark.slow
 def test_cloned_mlp_reaches_the_goal_behind_the_filter(
     cloned: tuple[PolicyAlgorithm, BehaviorCloning, list[dict[str, float]], FailureForensics],
 ) -> None:

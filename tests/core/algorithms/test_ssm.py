@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from budget import examples
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
@@ -43,7 +44,7 @@ def random_inputs(batch: int, steps: int, width: int, state: int, seed: int,
     return u, delta, A, B, C, starts, h0
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=examples(40), deadline=None)
 @given(batch=st.integers(1, 5), steps=st.integers(1, 37), chunk=st.integers(1, 12),
        seed=st.integers(0, 2**31 - 1), delta_scale=st.sampled_from([0.05, 2.0, 20.0]),
        start_rate=st.sampled_from([0.0, 0.15, 0.6]))

@@ -18,6 +18,7 @@ from pathlib import Path
 import pytest
 import torch
 import torch.nn.functional as F
+from budget import examples
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from torch import Tensor
@@ -141,7 +142,7 @@ def chunked(net: PolicyNetwork, obs: Tensor, starts: Tensor,
     return torch.cat(means, 1), torch.cat(values, 1), state
 
 
-@settings(max_examples=25, deadline=None)
+@settings(max_examples=examples(25), deadline=None)
 @given(
     layers=st.integers(1, 3),
     context=st.integers(1, 5),
@@ -225,7 +226,7 @@ def test_the_receptive_field_is_layers_times_context_minus_one_plus_one(layers: 
         close(net.forward_sequence(outside, starts).mean[0, -1], base)
 
 
-@settings(max_examples=20, deadline=None)
+@settings(max_examples=examples(20), deadline=None)
 @given(layers=st.integers(1, 3), start=st.integers(1, 10), seed=st.integers(0, 2**16))
 def test_nothing_crosses_an_episode_start(layers: int, start: int, seed: int) -> None:
     """Changing anything before an episode start (and the carried-in state) changes nothing

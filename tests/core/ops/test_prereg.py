@@ -8,6 +8,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from budget import examples
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
@@ -282,7 +283,7 @@ def _paths(data: object, prefix: tuple[object, ...] = ()) -> list[tuple[object, 
 _SMOKE_PATHS = _paths(yaml.safe_load((CAMPAIGNS / "smoke.yaml").read_text()))
 
 
-@settings(max_examples=300, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=examples(300), deadline=None, suppress_health_check=[HealthCheck.too_slow])
 @given(path=st.sampled_from(_SMOKE_PATHS), value=_VALUES, extra=st.sampled_from(_SMOKE_PATHS),
        extra_value=_VALUES)
 def test_the_loader_fuzzed_over_field_values(path: tuple[object, ...], value: object,
@@ -312,7 +313,7 @@ def test_the_loader_fuzzed_over_field_values(path: tuple[object, ...], value: ob
     assert all(math.isfinite(v) for v in spec.curriculum.attempts.values())
 
 
-@settings(max_examples=300, deadline=None)
+@settings(max_examples=examples(300), deadline=None)
 @given(text=st.text(max_size=200))
 def test_the_loader_fuzzed_over_yaml_documents(tmp_path_factory: pytest.TempPathFactory,
                                               text: str) -> None:

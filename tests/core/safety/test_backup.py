@@ -225,6 +225,7 @@ def test_the_invariant_holds_along_whole_trajectories(seed: int, steps: int, dim
         assert bool(B.certify(state).all())
 
 
+@pytest.mark.slow
 @needs_kernel
 @pytest.mark.parametrize("dim", [2, 3])
 def test_the_kernel_answers_as_the_torch_gate_bit_for_bit(dim: int) -> None:
