@@ -247,8 +247,11 @@ def _jsonable(value: Any) -> Any:
 
 def write_result(name: str, payload: dict[str, Any]) -> Path:
     """Write ``results/<name>.json`` atomically (temp file in the same folder + ``os.replace``),
-    adding the benchmark name, a UTC timestamp and ``machine_info()``."""
-    RESULTS_DIR.mkdir(parents=True, exist_ok=True)
+    adding the benchmark name, a UTC timestamp and ``machine_info()``. A ``--quick`` run's
+    payload (``"quick": true``) goes to the git-ignored ``results/quick/<name>.json`` instead,
+    so a smoke test never overwrites the committed figures."""
+    directory = RESULTS_DIR / "quick" if payload.get("quick") else RESULTS_DIR
+    directory.mkdir(parents=True, exist_ok=True)
     document = {
         "benchmark": name,
         "timestamp": _dt.datetime.now(_dt.UTC).isoformat(timespec="seconds"),
@@ -256,8 +259,8 @@ def write_result(name: str, payload: dict[str, Any]) -> Path:
         "code": code_version(),
         **payload,
     }
-    target = RESULTS_DIR / f"{name}.json"
-    fd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=".json.tmp", dir=RESULTS_DIR)
+    target = directory / f"{name}.json"
+    fd, tmp = tempfile.mkstemp(prefix=f".{name}.", suffix=".json.tmp", dir=directory)
     try:
         with os.fdopen(fd, "w", encoding="utf-8") as fh:
             json.dump(_jsonable(document), fh, indent=2, allow_nan=False)

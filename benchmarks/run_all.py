@@ -3,7 +3,7 @@ campaign, training, SB3 through the adapter, rollout-state filter); ``--quick`` 
 
 Run: ``python benchmarks/run_all.py [--quick]`` (or ``make bench``); results land in
 ``benchmarks/results/{filter,moving,chance,env,mujoco_env,ledger,audit,campaign,training,sb3,
-rollout_filter}.json``.
+rollout_filter}.json`` (with ``--quick`` under the git-ignored ``benchmarks/results/quick/``).
 """
 
 from __future__ import annotations
