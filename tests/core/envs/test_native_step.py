@@ -17,13 +17,14 @@ import random
 import subprocess
 import sys
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import pytest
 import torch
 from budget import examples
 from hypothesis import given, settings
 from hypothesis import strategies as st
+from torch import Tensor
 
 from parallelcbf_core.envs import Toy2DAvoidanceEnv, Toy2DAvoidanceVecEnv, native_step, scenes
 from parallelcbf_core.envs.scenes import (
@@ -173,40 +174,51 @@ def _world_tensors(n: int, cfg: SceneConfig) -> tuple[torch.Tensor, ...]:
             torch.ones(n, m, dtype=torch.bool))
 
 
-@needs_kernel
-@settings(max_examples=examples(40), deadline=None)
-@given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 120), m=st.integers(3, 9),
-       d=st.sampled_from([2, 3]), weights=st.lists(st.integers(0, 3), min_size=5, max_size=5),
-       tight=st.booleans())
-def test_layouts_are_layouts_from_draws_bit_for_bit(seed: int, n: int, m: int, d: int,
-                                                    weights: list[int], tight: bool) -> None:
-    """Every scene, any slot count and dimension; ``tight`` crowds the arena so that goals
-    and obstacle slots run out of candidates (the fallbacks)."""
-    if sum(weights) == 0:
-        weights = [1, 1, 1, 1, 1]
+def _spawn_config(m: int, d: int, tight: bool) -> SceneConfig:
+    """``tight`` crowds the arena so that goals and obstacle slots run out of candidates."""
     extra: dict[str, Any] = ({"spawn_half_width": 1.2, "arena_half_width": 1.4,
                               "min_goal_distance": 2.5, "static_radius": (0.3, 0.6),
                               "clearance": 0.5} if tight else {})
-    cfg = SceneConfig(dim=d, max_obstacles=m, **extra)
-    g = torch.Generator().manual_seed(seed)
-    ids = scenes.sample_scene_ids(scenes.scene_weights(dict(zip(scenes.SCENES, map(float,
-                                                                                  weights),
-                                                                  strict=True))), n, g)
-    draws = draw_spawns(n, cfg, g, torch.float32, torch.device("cpu"))
-    want = layouts_from_draws(ids, cfg, draws)
-    total = n + 5
-    rows = torch.randperm(total, generator=g)[:n]
-    state = _world_tensors(total, cfg)
-    half = cfg.arena_half_width
-    low, high = torch.full((d,), -half), torch.full((d,), half)
-    derived = (torch.full((total, m), 9.0), torch.full((total, m, d), 9.0),
-               torch.full((total, m, d), 9.0))
-    scene_id, t = torch.full((total,), -1, dtype=torch.long), torch.full((total,), 5,
-                                                                          dtype=torch.int32)
-    consts = native_step.layout_consts(cfg, native_step.norm_mode() or 0)
-    moving = native_step.place_layouts(rows, ids, draws, consts, state, derived, low, high,
-                                       scene_id, t)
-    position, velocity, goal, obstacle_position, obstacle_velocity, radius, mask = state
+    return SceneConfig(dim=d, max_obstacles=m, **extra)
+
+
+def _scene_ids(n: int, weights: list[int], g: torch.Generator) -> Tensor:
+    weights = weights if sum(weights) else [1, 1, 1, 1, 1]
+    table = dict(zip(scenes.SCENES, map(float, weights), strict=True))
+    return scenes.sample_scene_ids(scenes.scene_weights(table), n, g)
+
+
+class _Targets(NamedTuple):
+    """The world tensors a spawn writes into: ``rows`` of them; the others must stay."""
+
+    rows: Tensor
+    state: tuple[Tensor, ...]
+    derived: tuple[Tensor, Tensor, Tensor]
+    low: Tensor
+    high: Tensor
+    scene_id: Tensor
+    t: Tensor
+
+
+def _targets(n: int, cfg: SceneConfig, g: torch.Generator) -> _Targets:
+    total, m, d, half = n + 5, cfg.max_obstacles, cfg.dim, cfg.arena_half_width
+    return _Targets(
+        rows=torch.randperm(total, generator=g)[:n],
+        state=_world_tensors(total, cfg),
+        derived=(torch.full((total, m), 9.0), torch.full((total, m, d), 9.0),
+                 torch.full((total, m, d), 9.0)),
+        low=torch.full((d,), -half), high=torch.full((d,), half),
+        scene_id=torch.full((total,), -1, dtype=torch.long),
+        t=torch.full((total,), 5, dtype=torch.int32),
+    )
+
+
+def _assert_laid_out(out: _Targets, want: Any, ids: Tensor, moving: int,
+                     cfg: SceneConfig) -> None:
+    """``out``'s rows hold the layouts ``want`` bit for bit, its other rows are untouched, and
+    ``moving`` counts the rows with a moving obstacle (outside ``dynamic_fast``)."""
+    rows, derived = out.rows, out.derived
+    position, velocity, goal, obstacle_position, obstacle_velocity, radius, mask = out.state
     assert same_bits(position[rows], want.start) and same_bits(goal[rows], want.goal)
     assert bool((velocity[rows] == 0).all())
     assert same_bits(obstacle_position[rows], want.obstacle_position)
@@ -216,13 +228,34 @@ def test_layouts_are_layouts_from_draws_bit_for_bit(seed: int, n: int, m: int, d
     clearance = torch.where(want.obstacle_mask, want.obstacle_radius + cfg.robot_radius, 0.0)
     r = want.obstacle_radius.unsqueeze(-1)
     assert same_bits(derived[0][rows], clearance)
-    assert same_bits(derived[1][rows], low + r) and same_bits(derived[2][rows], high - r)
-    assert torch.equal(scene_id[rows], ids) and bool((t[rows] == 0).all())
-    others = torch.ones(total, dtype=torch.bool)
+    assert same_bits(derived[1][rows], out.low + r)
+    assert same_bits(derived[2][rows], out.high - r)
+    assert torch.equal(out.scene_id[rows], ids) and bool((out.t[rows] == 0).all())
+    others = torch.ones(position.shape[0], dtype=torch.bool)
     others[rows] = False
-    assert bool((position[others] == 9.0).all()) and bool((t[others] == 5).all())
+    assert bool((position[others] == 9.0).all()) and bool((out.t[others] == 5).all())
     moves = ((want.obstacle_velocity != 0).any(-1) & want.obstacle_mask).any(1)
     assert moving == int((moves & (ids != scenes.SCENE_IDS["dynamic_fast"])).sum())
+
+
+@needs_kernel
+@settings(max_examples=examples(40), deadline=None)
+@given(seed=st.integers(0, 2**31 - 1), n=st.integers(1, 120), m=st.integers(3, 9),
+       d=st.sampled_from([2, 3]), weights=st.lists(st.integers(0, 3), min_size=5, max_size=5),
+       tight=st.booleans())
+def test_layouts_are_layouts_from_draws_bit_for_bit(seed: int, n: int, m: int, d: int,
+                                                    weights: list[int], tight: bool) -> None:
+    """Every scene, any slot count and dimension; ``tight`` crowds the arena so that goals
+    and obstacle slots run out of candidates (the fallbacks)."""
+    cfg = _spawn_config(m, d, tight)
+    g = torch.Generator().manual_seed(seed)
+    ids = _scene_ids(n, weights, g)
+    draws = draw_spawns(n, cfg, g, torch.float32, torch.device("cpu"))
+    out = _targets(n, cfg, g)
+    consts = native_step.layout_consts(cfg, native_step.norm_mode() or 0)
+    moving = native_step.place_layouts(out.rows, ids, draws, consts, out.state, out.derived,
+                                       out.low, out.high, out.scene_id, out.t)
+    _assert_laid_out(out, layouts_from_draws(ids, cfg, draws), ids, moving, cfg)
 
 
 @needs_kernel
@@ -237,47 +270,21 @@ def test_spawns_from_the_stream_are_torchs_bit_for_bit(seed: int, n: int, m: int
     draw) lays out what ``layouts_from_draws(draw_spawns(uniforms=stream.uniforms))`` does,
     bit for bit, in every scene (one scene for all rows too), and leaves the stream where
     the torch draws leave it."""
-    if sum(weights) == 0:
-        weights = [1, 1, 1, 1, 1]
-    extra: dict[str, Any] = ({"spawn_half_width": 1.2, "arena_half_width": 1.4,
-                              "min_goal_distance": 2.5, "static_radius": (0.3, 0.6),
-                              "clearance": 0.5} if tight else {})
-    cfg = SceneConfig(dim=d, max_obstacles=m, **extra)
+    cfg = _spawn_config(m, d, tight)
     g = torch.Generator().manual_seed(seed)
     scene = seed % len(scenes.SCENES)
     ids = (torch.full((n,), scene, dtype=torch.long) if one_scene else
-           scenes.sample_scene_ids(scenes.scene_weights(dict(zip(
-               scenes.SCENES, map(float, weights), strict=True))), n, g))
+           _scene_ids(n, weights, g))
     reference, kernel = CounterStream(seed), CounterStream(seed)
     reference.counter = kernel.counter = seed * 977
     draws = draw_spawns(n, cfg, g, torch.float32, torch.device("cpu"),
                         uniforms=reference.uniforms)
-    want = layouts_from_draws(ids, cfg, draws)
-    total = n + 5
-    rows = torch.randperm(total, generator=g)[:n]
-    state = _world_tensors(total, cfg)
-    half = cfg.arena_half_width
-    low, high = torch.full((d,), -half), torch.full((d,), half)
-    derived = (torch.full((total, m), 9.0), torch.full((total, m, d), 9.0),
-               torch.full((total, m, d), 9.0))
-    scene_id, t = torch.full((total,), -1, dtype=torch.long), torch.full((total,), 5,
-                                                                          dtype=torch.int32)
+    out = _targets(n, cfg, g)
     consts = native_step.layout_consts(cfg, native_step.norm_mode() or 0)
-    moving = native_step.spawn(rows, None if one_scene else ids, scene, kernel, consts, state,
-                               derived, low, high, scene_id, t)
+    moving = native_step.spawn(out.rows, None if one_scene else ids, scene, kernel, consts,
+                               out.state, out.derived, out.low, out.high, out.scene_id, out.t)
     assert kernel.counter == reference.counter == seed * 977 + scenes.spawn_draw_count(n, cfg)
-    position, velocity, goal, obstacle_position, obstacle_velocity, radius, mask = state
-    assert same_bits(position[rows], want.start) and same_bits(goal[rows], want.goal)
-    assert bool((velocity[rows] == 0).all())
-    assert same_bits(obstacle_position[rows], want.obstacle_position)
-    assert same_bits(obstacle_velocity[rows], want.obstacle_velocity)
-    assert same_bits(radius[rows], want.obstacle_radius)
-    assert torch.equal(mask[rows], want.obstacle_mask)
-    r = want.obstacle_radius.unsqueeze(-1)
-    assert same_bits(derived[1][rows], low + r) and same_bits(derived[2][rows], high - r)
-    assert torch.equal(scene_id[rows], ids) and bool((t[rows] == 0).all())
-    moves = ((want.obstacle_velocity != 0).any(-1) & want.obstacle_mask).any(1)
-    assert moving == int((moves & (ids != scenes.SCENE_IDS["dynamic_fast"])).sum())
+    _assert_laid_out(out, layouts_from_draws(ids, cfg, draws), ids, moving, cfg)
 
 
 def test_stream_headings_and_counts_are_uniform() -> None:
