@@ -290,15 +290,11 @@ class WorldVecEnv(WorldSafety, SafeVectorEnv):
                 # after their respawn, into a copy (the original is their final observation).
                 info["final_obs"] = obs
                 info["_final_obs"] = done
-                world.respawn(ended)
-                obs = _copy_observation(world, obs)
-                _observe_rows(world, obs, ended)
+                obs = _respawn_observed(world, obs, ended)
             return obs, reward, terminated, truncated, info
         if idle is not None:
             restart = idle.nonzero().squeeze(-1)
-            world.respawn(restart)
-            obs = _copy_observation(world, obs)
-            _observe_rows(world, obs, restart)
+            obs = _respawn_observed(world, obs, restart)
             scene[restart] = world.scene_id[restart]
         self._ended = done
         return obs, reward, terminated, truncated, info
@@ -306,6 +302,20 @@ class WorldVecEnv(WorldSafety, SafeVectorEnv):
     def step_info(self) -> dict[str, Any]:
         """Extra ``info`` entries about the step just taken (before any autoreset)."""
         return {}
+
+
+def _respawn_observed(world: World, obs: Tensor, idx: Tensor) -> Tensor:
+    """Respawn the envs ``idx``; return a copy of ``obs`` whose rows ``idx`` observe the new
+    episodes (``obs`` itself unchanged: it holds their final observations). In one call where
+    the world can (``respawn_into``)."""
+    copy = _copy_observation(world, obs)
+    into = getattr(world, "respawn_into", None)
+    if into is not None:
+        into(idx, copy)
+    else:
+        world.respawn(idx)
+        _observe_rows(world, copy, idx)
+    return copy
 
 
 def _copy_observation(world: World, obs: Tensor) -> Tensor:

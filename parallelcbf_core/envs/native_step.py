@@ -242,6 +242,15 @@ def observe(position: Tensor, velocity: Tensor, goal: Tensor, obstacle_position:
     return out
 
 
+def horizon(t: Tensor, max_steps: int, empty: Empty | None = None) -> Tensor:
+    """``max_steps - t`` of the (N,) int32 step counts ``t`` in the kernel (the same int32
+    values as torch's, overflow included), into a tensor from ``empty``."""
+    out = (empty or torch.empty)(t.shape[0], dtype=torch.int32)
+    native._loaded().toy2d_horizon_i32(t.shape[0], max_steps, t.contiguous().data_ptr(),
+                                       out.data_ptr())
+    return out
+
+
 def uniforms(stream: CounterStream, count: int) -> Tensor:
     """``stream.uniforms(count)`` in the kernel (float32, the same numbers bit for bit)."""
     out = torch.empty(count)
@@ -286,18 +295,25 @@ def place_layouts(rows: Tensor, scene_ids: Tensor, draws: SpawnDraws, consts: La
 
 def spawn(rows: Tensor, scene_ids: Tensor | None, scene: int, stream: CounterStream,
           consts: LayoutConsts, state: Tensors, derived: Tensors | None, arena_low: Tensor,
-          arena_high: Tensor, scene_id: Tensor, t: Tensor) -> int:
+          arena_high: Tensor, scene_id: Tensor, t: Tensor, obs: Tensor | None = None,
+          robot_radius: float = 0.0) -> int:
     """``place_layouts`` of ``scenes.draw_spawns(len(rows), ..., uniforms=stream.uniforms)``
     in one call: the kernel makes each draw of the stream where the layout uses it (the same
     numbers, at the same positions of the stream) and advances ``stream`` by the spawn's
     draws (``scenes.spawn_draw_count``). ``scene_ids`` (int64, one per row), or None: every
-    row's scene is ``scene``. Arguments and answer otherwise ``place_layouts``'s."""
+    row's scene is ``scene``. With ``obs`` (a contiguous float32 (N, obs_dim) tensor), the
+    new rows are then observed into their rows of it (``observe`` with ``robot_radius``, the
+    true obstacles), in the same call. Arguments and answer otherwise ``place_layouts``'s."""
     lib = native._loaded()
     n = int(rows.numel())
     m, d = state[3].shape[1], state[3].shape[2]
-    for x in (*state, *(derived or ()), scene_id, t):
+    for x in (*state, *(derived or ()), scene_id, t, *(() if obs is None else (obs,))):
         if not x.is_contiguous():
             raise ValueError("spawn writes into contiguous tensors only")
+    if obs is not None and (obs.dtype != torch.float32 or obs.dim() != 2
+                            or obs.shape[1] != 3 * d + (2 * d + 2) * m):
+        raise ValueError(f"obs must be a float32 (N, {3 * d + (2 * d + 2) * m}) tensor, got "
+                         f"{obs.dtype} {tuple(obs.shape)}")
     index = rows if rows.dtype == torch.long and rows.is_contiguous() else \
         rows.to(torch.long).contiguous()
     ids = None if scene_ids is None else scene_ids.to(torch.long).contiguous()
@@ -306,7 +322,7 @@ def spawn(rows: Tensor, scene_ids: Tensor | None, scene: int, stream: CounterStr
     status = int(lib.toy2d_spawn_f32(
         n, m, d, ctypes.byref(consts), stream.key, counter, index.data_ptr(), _ptr(ids), scene,
         *(x.data_ptr() for x in state), *derived_ptrs, arena_low.data_ptr(),
-        arena_high.data_ptr(), scene_id.data_ptr(), t.data_ptr()))
+        arena_high.data_ptr(), scene_id.data_ptr(), t.data_ptr(), _ptr(obs), robot_radius))
     if status < 0:
         raise ValueError(f"the env kernel cannot lay out M = {m} obstacles in D = {d}")
     return status

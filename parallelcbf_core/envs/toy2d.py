@@ -308,8 +308,15 @@ class Toy2DWorld:
         self.spawn_stream.seed(int(seed))
         self.perception.seed(int(seed))
 
-    def respawn(self, idx: Tensor | None = None) -> None:
-        """New episodes in the envs ``idx`` (all when None), drawn from the scene weights.
+    def respawn_into(self, idx: Tensor, out: Tensor) -> None:
+        """``respawn(idx)``, then ``out[idx] = observation(idx)`` (``out``: an (N, obs_dim)
+        observation); in the spawn's own kernel call where the world observes the true
+        obstacles."""
+        self.respawn(idx, observe_into=out)
+
+    def respawn(self, idx: Tensor | None = None, observe_into: Tensor | None = None) -> None:
+        """New episodes in the envs ``idx`` (all when None), drawn from the scene weights;
+        with ``observe_into``, their rows of that (N, obs_dim) observation observed afresh.
 
         Every spawn is certified: the static scenes by construction (``scenes``); a spawn with
         moving obstacles is redrawn until the backup certificate holds for the whole episode
@@ -335,11 +342,14 @@ class Toy2DWorld:
         if not self.native:  # the kernel writes the ids (and zeroes t) with the layouts
             assert ids is not None
             self.scene_id[idx] = ids
+        # the kernel observes the rows it lays out (the last layout of each row is observed)
+        observed = in_kernel and observe_into is not None and not self.perception.active
         pending = idx
         for _ in range(SPAWN_TRIES):
             scene_ids = ids if pending is idx else self.scene_id[pending]
             if in_kernel:
-                if self._spawn_native(pending, scene_ids) == 0:
+                if self._spawn_native(pending, scene_ids,
+                                      observe_into if observed else None) == 0:
                     break  # nothing to certify
             else:
                 assert scene_ids is not None  # made where the kernel does not draw
@@ -356,12 +366,16 @@ class Toy2DWorld:
         else:
             self.obstacle_mask[pending] &= (self.obstacle_velocity[pending] == 0).all(-1)
             self.spawns_without_moving += int(pending.numel())
+            if observed:  # observed before their moving obstacles were removed
+                self.observe_rows_into(observe_into, pending)  # type: ignore[arg-type]
         if not self.native:
             self.t[idx] = 0
         if self.perception.active:
             self.perception.observe(self.obstacle_position, self.obstacle_velocity,
                                     self.obstacle_mask, None if idx.numel() == self.num_envs
                                     else idx)
+        if observe_into is not None and not observed:
+            self.observe_rows_into(observe_into, idx)
 
     def _spawn_uniforms(self, count: int) -> Tensor:
         """The spawns' next ``count`` uniform draws (``spawn_stream``)."""
@@ -369,11 +383,13 @@ class Toy2DWorld:
             return native_step.uniforms(self.spawn_stream, count)
         return self.spawn_stream.uniforms(count, self.device, self.dtype)
 
-    def _spawn_native(self, idx: Tensor, scene_ids: Tensor | None) -> int:
+    def _spawn_native(self, idx: Tensor, scene_ids: Tensor | None,
+                      observe_into: Tensor | None = None) -> int:
         """New spawns in the envs ``idx`` drawn from ``spawn_stream`` and laid out in the C
         kernel (``native_step.spawn``: the draws of ``_spawn_uniforms``, never held; scene
-        ``_only_scene`` where ``scene_ids`` is None), in place as ``_place_native``; returns
-        how many have moving obstacles to certify."""
+        ``_only_scene`` where ``scene_ids`` is None), in place as ``_place_native``, their
+        rows observed into ``observe_into`` when given; returns how many have moving
+        obstacles to certify."""
         cached = self._derived_fresh()
         state = (self.position, self.velocity, self.goal, self.obstacle_position,
                  self.obstacle_velocity, self.obstacle_radius, self.obstacle_mask)
@@ -382,7 +398,8 @@ class Toy2DWorld:
                                    else self._only_scene, self.spawn_stream,
                                    self._layout_consts, state,
                                    self._derived if cached else None, self.arena_low,
-                                   self.arena_high, self.scene_id, self.t)
+                                   self.arena_high, self.scene_id, self.t, obs=observe_into,
+                                   robot_radius=self.config.robot_radius)
         self._derived_of = (self.obstacle_radius, self.obstacle_mask, self._versions()) \
             if cached else None
         return moving
@@ -626,7 +643,9 @@ class Toy2DWorld:
             dt=DT,
             obstacle_low=low,
             obstacle_high=high,
-            horizon=MAX_STEPS - self.t,
+            horizon=(native_step.horizon(self.t, MAX_STEPS, self._recycler.empty)
+                     if self.native and self.t.dtype == torch.int32
+                     else MAX_STEPS - self.t),
         )
 
     def safety_metrics(self) -> dict[str, float]:

@@ -14,6 +14,52 @@ from parallelcbf_core.types import SafetyState
 def validate_structure(nominal_action: Tensor, state: SafetyState) -> None:
     """Raise ``ValueError`` naming the first field whose type, shape or dtype is wrong (no
     tensor data is read: no host sync)."""
+    if not _structure_ok(nominal_action, state):
+        _explain_structure(nominal_action, state)
+
+
+def _structure_ok(nominal: object, state: SafetyState) -> bool:
+    """Whether every check of ``_explain_structure`` passes, in one pass with no messages (the
+    filter runs it at every call: about half the cost)."""
+    p, o = state.position, state.obstacle_position
+    if not (isinstance(p, Tensor) and isinstance(o, Tensor) and p.dim() == 2 and o.dim() == 3
+            and p.is_floating_point()):
+        return False
+    shape, dtype = p.shape, p.dtype
+    n, d = shape
+    obstacles = o.shape
+    m = obstacles[1]
+    if d not in (2, 3) or obstacles[0] != n or obstacles[2] != d or o.dtype != dtype:
+        return False
+    v, w, r, mask = (state.velocity, state.obstacle_velocity, state.obstacle_radius,
+                     state.obstacle_mask)
+    if not (isinstance(v, Tensor) and isinstance(w, Tensor) and isinstance(r, Tensor)
+            and isinstance(mask, Tensor) and isinstance(nominal, Tensor)):
+        return False
+    if (v.shape != shape or v.dtype != dtype or w.shape != obstacles or w.dtype != dtype
+            or r.shape != (n, m) or r.dtype != dtype or mask.dtype != torch.bool
+            or mask.shape != (n, m) or nominal.shape != shape
+            or not nominal.is_floating_point()):
+        return False
+    for bound in (state.arena_low, state.arena_high):
+        if not (isinstance(bound, Tensor) and bound.is_floating_point()
+                and bound.shape in ((d,), (n, d))):
+            return False
+    for scalar in (state.accel_limit, state.dt):
+        if not (isinstance(scalar, (int, float)) and 0 < scalar < float("inf")):
+            return False
+    low, high = state.obstacle_low, state.obstacle_high
+    if low is not None or high is not None:
+        for box in (low, high):
+            if not (isinstance(box, Tensor) and box.is_floating_point()
+                    and box.shape in ((d,), (n, d), (n, m, d))):
+                return False
+    horizon = state.horizon
+    return state.obstacle_planar is None and (horizon is None or isinstance(horizon, Tensor))
+
+
+def _explain_structure(nominal_action: Tensor, state: SafetyState) -> None:
+    """``validate_structure``'s checks in order, each with its message."""
     position = _tensor("safety_state.position", state.position)
     if position.dim() != 2 or position.shape[1] not in (2, 3):
         raise ValueError(

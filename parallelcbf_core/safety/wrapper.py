@@ -26,7 +26,7 @@ class SafetyWrapper(SafetyAPI):
 
     env: Any
     safety_filter: SafetyFilter
-    _counters: dict[str, float]
+    _counts: list[int]
     _obs: Any
 
     def _attach(self, safety_filter: SafetyFilter) -> None:
@@ -37,13 +37,8 @@ class SafetyWrapper(SafetyAPI):
         certify_for = getattr(self.env.unwrapped, "certify_spawns_for", None)
         if isinstance(dodge_steps, int) and callable(certify_for):
             certify_for(dodge_steps)
-        self._counters = {
-            "filter_calls": 0.0,
-            "interventions": 0.0,
-            "fallbacks": 0.0,
-            "intervention_rate": 0.0,
-            "fallback_rate": 0.0,
-        }
+        #: filter calls (env-steps), interventions, fallbacks (the rates follow on reading)
+        self._counts = [0, 0, 0]
 
     def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
         """Reset the env and remember the observation the next filter call will see."""
@@ -89,20 +84,21 @@ class SafetyWrapper(SafetyAPI):
 
     def safety_metrics(self) -> dict[str, float]:
         metrics: dict[str, float] = self.env.safety_metrics()
-        return {**metrics, **self._counters}
+        calls, interventions, fallbacks = (float(x) for x in self._counts)
+        total = max(calls, 1.0)
+        return {**metrics, "filter_calls": calls, "interventions": interventions,
+                "fallbacks": fallbacks, "intervention_rate": interventions / total,
+                "fallback_rate": fallbacks / total}
 
     def hard_constraint_violations(self) -> ConstraintViolations:
         violations: ConstraintViolations = self.env.hard_constraint_violations()
         return violations
 
     def _count(self, result: SafetyFilterResult) -> None:
-        c = self._counters
-        c["filter_calls"] += result.action.shape[0]
-        c["interventions"] += _count_true(result.intervened)
-        c["fallbacks"] += _count_true(result.fallback)
-        total = max(c["filter_calls"], 1.0)
-        c["intervention_rate"] = c["interventions"] / total
-        c["fallback_rate"] = c["fallbacks"] / total
+        c = self._counts
+        c[0] += result.action.shape[0]
+        c[1] += _count_true(result.intervened)
+        c[2] += _count_true(result.fallback)
 
 
 def _count_true(flags: Tensor) -> int:

@@ -236,7 +236,10 @@ def _declare(lib: ctypes.CDLL) -> None:
     spawn = lib.toy2d_spawn_f32
     spawn.restype = i64
     spawn.argtypes = [i64, i32, i32, ptr, ctypes.c_uint64, ctypes.c_uint64, ptr, ptr, i64,
-                      *([ptr] * 14)]
+                      *([ptr] * 15), f64]
+    horizon = lib.toy2d_horizon_i32
+    horizon.restype = i64
+    horizon.argtypes = [i64, ctypes.c_int32, ptr, ptr]
     draws = lib.toy2d_spawn_draws
     draws.restype = i64
     draws.argtypes = [i64, i32, i32]
@@ -309,7 +312,7 @@ class Recycler:
     its storage object beside it, so the check is four integer reads (~0.2 us).
     """
 
-    def __init__(self, depth: int = 4):
+    def __init__(self, depth: int = 8):
         self.depth = depth
         #: per (shape, dtype): [tensor, its storage object, the storage's handle]
         self._held: dict[tuple[tuple[int, ...], torch.dtype], list[list[Any]]] = {}

@@ -52,6 +52,23 @@ static inline float min_nan(float acc, float x) {
     return x < acc ? x : acc;
 }
 
+/* c ? a : b as a bitwise blend: a vectorised loop keeps it a blend of registers (a ternary
+ * whose sides are stores becomes masked stores, microcoded on some x86 CPUs). */
+static inline float select_f(int c, float a, float b) {
+    uint32_t ua, ub;
+    memcpy(&ua, &a, sizeof ua);
+    memcpy(&ub, &b, sizeof ub);
+    const uint32_t mask = 0u - (uint32_t)(c != 0), bits = (ua & mask) | (ub & ~mask);
+    float out;
+    memcpy(&out, &bits, sizeof out);
+    return out;
+}
+
+/* min_nan without branches (for the SIMD lanes) */
+static inline float min_nan_lanes(float acc, float x) {
+    return select_f((acc != acc) | (x != x), NAN, select_f(x < acc, x, acc));
+}
+
 /* The spawns' uniform draws (``envs.scenes.CounterStream``, whose torch form is the
  * reference): draw i of a stream at counter c is splitmix64's output for the state
  * key + golden * (c + i + 1), its top 24 bits scaled to [0, 1) (exact in float32). A draw is a
@@ -67,6 +84,13 @@ int64_t toy2d_uniform_f32(uint64_t key, uint64_t counter, int64_t count, float *
         const uint64_t z = t2d_mix64(key + 0x9E3779B97F4A7C15ULL * (counter + (uint64_t)i + 1u));
         out[i] = (float)(z >> 40) * 0x1p-24f;
     }
+    return 0;
+}
+
+/* max_steps - t for the (n,) int32 step counts t: ``MAX_STEPS - t`` in torch, which wraps on
+ * overflow as two's complement (hence the unsigned arithmetic). */
+int64_t toy2d_horizon_i32(int64_t n, int32_t max_steps, const int32_t *t, int32_t *out) {
+    for (int64_t k = 0; k < n; k++) out[k] = (int32_t)((uint32_t)max_steps - (uint32_t)t[k]);
     return 0;
 }
 
@@ -119,7 +143,8 @@ static inline INLINE void observe_env(float *o, int m, int d, const float *p, co
 
 /* physics_step for envs [start, end). Inputs (N, D), (N, M, D), (N, M), (N,), arena (D,);
  * outputs fresh tensors of the same shapes; reason int64, collision / out as bytes. Inlined
- * with a constant d (physics_range_2, _3), so that the axis loops unroll. */
+ * with a constant d (physics_range_3), so that the axis loops unroll; D = 2 runs
+ * physics_lanes_2, the same operations in SIMD lanes. */
 static inline INLINE void physics_range(int64_t start, int64_t end, int d, int m, int fused,
                           const float *position, const float *velocity, const float *goal,
                           const float *opos, const float *ovel, const float *orad,
@@ -232,21 +257,175 @@ static inline INLINE void physics_range(int64_t start, int64_t end, int d, int m
         int64_t *reason, uint8_t *collision_out, uint8_t *out_out, float *h_min_out, \
         int64_t *counts, StepExtras *x
 
-static void physics_range_2(int64_t start, int64_t end, PHYSICS_PARAMS) {
-    physics_range(start, end, 2, PHYSICS_ARGS);
-}
-
 static void physics_range_3(int64_t start, int64_t end, PHYSICS_PARAMS) {
     physics_range(start, end, 3, PHYSICS_ARGS);
 }
 
+/* ``norm`` of (x0, x1). */
+static inline float norm_2(float x0, float x1, int fused) {
+    const float acc = 0.0f + x0 * x0;
+    return sqrtf(fused ? fmaf(x1, x1, acc) : acc + x1 * x1);
+}
+
+/* physics_range for D = 2, PL envs at a time, in passes over the block that the compiler
+ * runs in SIMD lanes (loops of one operation sequence each, written without branches): the
+ * robots' motion; the obstacles' motion and wall reflection, one loop over the block's
+ * coordinates; the barriers, one loop over the envs per slot; the reasons, rewards and flags;
+ * then per env the counts, the running minimum, the ended envs and the observation. Every
+ * value is computed by the same float operations in the same order as in physics_range (a
+ * select computes both sides and keeps one), so the answers are the same bit for bit. */
+#define PL 32
+static inline INLINE void physics_lanes_2(int64_t start, int64_t end, PHYSICS_PARAMS) {
+    int64_t tally[5] = {0, 0, 0, 0, 0};
+    const int64_t width = 6 + 6 * (int64_t)m;
+    int64_t ended = 0, kept = 0;
+    float kept_min = INFINITY;
+    const uint8_t *idle = x->idle;
+    const float lo0 = arena_low[0], lo1 = arena_low[1], hi0 = arena_high[0], hi1 = arena_high[1];
+    float box_lo[2 * PL * T2D_MAX_SLOTS], box_hi[2 * PL * T2D_MAX_SLOTS];
+    float robot[2 * PL * T2D_MAX_SLOTS], rel[2 * PL * T2D_MAX_SLOTS], hq[PL * T2D_MAX_SLOTS];
+    for (int64_t k0 = start; k0 < end; k0 += PL) {
+        const int lanes = end - k0 < PL ? (int)(end - k0) : PL;
+        float np0[PL], np1[PL], before[PL], dist[PL], h_min[PL];
+        uint8_t outside[PL], hit[PL];
+        const float *P = position + 2 * k0, *V = velocity + 2 * k0, *G = goal + 2 * k0,
+                    *A = action + 2 * k0;
+        float *PO = position_out + 2 * k0, *VO = velocity_out + 2 * k0;
+#pragma GCC ivdep
+        for (int l = 0; l < lanes; l++) {
+            const float u0 = A[2 * l], u1 = A[2 * l + 1]; /* non-finite -> 0, then clamped */
+            const float a0 = clamp_f(isfinite(u0) ? u0 : 0.0f, -accel_limit, accel_limit);
+            const float a1 = clamp_f(isfinite(u1) ? u1 : 0.0f, -accel_limit, accel_limit);
+            const float p0 = P[2 * l], p1 = P[2 * l + 1], v0 = V[2 * l], v1 = V[2 * l + 1];
+            const float g0 = G[2 * l], g1 = G[2 * l + 1];
+            before[l] = norm_2(g0 - p0, g1 - p1, fused);
+            const float n0 = (p0 + v0 * dt) + a0 * half_dt2;
+            const float n1 = (p1 + v1 * dt) + a1 * half_dt2;
+            PO[2 * l] = n0;
+            PO[2 * l + 1] = n1;
+            VO[2 * l] = v0 + a0 * dt;
+            VO[2 * l + 1] = v1 + a1 * dt;
+            np0[l] = n0;
+            np1[l] = n1;
+            outside[l] = (n0 < lo0) | (n0 > hi0) | (n1 < lo1) | (n1 > hi1);
+            dist[l] = norm_2(g0 - n0, g1 - n1, fused);
+            t_out[k0 + l] = t[k0 + l] + 1;
+        }
+        const int64_t q0 = k0 * m;
+        const int pairs = lanes * m;
+        const float *OP = opos + 2 * q0, *OV = ovel + 2 * q0, *R = orad + q0;
+        const uint8_t *MK = omask + q0;
+        float *OPO = opos_out + 2 * q0, *OVO = ovel_out + 2 * q0;
+#pragma GCC ivdep
+        for (int q = 0; q < pairs; q++) { /* each coordinate's reflection box */
+            const float r = R[q];
+            box_lo[2 * q] = lo0 + r;
+            box_lo[2 * q + 1] = lo1 + r;
+            box_hi[2 * q] = hi0 - r;
+            box_hi[2 * q + 1] = hi1 - r;
+        }
+#pragma GCC ivdep
+        for (int e = 0; e < 2 * pairs; e++) {
+            const float lo = box_lo[e], hi = box_hi[e], w = OV[e];
+            const float moved = OP[e] + w * dt;
+            const float up = 2.0f * hi - moved, down = 2.0f * lo - moved;
+            const int above = (moved > hi) & (w > 0.0f);
+            const int below = (moved < lo) & (w < 0.0f);
+            OPO[e] = select_f(above, up, select_f(below, down, moved));
+            OVO[e] = select_f(above | below, -w, w);
+        }
+        /* the barriers: each robot coordinate beside its obstacles' (``rel``), one h per
+         * (env, slot) pair, +inf in padding slots (min_nan then leaves them out, as
+         * physics_range skips them), then each env's minimum, slot by slot */
+        for (int l = 0; l < lanes; l++)
+            for (int j = 0; j < m; j++) {
+                robot[2 * (l * m + j)] = np0[l];
+                robot[2 * (l * m + j) + 1] = np1[l];
+            }
+#pragma GCC ivdep
+        for (int e = 0; e < 2 * pairs; e++) rel[e] = robot[e] - OPO[e];
+#pragma GCC ivdep
+        for (int q = 0; q < pairs; q++) {
+            const float clearance = R[q] + robot_radius;
+            const float gap = norm_2(rel[2 * q], rel[2 * q + 1], fused);
+            const float h = gap * gap - clearance * clearance;
+            hq[q] = select_f(MK[q] != 0, h, INFINITY);
+        }
+        for (int l = 0; l < lanes; l++) {
+            float acc = INFINITY;
+            int any = 0;
+            for (int j = 0; j < m; j++) {
+                const float h = hq[l * m + j];
+                any |= h < 0.0f;
+                acc = min_nan(acc, h);
+            }
+            h_min[l] = acc;
+            hit[l] = (uint8_t)any;
+        }
+        int64_t *RS = reason + k0;
+        float *RW = reward + k0;
+        uint8_t *CO = collision_out + k0, *OO = out_out + k0;
+        const int32_t *TK = t_out + k0;
+#pragma GCC ivdep
+        for (int l = 0; l < lanes; l++) {
+            const int success = dist[l] <= goal_radius;
+            const int out = outside[l], collision = hit[l];
+            int64_t code = TK[l] >= max_steps ? TIMEOUT : RUNNING;
+            code = success ? SUCCESS : code;
+            code = out ? OUT_OF_ARENA : code;
+            code = collision ? COLLISION : code;
+            RS[l] = code;
+            CO[l] = (uint8_t)collision;
+            OO[l] = (uint8_t)out;
+            RW[l] = ((before[l] - dist[l]) + (success ? 1.0f : 0.0f)) -
+                    ((collision | out) ? 1.0f : 0.0f);
+        }
+        if (h_min_out) memcpy(h_min_out + k0, h_min, sizeof(float) * lanes);
+        if (x->done) {
+            uint8_t *DN = x->done + k0, *TE = x->terminated + k0, *TR = x->truncated + k0;
+#pragma GCC ivdep
+            for (int l = 0; l < lanes; l++) {
+                const int64_t code = RS[l];
+                DN[l] = code != RUNNING;
+                TR[l] = code == TIMEOUT;
+                TE[l] = code != RUNNING && code != TIMEOUT;
+            }
+        }
+        for (int l = 0; l < lanes; l++) {
+            const int64_t k = k0 + l, code = RS[l];
+            tally[code]++;
+            if (!idle || !idle[k]) {
+                kept++;
+                kept_min = min_nan(kept_min, h_min[l]);
+            }
+            if (x->done && code != RUNNING) x->ended[start + ended++] = k;
+            if (x->obs) {
+                const float np_[2] = {np0[l], np1[l]};
+                observe_env(x->obs + k * width, m, 2, np_, VO + 2 * l, G + 2 * l,
+                            OPO + 2 * l * m, OVO + 2 * l * m, R + l * m, MK + l * m,
+                            robot_radius);
+                if (x->obs_copy)
+                    memcpy(x->obs_copy + k * width, x->obs + k * width, sizeof(float) * width);
+            }
+        }
+    }
+    for (int c = 0; c < 5; c++) counts[c] = tally[c];
+    x->ended_count = ended;
+    x->kept = kept;
+    x->h_min = kept_min;
+}
+
+static void physics_lanes_2_any(int64_t start, int64_t end, PHYSICS_PARAMS) {
+    physics_lanes_2(start, end, PHYSICS_ARGS);
+}
+
 /* The default Toy2D world (D = 2, M = 6) with both constant: the slot loops unroll. */
-static void physics_range_2_6(int64_t start, int64_t end, PHYSICS_PARAMS) {
+static void physics_lanes_2_6(int64_t start, int64_t end, PHYSICS_PARAMS) {
     (void)m;
-    physics_range(start, end, 2, 6, fused, position, velocity, goal, opos, ovel, orad, omask, t,
-                  action, arena_low, arena_high, robot_radius, dt, half_dt2, accel_limit,
-                  max_steps, goal_radius, position_out, velocity_out, opos_out, ovel_out, t_out,
-                  reward, reason, collision_out, out_out, h_min_out, counts, x);
+    physics_lanes_2(start, end, 6, fused, position, velocity, goal, opos, ovel, orad, omask, t,
+                    action, arena_low, arena_high, robot_radius, dt, half_dt2, accel_limit,
+                    max_steps, goal_radius, position_out, velocity_out, opos_out, ovel_out,
+                    t_out, reward, reason, collision_out, out_out, h_min_out, counts, x);
 }
 
 /* One step of envs [start, end): physics_step, with the extras (StepExtras) where their
@@ -272,7 +451,7 @@ int64_t toy2d_physics_f32(int64_t start, int64_t end, int threads, int m, int d,
     const float robot = (float)robot_radius, dtf = (float)dt, h2 = (float)half_dt2,
                 limit = (float)accel_limit, goal_r = (float)goal_radius;
     void (*range)(int64_t, int64_t, PHYSICS_PARAMS) =
-        d == 2 ? (m == 6 ? physics_range_2_6 : physics_range_2) : physics_range_3;
+        d == 2 ? (m == 6 ? physics_lanes_2_6 : physics_lanes_2_any) : physics_range_3;
 #define CALL_RANGE(lo, hi, counts_, x_)                                                       \
     range(lo, hi, m, fused, position, velocity, goal, opos, ovel, orad, omask, t, action,     \
           arena_low, arena_high, robot, dtf, h2, limit, max_steps, goal_r, position_out,      \
@@ -661,21 +840,27 @@ static void stream_offsets(int64_t n, int m, int d, uint64_t *offset) {
 /* The layouts of n spawns drawn from the counter stream (key, counter): ``draw_spawns`` with
  * the stream's uniforms, then ``layouts_from_draws``, without the draws ever held. Returns
  * as ``layouts``; the stream's draws of the call number ``stream_offsets``'s total. */
+/* layouts() of the spawn draws of stream (key, counter), made where the layout uses them; with
+ * obs (not NULL) the new rows are then observed into it, each at its own row (observe()). */
 int64_t toy2d_spawn_f32(
     int64_t n, int m, int d, const LayoutConsts *c, uint64_t key, uint64_t counter,
     const int64_t *rows, const int64_t *scene_ids, int64_t scene, float *position,
     float *velocity, float *goal_out, float *opos, float *ovel, float *orad, uint8_t *omask,
     float *clearance, float *box_low, float *box_high, const float *arena_low,
-    const float *arena_high, int64_t *scene_out, int32_t *t_out) {
+    const float *arena_high, int64_t *scene_out, int32_t *t_out, float *obs,
+    double robot_radius) {
     if (d < 2 || d > T2D_MAX_DIM || m < 1 || m > T2D_MAX_SLOTS) return -1;
     Draws src = {1, {0}, 0, {0}, key, counter, {0}};
     stream_offsets(n, m, d, src.offset);
-    return layouts(n, m, d, c, rows, scene_ids, scene, &src, position, velocity, goal_out,
-                   opos, ovel, orad, omask, clearance, box_low, box_high, arena_low,
-                   arena_high, scene_out, t_out);
+    const int64_t moving = layouts(n, m, d, c, rows, scene_ids, scene, &src, position, velocity,
+                                   goal_out, opos, ovel, orad, omask, clearance, box_low,
+                                   box_high, arena_low, arena_high, scene_out, t_out);
+    if (obs)
+        observe_dispatch(0, n, m, d, rows, rows, position, velocity, goal_out, opos, ovel, orad,
+                         omask, (float)robot_radius, obs);
+    return moving;
 }
 
-/* How many draws toy2d_spawn_f32 takes from the stream for n envs. */
 int64_t toy2d_spawn_draws(int64_t n, int m, int d) {
     uint64_t offset[F_FIELDS + 1];
     stream_offsets(n, m, d, offset);

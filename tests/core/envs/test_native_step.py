@@ -595,3 +595,12 @@ def test_large_same_step_batches_step_alike() -> None:
 
     for got, want in zip(run(True), run(False), strict=True):
         assert same_bits(got, want)
+
+
+@given(t=st.lists(st.integers(-2**31, 2**31 - 1), min_size=0, max_size=300),
+       max_steps=st.integers(-2**31, 2**31 - 1))
+@settings(max_examples=examples(50))
+def test_the_horizon_is_torchs_int32_subtraction_overflow_included(t: list[int],
+                                                                   max_steps: int) -> None:
+    steps = torch.tensor(t, dtype=torch.int32)
+    assert torch.equal(native_step.horizon(steps, max_steps), max_steps - steps)
