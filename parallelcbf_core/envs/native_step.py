@@ -181,15 +181,16 @@ def physics(position: Tensor, velocity: Tensor, goal: Tensor, obstacle_position:
                                        obstacle_velocity, obstacle_radius, obstacle_mask, t,
                                        action, arena_low, arena_high)]
     empty = empty or torch.empty
-    outputs = (empty(n, d), empty(n, d), empty(n, m, d), empty(n, m, d),
-               empty(n, dtype=torch.int32), empty(n), empty(n, dtype=torch.long),
-               empty(n, dtype=torch.bool), empty(n, dtype=torch.bool),
-               empty(n) if h_min else None)
+    # tensors of one shape and dtype come as rows of one (the fewer buffers to recycle)
+    robots, obstacles = empty(2, n, d).unbind(), empty(2, n, m, d).unbind()
+    bools = empty(5 if flags else 2, n, dtype=torch.bool).unbind()
+    outputs = (robots[0], robots[1], obstacles[0], obstacles[1],
+               empty(n, dtype=torch.int32), empty(n), empty(n, dtype=torch.long), bools[0],
+               bools[1], empty(n) if h_min else None)
     width = 3 * d + (2 * d + 2) * m
     obs = empty(n, width) if observe else None
     obs_copy = empty(n, width) if observe and observe_twice else None
-    flag_tensors = ((empty(n, dtype=torch.bool), empty(n, dtype=torch.bool),
-                     empty(n, dtype=torch.bool), torch.empty(n, dtype=torch.long))
+    flag_tensors = ((bools[2], bools[3], bools[4], empty(n, dtype=torch.long))
                     if flags else None)
     idle_mask = None if idle is None else idle.contiguous()
     threads = _threads(n)
