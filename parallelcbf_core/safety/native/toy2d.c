@@ -274,7 +274,11 @@ static inline float norm_2(float x0, float x1, int fused) {
  * then per env the counts, the running minimum, the ended envs and the observation. Every
  * value is computed by the same float operations in the same order as in physics_range (a
  * select computes both sides and keeps one), so the answers are the same bit for bit. */
-#define PL 32
+/* at most PL envs and PQ (env, slot) pairs per block: long enough runs per pass for the
+ * hardware prefetchers when the batch streams from memory (blocks of 32 envs ran 10 % slower
+ * than the scalar loop at 65,536 envs), small enough for the stack */
+#define PL 256
+#define PQ 1536
 static inline INLINE void physics_lanes_2(int64_t start, int64_t end, PHYSICS_PARAMS) {
     int64_t tally[5] = {0, 0, 0, 0, 0};
     const int64_t width = 6 + 6 * (int64_t)m;
@@ -282,10 +286,10 @@ static inline INLINE void physics_lanes_2(int64_t start, int64_t end, PHYSICS_PA
     float kept_min = INFINITY;
     const uint8_t *idle = x->idle;
     const float lo0 = arena_low[0], lo1 = arena_low[1], hi0 = arena_high[0], hi1 = arena_high[1];
-    float box_lo[2 * PL * T2D_MAX_SLOTS], box_hi[2 * PL * T2D_MAX_SLOTS];
-    float robot[2 * PL * T2D_MAX_SLOTS], rel[2 * PL * T2D_MAX_SLOTS], hq[PL * T2D_MAX_SLOTS];
-    for (int64_t k0 = start; k0 < end; k0 += PL) {
-        const int lanes = end - k0 < PL ? (int)(end - k0) : PL;
+    const int block = m > 0 && PQ / m < PL ? (PQ / m > 0 ? PQ / m : 1) : PL;
+    float box_lo[2 * PQ], box_hi[2 * PQ], robot[2 * PQ], rel[2 * PQ], hq[PQ];
+    for (int64_t k0 = start; k0 < end; k0 += block) {
+        const int lanes = end - k0 < block ? (int)(end - k0) : block;
         float np0[PL], np1[PL], before[PL], dist[PL], h_min[PL];
         uint8_t outside[PL], hit[PL];
         const float *P = position + 2 * k0, *V = velocity + 2 * k0, *G = goal + 2 * k0,
