@@ -84,6 +84,8 @@ def norm_mode() -> int | None:
     """1 where torch's ``vector_norm`` over the last dim is a fused multiply-add sum, 0 where
     it is a plain one, None where it is neither (or the kernel is unavailable)."""
     global _mode, _reason
+    if _mode is not None:  # probed already (the step's fast path: no lock)
+        return _mode
     with _lock:
         if _mode is not None or _reason is not None:
             return _mode

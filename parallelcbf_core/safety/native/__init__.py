@@ -409,10 +409,9 @@ def dual_barrier_filter(
         arena_stride = d
     empty = empty or torch.empty
     action = empty(n, d, dtype=torch.float32)
-    intervened = empty(n, dtype=torch.bool)
-    fallback = empty(n, dtype=torch.bool)
-    h_hard = empty(n, dtype=torch.float32)
-    h_soft = empty(n, dtype=torch.float32)
+    # the two flags and the two barriers as rows of one buffer each (fewer to recycle)
+    intervened, fallback = empty(2, n, dtype=torch.bool).unbind()
+    h_hard, h_soft = empty(2, n, dtype=torch.float32).unbind()
     pointers: list[int | None] = [t.data_ptr() for t in inputs[:8]]
     if obstacle_planar is not None:
         planar = obstacle_planar.contiguous()  # kept alive beside the call
