@@ -17,6 +17,8 @@ import functools
 from typing import Any
 
 import duckdb
+import pyarrow as pa
+import pyarrow.compute as pc
 
 from ledger.errors import LedgerIntegrityError
 
@@ -28,11 +30,19 @@ _BUILTIN_DATABASES = frozenset({"system", "temp"})
 
 
 def _rows(con: Any, function: str) -> list[dict[str, Any]]:
-    """The rows of ``system.main.<function>()`` that describe the ledger's own database."""
-    relation = con.sql(f"SELECT * FROM system.main.{function}()")
-    names = relation.columns
-    rows = [dict(zip(names, row, strict=True)) for row in relation.fetchall()]
-    return [row for row in rows if row.get("database_name") not in _BUILTIN_DATABASES]
+    """The rows of ``system.main.<function>()`` that describe the ledger's own database.
+
+    Read as Arrow and filtered with pyarrow before any row becomes Python objects:
+    ``duckdb_functions()`` alone lists some 3,300 built-in functions of ``system``, and
+    converting each of them row by row was most of a check's time (every ledger read runs
+    one). The filter still runs outside DuckDB, where no macro can reach it."""
+    table = con.sql(f"SELECT * FROM system.main.{function}()").to_arrow_table()
+    if "database_name" in table.column_names:
+        builtin = pc.is_in(table.column("database_name"),
+                           value_set=pa.array(sorted(_BUILTIN_DATABASES), pa.string()))
+        table = table.filter(pc.invert(pc.fill_null(builtin, False)))
+    rows: list[dict[str, Any]] = table.to_pylist()
+    return rows
 
 
 def table_sql(con: Any) -> str | None:
