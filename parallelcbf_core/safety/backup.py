@@ -472,10 +472,21 @@ def _rest_first_violation(g: GateInputs, rows: Tensor, p_rest: Tensor, start: fl
     """(n, c) the first time (steps from now) in ``[start, horizon]`` at which a moving
     obstacle's polyline comes within ``R + m`` of the rest point ``p_rest`` (n, c, D); +inf if
     never (or where ``which`` is False); with the obstacle (-1: none) and the rest point less
-    its position then."""
+    its position then (0 where ``which`` is False).
+
+    The obstacles' polylines are per env (n); the distance tests run only for the (env,
+    maneuver) pairs in ``which`` (usually a few of the n c: those that came to rest at this
+    step), each pair's numbers exactly as a dense pass over all n c would compute them."""
     n, c, d = p_rest.shape
     f64 = torch.float64
     dt = g.dt
+    best_all = torch.full((n, c), torch.inf, dtype=f64, device=p_rest.device)
+    threat_all = torch.full((n, c), -1, dtype=torch.long, device=p_rest.device)
+    at_all = torch.zeros(n, c, d, dtype=f64, device=p_rest.device)
+    pair_env, pair_man = which.nonzero(as_tuple=True)
+    pairs = int(pair_env.numel())
+    if pairs == 0:
+        return best_all, threat_all, at_all
     end = g.horizon[rows].to(f64) * dt  # (n,)
     t_start = start * dt
     pos0 = g.moving_position[rows]  # (n, W, D) offsets into the box
@@ -498,11 +509,13 @@ def _rest_first_violation(g: GateInputs, rows: Tensor, p_rest: Tensor, start: fl
     backwards = torch.isfinite(w) & (torch.remainder(mid_cell, 2.0) != 0)
     seg_vel = torch.where(backwards, -vel.unsqueeze(2), vel.unsqueeze(2))  # (n, W, S+1, D)
     length = torch.where(seg, hi_t - lo_t, torch.zeros_like(lo_t))
-    q = p_rest.to(f64).view(n, c, 1, 1, d) - at_lo.unsqueeze(1)  # (n, c, W, S+1, D)
-    vv = (seg_vel * seg_vel).sum(-1).unsqueeze(1)  # (n, 1, W, S+1)
-    qv = (q * seg_vel.unsqueeze(1)).sum(-1)  # (n, c, W, S+1)
+    vv = (seg_vel * seg_vel).sum(-1)  # (n, W, S+1)
+    # from here on one row per pair: its env's polylines, its maneuver's rest point
+    seg_vel, lo_t, vv = seg_vel[pair_env], lo_t[pair_env], vv[pair_env]
+    q = p_rest[pair_env, pair_man].to(f64).view(pairs, 1, 1, d) - at_lo[pair_env]
+    qv = (q * seg_vel).sum(-1)  # (P, W, S+1)
     qq = (q * q).sum(-1)
-    rho = (radius * radius).view(n, 1, -1, 1)
+    rho = (radius * radius)[pair_env].unsqueeze(-1)
     # first s in [0, length] with |q - V s|^2 < rho: s = 0 if inside at once, else the
     # smaller root of |V|^2 s^2 - 2 (q.V) s + |q|^2 - rho = 0
     disc = qv * qv - vv * (qq - rho)
@@ -511,17 +524,20 @@ def _rest_first_violation(g: GateInputs, rows: Tensor, p_rest: Tensor, start: fl
     hit_s = torch.where(qq < rho, torch.zeros_like(qq),
                         torch.where((disc > 0) & (root >= 0) & (vv > 0), root,
                                     torch.full_like(qq, torch.inf)))
-    real = seg.unsqueeze(1) & w_mask.view(n, 1, -1, 1) & which.view(n, c, 1, 1)
-    hit = real & (hit_s <= length.unsqueeze(1))
-    t_hit = torch.where(hit, lo_t.unsqueeze(1) + hit_s, torch.full_like(hit_s, torch.inf))
-    flat = t_hit.reshape(n, c, -1)  # (W, S+1) in obstacle order, segments in time order
+    real = seg[pair_env] & w_mask[pair_env].unsqueeze(-1)
+    hit = real & (hit_s <= length[pair_env])
+    t_hit = torch.where(hit, lo_t + hit_s, torch.full_like(hit_s, torch.inf))
+    flat = t_hit.reshape(pairs, -1)  # (W, S+1) in obstacle order, segments in time order
     best, where = flat.min(-1)
     segments = t_hit.shape[-1]
     threat = torch.where(torch.isinf(best), torch.full_like(where, -1), where // segments)
-    q_at = q.reshape(n, c, -1, d) - (seg_vel.unsqueeze(1).expand(n, c, -1, -1, d).reshape(
-        n, c, -1, d) * torch.where(torch.isinf(hit_s), 0.0, hit_s).reshape(n, c, -1, 1))
-    at = torch.gather(q_at, 2, where.view(n, c, 1, 1).expand(n, c, 1, d)).squeeze(2)
-    return best / dt, threat, at
+    q_at = q.reshape(pairs, -1, d) - (seg_vel.reshape(pairs, -1, d) * torch.where(
+        torch.isinf(hit_s), 0.0, hit_s).reshape(pairs, -1, 1))
+    at = torch.gather(q_at, 1, where.view(pairs, 1, 1).expand(pairs, 1, d)).squeeze(1)
+    best_all[pair_env, pair_man] = best / dt
+    threat_all[pair_env, pair_man] = threat
+    at_all[pair_env, pair_man] = at
+    return best_all, threat_all, at_all
 
 
 def _breakpoints(pos0: Tensor, vel: Tensor, width: Tensor, inv_width: Tensor, t_start: float,
