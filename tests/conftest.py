@@ -25,7 +25,19 @@ settings.register_profile(
     "fast", deadline=None, max_examples=15, suppress_health_check=[HealthCheck.too_slow]
 )
 settings.load_profile("ci" if os.environ.get("CI") else "fast" if FAST else "dev")
-torch.set_num_threads(min(2, os.cpu_count() or 1))
+
+
+def _torch_threads() -> int:
+    """Torch's intra-op threads in each test process: at most 2, and no more than this
+    process's share of the cores. ``make test`` runs one pytest-xdist worker per core, so each
+    worker gets 1: two threads per worker on a machine whose every core already runs a worker
+    wait on each other at every parallel op (on 2 cores, a ``torch.sqrt`` of 6,144 floats took
+    8 ms instead of 12 us). The tests of the kernels' thread split set their own counts."""
+    workers = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT") or 1)
+    return max(1, min(2, (os.cpu_count() or 1) // workers))
+
+
+torch.set_num_threads(_torch_threads())
 
 
 # Prefect: offline, quiet, and one ephemeral API for the whole test run (starting one costs
