@@ -69,9 +69,37 @@ def prefect_harness() -> Iterator[None]:
 INTEGRATION_DIRS = ("flows", "examples", "docs")
 
 
+#: the test files that take longest in ``make test`` (seconds on 2 cores, roughly: only the
+#: order matters). They run first, so that pytest-xdist's workers end on short files instead
+#: of one worker finishing a long file while the other waits. ``make test`` hands out whole
+#: files (``--dist loadfile``): a module-scoped fixture (a collection, a trained teacher, a
+#: scratch ledger) is set up once, not once on each worker that gets some of its tests.
+SLOWEST_FILES = {
+    "core/safety/test_native.py": 110,  # one test of 85 s (a kernel build without AVX2)
+    "flows/test_train_flow.py": 100,
+    "core/safety/test_mujoco_sweeps.py": 100,
+    "flows/test_collect_resume.py": 85,
+    "flows/test_dashboard_browser.py": 75,
+    "flows/test_interrupts.py": 60,
+    "core/safety/test_sweeps.py": 50,
+    "flows/test_collect_flow.py": 45,
+    "flows/test_mujoco_campaign.py": 40,
+    "core/algorithms/test_bc.py": 40,
+    "core/ops/test_checkpoint.py": 35,
+    "core/safety/test_backup.py": 35,
+    "ledger/test_ledger_limits.py": 30,
+    "flows/test_report.py": 30,
+    "examples/test_examples.py": 30,
+    "docs/test_doc_blocks.py": 27,
+}
+
+
 def pytest_collection_modifyitems(items: list[pytest.Item]) -> None:
     root = Path(__file__).parent
+    weight = {}
     for item in items:
         parts = item.path.relative_to(root).parts
         if parts and parts[0] in INTEGRATION_DIRS:
             item.add_marker(pytest.mark.integration)
+        weight[item.nodeid] = SLOWEST_FILES.get("/".join(parts), 0)
+    items.sort(key=lambda item: -weight[item.nodeid])  # stable: the rest keep their order
