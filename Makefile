@@ -32,12 +32,12 @@ typecheck: $(STAMP)
 
 # every test, on every core (pytest-xdist), the ten slowest listed at the end
 test: lint typecheck
-	$(VENV)/bin/pytest -q -n auto --dist loadfile --durations=10
+	$(VENV)/bin/pytest -q -n auto --dist loadfile --no-loadscope-reorder --durations=10
 
 # the inner loop (about 2 minutes on 2 cores): the library's unit and property tests with a
 # quarter of the property examples; no sweeps, no flows, examples or docs commands
 test-fast: $(STAMP)
-	PARALLELCBF_TEST_FAST=1 $(VENV)/bin/pytest -q -n auto --dist loadfile -m "not slow and not integration"
+	PARALLELCBF_TEST_FAST=1 $(VENV)/bin/pytest -q -n auto --dist loadfile --no-loadscope-reorder -m "not slow and not integration"
 
 # a local Prefect server (its SQLite database in ./.prefect, beside the project, so another
 # Prefect install's ~/.prefect never gets in the way) with its dashboard on http://127.0.0.1:4200
