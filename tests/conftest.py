@@ -75,22 +75,25 @@ INTEGRATION_DIRS = ("flows", "examples", "docs")
 #: files (``--dist loadfile``): a module-scoped fixture (a collection, a trained teacher, a
 #: scratch ledger) is set up once, not once on each worker that gets some of its tests.
 SLOWEST_FILES = {
-    "core/safety/test_native.py": 110,  # one test of 85 s (a kernel build without AVX2)
-    "flows/test_train_flow.py": 100,
-    "core/safety/test_mujoco_sweeps.py": 100,
-    "flows/test_collect_resume.py": 85,
-    "flows/test_dashboard_browser.py": 75,
+    "core/safety/test_native.py": 110,  # one test of 70-85 s (a kernel build without AVX2)
+    "flows/test_train_flow.py": 85,
+    "flows/test_collect_resume.py": 80,
+    "core/safety/test_mujoco_sweeps.py": 75,
+    "flows/test_dashboard_browser.py": 60,  # one test
     "flows/test_interrupts.py": 60,
-    "core/safety/test_sweeps.py": 50,
-    "flows/test_collect_flow.py": 45,
-    "flows/test_mujoco_campaign.py": 40,
-    "core/algorithms/test_bc.py": 40,
-    "core/ops/test_checkpoint.py": 35,
-    "core/safety/test_backup.py": 35,
-    "ledger/test_ledger_limits.py": 30,
-    "flows/test_report.py": 30,
-    "examples/test_examples.py": 30,
+    "flows/test_collect_flow.py": 40,
+    "core/safety/test_sweeps.py": 35,
+    "core/safety/test_filter.py": 30,
+    "flows/test_substitution_flow.py": 27,
+    "ledger/test_ledger_limits.py": 27,
     "docs/test_doc_blocks.py": 27,
+    "core/safety/test_chance.py": 25,
+    "core/ops/test_checkpoint.py": 25,
+    "flows/test_mujoco_campaign.py": 20,  # one test
+    "examples/test_examples.py": 20,
+    "flows/test_ledger_cli.py": 18,
+    "flows/test_report.py": 16,
+    "core/safety/test_backup.py": 16,
 }
 
 
