@@ -34,7 +34,7 @@ typecheck: $(STAMP)
 test: lint typecheck
 	$(VENV)/bin/pytest -q -n auto --dist loadfile --no-loadscope-reorder --durations=10
 
-# the inner loop (about 2 minutes on 2 cores): the library's unit and property tests with a
+# the inner loop (under 1.5 minutes on 2 cores): the library's unit and property tests with a
 # quarter of the property examples; no sweeps, no flows, examples or docs commands
 test-fast: $(STAMP)
 	PARALLELCBF_TEST_FAST=1 $(VENV)/bin/pytest -q -n auto --dist loadfile --no-loadscope-reorder -m "not slow and not integration"
