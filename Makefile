@@ -30,9 +30,15 @@ lint: $(STAMP)
 typecheck: $(STAMP)
 	$(VENV)/bin/mypy --strict parallelcbf_core ledger tasks flows
 
-# every test, on every core (pytest-xdist), the ten slowest listed at the end
-test: lint typecheck
-	$(VENV)/bin/pytest -q -n auto --dist loadfile --no-loadscope-reorder --durations=10
+# ruff, then every test on every core (pytest-xdist, whole files, the longest first; the ten
+# slowest listed at the end) with mypy --strict beside them (one process: it would otherwise
+# leave a core idle for its ~45 s on a fresh clone); fails if the tests or the types fail
+test: lint
+	@log=$$(mktemp); $(VENV)/bin/mypy --strict parallelcbf_core ledger tasks flows >$$log 2>&1 & \
+	types=$$!; \
+	$(VENV)/bin/pytest -q -n auto --dist loadfile --no-loadscope-reorder --durations=10; \
+	tests=$$?; wait $$types; typed=$$?; echo "mypy --strict:"; cat $$log; rm -f $$log; \
+	test $$tests -eq 0 && test $$typed -eq 0
 
 # the inner loop (under 1.5 minutes on 2 cores): the library's unit and property tests with a
 # quarter of the property examples; no sweeps, no flows, examples or docs commands
