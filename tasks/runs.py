@@ -78,6 +78,20 @@ def parent_run_id() -> str | None:
     return str(parent) if parent else None
 
 
+def interrupted_by_signal(exc: BaseException,
+                          signals: tuple[type[BaseException], ...]) -> bool:
+    """Whether ``exc`` is one of ``signals`` or was raised from or while handling one (its
+    ``__cause__`` / ``__context__`` chain)."""
+    seen: set[int] = set()
+    current: BaseException | None = exc
+    while current is not None and id(current) not in seen:
+        if isinstance(current, signals):
+            return True
+        seen.add(id(current))
+        current = current.__cause__ or current.__context__
+    return False
+
+
 @contextmanager
 def recording_run(ledger: Ledger, run_id: str, flow: str, spec: PreRegistration,
                   prereg_sha256: str, parameters: Mapping[str, Any]) -> Iterator[None]:
@@ -105,8 +119,12 @@ def recording_run(ledger: Ledger, run_id: str, flow: str, spec: PreRegistration,
     except GateHalted:
         status = "halted"
         raise
-    except (KeyboardInterrupt, TerminationSignal):
-        status = "interrupted"
+    except BaseException as exc:
+        # a signal may reach the flow inside code that wraps what it raises (a task, a ledger
+        # commit): the run was interrupted if the exception is the signal's or was raised
+        # while handling it
+        if interrupted_by_signal(exc, (KeyboardInterrupt, TerminationSignal)):
+            status = "interrupted"
         raise
     finally:
         run_finished(ledger, run_id, status)

@@ -259,3 +259,33 @@ def test_report_shows_a_run_whose_process_is_gone_as_stale(tmp_path: Path) -> No
     ledger = Ledger.in_runs_dir(runs)
     assert summary_markdown(ledger, "killed-run").startswith(
         "# collect run of `smoke`: running (stale: process gone)\n")
+
+
+@pytest.mark.parametrize("wrapped", [False, True])
+def test_a_signal_wrapped_on_its_way_out_still_records_the_run_interrupted(
+        tmp_path: Path, wrapped: bool) -> None:
+    """SIGTERM can land inside code that wraps what it raises (a task, a ledger commit): the
+    run is recorded as interrupted whether the signal's exception arrives as it is or as the
+    cause or context of another; an unrelated failure is recorded as failed."""
+    from prefect.exceptions import TerminationSignal
+
+    from tasks.prereg import commit_spec
+    from tasks.runs import recording_run
+
+    runs = tmp_path / "runs"
+    committed = commit_spec(tiny_spec(tmp_path), runs)
+    ledger = Ledger.in_runs_dir(runs)
+    for run_id, signalled in (("stopped", True), ("broken", False)):
+        with pytest.raises(BaseException), recording_run(  # noqa: B017 (each its own)
+                ledger, run_id, "collect", committed.spec, committed.sha256, {}):
+            if not signalled:
+                raise ValueError("a bug")
+            if not wrapped:
+                raise TerminationSignal(signal.SIGTERM)
+            try:
+                raise TerminationSignal(signal.SIGTERM)
+            except TerminationSignal as exc:
+                raise LedgerError("commit abandoned") from exc
+    statuses = {r["run_id"]: r["status"] for r in ledger.query(
+        "SELECT run_id, status FROM runs").to_pylist()}
+    assert statuses == {"stopped": "interrupted", "broken": "failed"}
