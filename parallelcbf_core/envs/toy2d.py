@@ -366,8 +366,8 @@ class Toy2DWorld:
         else:
             self.obstacle_mask[pending] &= (self.obstacle_velocity[pending] == 0).all(-1)
             self.spawns_without_moving += int(pending.numel())
-            if observed:  # observed before their moving obstacles were removed
-                self.observe_rows_into(observe_into, pending)  # type: ignore[arg-type]
+            if observed and observe_into is not None:  # observed before their moving
+                self.observe_rows_into(observe_into, pending)  # obstacles were removed
         if not self.native:
             self.t[idx] = 0
         if self.perception.active:

@@ -64,11 +64,6 @@ static inline float select_f(int c, float a, float b) {
     return out;
 }
 
-/* min_nan without branches (for the SIMD lanes) */
-static inline float min_nan_lanes(float acc, float x) {
-    return select_f((acc != acc) | (x != x), NAN, select_f(x < acc, x, acc));
-}
-
 /* The spawns' uniform draws (``envs.scenes.CounterStream``, whose torch form is the
  * reference): draw i of a stream at counter c is splitmix64's output for the state
  * key + golden * (c + i + 1), its top 24 bits scaled to [0, 1) (exact in float32). A draw is a
@@ -286,8 +281,8 @@ static inline INLINE void physics_lanes_2(int64_t start, int64_t end, PHYSICS_PA
     float kept_min = INFINITY;
     const uint8_t *idle = x->idle;
     const float lo0 = arena_low[0], lo1 = arena_low[1], hi0 = arena_high[0], hi1 = arena_high[1];
-    const int block = m > 0 && PQ / m < PL ? (PQ / m > 0 ? PQ / m : 1) : PL;
-    float box_lo[2 * PQ], box_hi[2 * PQ], robot[2 * PQ], rel[2 * PQ], hq[PQ];
+    const int block = m > 0 && PQ / m < PL ? PQ / m : PL; /* m <= T2D_MAX_SLOTS: >= 24 */
+    float box_lo[2 * PQ], box_hi[2 * PQ], rel[2 * PQ], hq[PQ];
     for (int64_t k0 = start; k0 < end; k0 += block) {
         const int lanes = end - k0 < block ? (int)(end - k0) : block;
         float np0[PL], np1[PL], before[PL], dist[PL], h_min[PL];
@@ -343,11 +338,9 @@ static inline INLINE void physics_lanes_2(int64_t start, int64_t end, PHYSICS_PA
          * physics_range skips them), then each env's minimum, slot by slot */
         for (int l = 0; l < lanes; l++)
             for (int j = 0; j < m; j++) {
-                robot[2 * (l * m + j)] = np0[l];
-                robot[2 * (l * m + j) + 1] = np1[l];
+                rel[2 * (l * m + j)] = np0[l] - OPO[2 * (l * m + j)];
+                rel[2 * (l * m + j) + 1] = np1[l] - OPO[2 * (l * m + j) + 1];
             }
-#pragma GCC ivdep
-        for (int e = 0; e < 2 * pairs; e++) rel[e] = robot[e] - OPO[e];
 #pragma GCC ivdep
         for (int q = 0; q < pairs; q++) {
             const float clearance = R[q] + robot_radius;

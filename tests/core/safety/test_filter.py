@@ -215,3 +215,58 @@ def test_compiled_filter_matches_eager() -> None:
     keep = barrier_minima(state)["h_soft"] >= 0
     after = barrier_minima(replace(state, position=p, velocity=v))
     assert float(after["h_soft"][keep].min()) >= -1e-5
+
+
+def _structure_variants() -> list[tuple[str, SafetyState, object]]:
+    """Valid states (2-D and 3-D, with and without boxes, horizon, planar slots) and, for each
+    field, states with it of a wrong shape, dtype or type, with their nominals."""
+    gen = torch.Generator().manual_seed(3)
+    plain = random_certified_states(4, 2, generator=gen)
+    boxed = replace(plain, obstacle_low=torch.full((2,), -3.0), obstacle_high=torch.full((2,), 3.0),
+                    horizon=torch.full((4,), 7))
+    solid = random_certified_states(4, 2, dim=3, generator=gen)
+    planar = replace(solid, obstacle_planar=torch.zeros(4, 2, dtype=torch.bool))
+    variants: list[tuple[str, SafetyState, object]] = []
+    for name, state in (("2-D", plain), ("boxed", boxed), ("3-D", solid), ("planar", planar)):
+        n, d = state.position.shape
+        variants.append((name, state, torch.zeros(n, d)))
+        variants += [(f"{name} nominal {i}", state, bad) for i, bad in enumerate(
+            (torch.zeros(n, d + 1), torch.zeros(n + 1, d), torch.zeros(n, d, dtype=torch.int32),
+             [[0.0] * d] * n))]
+        for field in ("position", "velocity", "obstacle_position", "obstacle_velocity",
+                      "obstacle_radius", "obstacle_mask", "arena_low", "arena_high",
+                      "obstacle_low", "obstacle_high", "obstacle_planar", "horizon"):
+            value = getattr(state, field)
+            if value is None:
+                continue
+            bad_values = [value[:-1], value.unsqueeze(0), value.to(torch.float64),
+                          value.to(torch.int64), value.to(torch.bool), value.tolist()]
+            if value.dim() > 1:
+                bad_values.append(value[..., :-1])
+            variants += [(f"{name} {field} {i}", replace(state, **{field: bad}),
+                          torch.zeros(n, d)) for i, bad in enumerate(bad_values)]
+        for field in ("accel_limit", "dt"):
+            variants += [(f"{name} {field} {bad!r}", replace(state, **{field: bad}),
+                          torch.zeros(n, d)) for bad in (0.0, -1.0, float("nan"), float("inf"),
+                                                         "1")]
+    return variants
+
+
+@pytest.mark.parametrize(("name", "state", "nominal"), _structure_variants(),
+                         ids=[v[0] for v in _structure_variants()])
+def test_the_one_pass_structure_check_agrees_with_the_checks_that_explain(
+        name: str, state: SafetyState, nominal: object) -> None:
+    """``validate_structure``'s fast pass (``_structure_ok``) accepts exactly what its checks
+    with messages (``_explain_structure``) accept: it may send a valid state (a planar one) to
+    them, never let an invalid one through."""
+    from parallelcbf_core.safety.validation import _explain_structure, _structure_ok
+
+    try:
+        _explain_structure(nominal, state)  # type: ignore[arg-type]
+        valid = True
+    except ValueError:
+        valid = False
+    if _structure_ok(nominal, state):
+        assert valid, f"{name}: the fast pass accepts a state the checks refuse"
+    elif state.obstacle_planar is None:
+        assert not valid, f"{name}: the fast pass refuses a state the checks accept"
