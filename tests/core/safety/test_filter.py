@@ -252,21 +252,22 @@ def _structure_variants() -> list[tuple[str, SafetyState, object]]:
     return variants
 
 
-@pytest.mark.parametrize(("name", "state", "nominal"), _structure_variants(),
-                         ids=[v[0] for v in _structure_variants()])
-def test_the_one_pass_structure_check_agrees_with_the_checks_that_explain(
-        name: str, state: SafetyState, nominal: object) -> None:
+def test_the_one_pass_structure_check_agrees_with_the_checks_that_explain() -> None:
     """``validate_structure``'s fast pass (``_structure_ok``) accepts exactly what its checks
-    with messages (``_explain_structure``) accept: it may send a valid state (a planar one) to
-    them, never let an invalid one through."""
+    with messages (``_explain_structure``) accept, over every variant of
+    ``_structure_variants`` (one test: 300 items would cost the suite more than the checks): it
+    may send a valid state (a planar one) to them, never let an invalid one through."""
     from parallelcbf_core.safety.validation import _explain_structure, _structure_ok
 
-    try:
-        _explain_structure(nominal, state)  # type: ignore[arg-type]
-        valid = True
-    except ValueError:
-        valid = False
-    if _structure_ok(nominal, state):
-        assert valid, f"{name}: the fast pass accepts a state the checks refuse"
-    elif state.obstacle_planar is None:
-        assert not valid, f"{name}: the fast pass refuses a state the checks accept"
+    variants = _structure_variants()
+    assert len(variants) > 250
+    for name, state, nominal in variants:
+        try:
+            _explain_structure(nominal, state)  # type: ignore[arg-type]
+            valid = True
+        except ValueError:
+            valid = False
+        if _structure_ok(nominal, state):
+            assert valid, f"{name}: the fast pass accepts a state the checks refuse"
+        elif state.obstacle_planar is None:
+            assert not valid, f"{name}: the fast pass refuses a state the checks accept"
