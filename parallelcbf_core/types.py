@@ -76,6 +76,9 @@ class SafetyFilterResult:
     intervened: Tensor  # (N,) bool: action differs from nominal
     fallback: Tensor  # (N,) bool: the backup (braking) action was used
     barriers: dict[str, Tensor]  # at least "h_hard" and "h_soft": (N,) minima at the next state
+    #: (interventions, fallbacks): how many of ``intervened`` and ``fallback`` are set, where
+    #: the filter counted them as it filtered; None: count the flags
+    flag_counts: tuple[int, int] | None = None
 
 
 @dataclass(frozen=True)

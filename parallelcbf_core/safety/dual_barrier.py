@@ -264,9 +264,11 @@ class DualBarrierCBF(SafetyFilter):
         into the static one in place. No torch op runs on the batch (safe in a forked
         child, where torch's OpenMP team is gone)."""
         cut = native_kernel.split(st)
+        counts: tuple[int, int] | None = None
         if self.settings.moving_obstacles == "relative" or cut.gated_envs == 0:
             out = self._native_static(nominal_action, st)  # nothing moves: the static filter
-        else:
+            counts = out.flag_counts
+        else:  # (the gate changes flags in place: the kernel's counts are the static layer's)
             out = self._native_static(nominal_action, replace(st, obstacle_mask=cut.static_mask))
             memory = self._memory if remember and isinstance(
                 self._memory, native_kernel.GateMemory) else None
@@ -278,7 +280,8 @@ class DualBarrierCBF(SafetyFilter):
                 self._memory = new_memory
         return SafetyFilterResult(action=out.action, nominal_action=nominal_action,
                                   intervened=out.intervened, fallback=out.fallback,
-                                  barriers={"h_hard": out.h_hard, "h_soft": out.h_soft})
+                                  barriers={"h_hard": out.h_hard, "h_soft": out.h_soft},
+                                  flag_counts=counts)
 
     def _gate(self, nominal_action: Tensor, st: SafetyState, moving: Tensor, gated: Tensor,
               result: SafetyFilterResult, remember: bool = False) -> SafetyFilterResult:
@@ -431,7 +434,10 @@ class DualBarrierCBF(SafetyFilter):
     def _native_static(self, nominal_action: Tensor, st: SafetyState
                        ) -> native_kernel.NativeResult:
         """The static filter in the C kernel."""
-        nominal = nominal_action.detach().to(device="cpu", dtype=torch.float32)
+        nominal = nominal_action
+        if (nominal.requires_grad or nominal.dtype != torch.float32
+                or nominal.device.type != "cpu"):
+            nominal = nominal.detach().to(device="cpu", dtype=torch.float32)
         out = native_kernel.dual_barrier_filter(
             st.position, st.velocity, st.obstacle_position, st.obstacle_velocity,
             st.obstacle_radius, st.obstacle_mask, st.arena_low, st.arena_high, nominal,

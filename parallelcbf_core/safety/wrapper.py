@@ -63,19 +63,19 @@ class SafetyWrapper(SafetyAPI):
 
     def _filter(self, observation: Any, nominal: Any) -> SafetyFilterResult:
         state = self.env.safety_state()
-        nominal_t = torch.as_tensor(
-            nominal, dtype=state.position.dtype, device=state.position.device
-        )
-        nominal_t = (
-            nominal_t.reshape(state.position.shape)
-            if nominal_t.numel() == (state.position.numel())
-            else nominal_t
-        )
-        obs_t = (
-            None
-            if observation is None
-            else torch.as_tensor(observation).reshape(state.num_envs, -1)
-        )
+        position = state.position
+        n = position.shape[0]
+        nominal_t = nominal
+        if not (isinstance(nominal, Tensor) and nominal.shape == position.shape
+                and nominal.dtype == position.dtype and nominal.device == position.device):
+            nominal_t = torch.as_tensor(nominal, dtype=position.dtype, device=position.device)
+            if nominal_t.numel() == position.numel():
+                nominal_t = nominal_t.reshape(position.shape)
+        obs_t = observation
+        if observation is not None and not (isinstance(observation, Tensor)
+                                            and observation.dim() == 2
+                                            and observation.shape[0] == n):
+            obs_t = torch.as_tensor(observation).reshape(n, -1)
         return self.safety_filter.filter_action(obs_t, nominal_t, state)
 
     def safety_state(self) -> SafetyState:
@@ -97,8 +97,13 @@ class SafetyWrapper(SafetyAPI):
     def _count(self, result: SafetyFilterResult) -> None:
         c = self._counts
         c[0] += result.action.shape[0]
-        c[1] += _count_true(result.intervened)
-        c[2] += _count_true(result.fallback)
+        counted = result.flag_counts
+        if counted is not None:  # the filter counted them
+            c[1] += counted[0]
+            c[2] += counted[1]
+        else:
+            c[1] += _count_true(result.intervened)
+            c[2] += _count_true(result.fallback)
 
 
 def _count_true(flags: Tensor) -> int:

@@ -35,7 +35,7 @@ import subprocess
 import sys
 import tempfile
 import threading
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from itertools import pairwise
 from pathlib import Path
@@ -88,6 +88,8 @@ class NativeResult(NamedTuple):
     h_hard: Tensor
     h_soft: Tensor
     invalid_envs: int
+    #: how many envs intervened and how many fell back (the kernel counts them as it filters)
+    flag_counts: tuple[int, int] = (0, 0)
 
 
 def supports(num_obstacles: int, dim: int) -> bool:
@@ -200,7 +202,7 @@ def _declare(lib: ctypes.CDLL) -> None:
     i64, i32, f64, ptr = ctypes.c_int64, ctypes.c_int, ctypes.c_double, ctypes.c_void_p
     fn.restype = i64
     fn.argtypes = [i64, i64, i32, i32, i32, *([ptr] * 9), i32, ptr, f64, f64, f64, i32, f64,
-                   *([ptr] * 5)]
+                   *([ptr] * 6)]
     gate = lib.backup_gate_f32
     gate.restype = i64
     gate.argtypes = [i64, i64, i32, i32, i32, *([ptr] * 8), ptr, ptr, i32, ptr, ptr, i32, ptr,
@@ -248,6 +250,9 @@ def _declare(lib: ctypes.CDLL) -> None:
 def library() -> ctypes.CDLL | None:
     """The loaded kernel, building it on first use; None if it cannot be had."""
     global _library, _reason, _loaded_pid, _openmp
+    loaded = _library
+    if loaded is not None:  # (set once, under the lock: no need to take it again)
+        return loaded
     with _lock:
         if _library is not None or _reason is not None:
             return _library
@@ -330,7 +335,7 @@ class Recycler:
                 if (sys.getrefcount(tensor) == refs and tensor._use_count() == uses
                         and sys.getrefcount(entry[1]) == storage_refs
                         and _storage_use_count(entry[2]) == storage_uses):
-                    _increment_version(tensor)
+                    _increment_version((tensor,))
                     return tensor  # type: ignore[no-any-return]
         tensor = torch.empty(shape, dtype=dtype)
         if _KEPT is not None:
@@ -368,7 +373,9 @@ def _no_storage_count(cdata: int) -> int:  # pragma: no cover (another torch)
 
 _storage_use_count: Callable[[int], int] = getattr(torch._C, "_storage_Use_Count",
                                                    _no_storage_count)
-_increment_version = torch.autograd.graph.increment_version
+#: ``torch.autograd.graph.increment_version`` of a sequence of tensors, without its frame
+_increment_version: Callable[[Sequence[Tensor]], None] = getattr(
+    torch._C, "_increment_version", torch.autograd.graph.increment_version)
 _KEPT = _kept_baseline()
 
 
@@ -423,26 +430,31 @@ def dual_barrier_filter(
     args = (m, d, *pointers, arena_stride, inputs[8].data_ptr(), accel_limit, dt, gamma,
             refinements, feas_tol, *outputs)
 
-    def run(start: int, end: int, threads: int = 1) -> int:
-        return int(lib.dual_barrier_filter_f32(start, end, threads, *args))
+    def run(start: int, end: int, threads: int = 1) -> tuple[int, int, int]:
+        counts = (ctypes.c_int64 * 2)()
+        invalid = int(lib.dual_barrier_filter_f32(start, end, threads, *args, counts))
+        return invalid, counts[0], counts[1]
 
     threads = max(1, min(torch.get_num_threads(), n // (PARALLEL_MIN_ENVS // 2)))
     if n < PARALLEL_MIN_ENVS or threads == 1:
-        invalid = run(0, n)
+        invalid, intervened_count, fallback_count = run(0, n)
     elif _openmp and os.getpid() == _loaded_pid:
-        invalid = run(0, n, threads)
+        invalid, intervened_count, fallback_count = run(0, n, threads)
     else:  # slices of whole blocks of LANES envs
         blocks = -(-n // LANES)
         bounds = [blocks * k // threads * LANES for k in range(threads + 1)]
         bounds[-1] = n
         jobs = [_pool(threads).submit(run, lo, hi) for lo, hi in pairwise(bounds)]
         results = [job.result() for job in jobs]
-        invalid = min(results) if min(results) < 0 else sum(results)
+        verdicts = [r[0] for r in results]
+        invalid = min(verdicts) if min(verdicts) < 0 else sum(verdicts)
+        intervened_count, fallback_count = (sum(r[k] for r in results) for k in (1, 2))
     if invalid == -2:
         raise MemoryError("the native filter kernel could not allocate its working block")
     if invalid < 0:
         raise ValueError(f"the native kernel cannot filter M = {m} obstacles in D = {d}")
-    return NativeResult(action, intervened, fallback, h_hard, h_soft, invalid)
+    return NativeResult(action, intervened, fallback, h_hard, h_soft, invalid,
+                        (intervened_count, fallback_count))
 
 
 #: ``Split.moving`` where nothing moves (never read: ``gated_envs`` is 0)

@@ -1516,13 +1516,26 @@ static __attribute__((noinline)) int64_t filter_slice(const Consts c, const int 
                   : filter_range(&c, 3, m, &x, start, end);
 }
 
+/* How many of the envs [start, end) intervened and fell back (what a caller counts every
+ * call: one pass over the flags here instead of two reductions of its own). */
+static void count_flags(const Batch x, int64_t start, int64_t end, int64_t *counts) {
+    int64_t intervened = 0, fallback = 0;
+    for (int64_t e = start; e < end; e++) {
+        intervened += x.intervened_out[e];
+        fallback += x.fallback_out[e];
+    }
+    counts[0] = intervened;
+    counts[1] = fallback;
+}
+
 /* Filter envs [start, end): on the calling thread (threads <= 1, or a build without OpenMP),
  * else split across `threads` OpenMP threads in whole blocks of LANES envs. The OpenMP
  * runtime is the process's: torch's, when torch has loaded its libgomp (same soname), so the
  * kernel runs on torch's warm thread team instead of competing with its spinning threads.
  * Returns how many of the envs have an invalid state (non-finite value or negative radius):
  * the caller then raises, naming the field; or -1 if M or D is out of range (the caller checks
- * them first), -2 without memory for a working block. */
+ * them first), -2 without memory for a working block. With `flag_counts` (else NULL), also
+ * how many of the envs intervened and fell back, [intervened, fallback]. */
 int64_t dual_barrier_filter_f32(
     int64_t start, int64_t end, int threads, int m, int d,
     const float *position, const float *velocity, const float *obstacle_position,
@@ -1531,7 +1544,7 @@ int64_t dual_barrier_filter_f32(
     const float *nominal,
     double accel_limit, double dt, double gamma, int refinements, double feas_tol,
     float *action_out, uint8_t *intervened_out, uint8_t *fallback_out, float *hard_out,
-    float *soft_out) {
+    float *soft_out, int64_t *flag_counts) {
     Consts c;
     c.a = (float)accel_limit;
     c.half_over_a = (float)(0.5 / accel_limit);
@@ -1550,6 +1563,7 @@ int64_t dual_barrier_filter_f32(
                      arena_stride, action_out,
                      hard_out, soft_out, intervened_out, fallback_out};
     if ((d != 2 && d != 3) || m < 0 || 2 * (m + 2 * d) > MAX_ROWS) return -1;
+    int64_t result;
 #ifdef _OPENMP
     if (threads > 1) {
         int64_t invalid = 0, error = 0;
@@ -1559,16 +1573,18 @@ int64_t dual_barrier_filter_f32(
             const int64_t blocks = (end - start + LANES - 1) / LANES;
             const int64_t lo = start + blocks * t / k * LANES;
             const int64_t hi = start + blocks * (t + 1) / k * LANES;
-            int64_t result = filter_slice(c, d, m, x, lo, hi < end ? hi : end);
-            if (result < 0) error = result;
-            else invalid += result;
+            int64_t part = filter_slice(c, d, m, x, lo, hi < end ? hi : end);
+            if (part < 0) error = part;
+            else invalid += part;
         }
-        return error < 0 ? error : invalid;
-    }
+        result = error < 0 ? error : invalid;
+    } else
 #else
     (void)threads;
 #endif
-    return filter_slice(c, d, m, x, start, end);
+    result = filter_slice(c, d, m, x, start, end);
+    if (result >= 0 && flag_counts != NULL) count_flags(x, start, end, flag_counts);
+    return result;
 }
 
 /* 1 if this build splits dual_barrier_filter_f32 across OpenMP threads. */

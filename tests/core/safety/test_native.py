@@ -235,7 +235,9 @@ def test_kernel_qp_matches_osqp_and_the_torch_qp(seed: int, n: int, k: int, d: i
     u_o, ok_o = OSQPBatchSolver().solve(u0, G.double(), b.double(), 1.0)
     u_t, ok_t = solve_box_qp(u0, G.double(), b.double(), 1.0)
     assert bool(ok_n.all()) and bool(ok_t.all())
-    assert float(ok_o.double().mean()) >= 0.8  # OSQP's ADMM may run out of iterations
+    # OSQP's ADMM may run out of iterations, even on one row in 2-D (seed 57463, n = k = 1:
+    # 50,000 iterations): one such instance of a few is allowed
+    assert int(ok_o.sum()) >= 0.8 * n - 1
     # The kernel works to a feasibility tolerance (1e-6 on normalised rows); the float64 torch
     # solve and OSQP's polished answers are exact. In 2-D it projects onto rows violated by
     # less than that too, so it finds the exact vertex even where two rows are nearly parallel

@@ -36,6 +36,30 @@ def test_vector_wrapper_filters_and_reports() -> None:
     assert wrapped.hard_constraint_violations().collision.shape == (64,)
 
 
+@pytest.mark.parametrize(("scene", "native"), [("multi", None), ("dynamic", None),
+                                              ("multi", False)])
+def test_the_metrics_count_the_flags_the_steps_returned(scene: str, native: bool | None
+                                                         ) -> None:
+    """The wrapper's interventions and fallbacks are the sums of the steps' flags: counted by
+    the kernel as it filters (static scenes), or from the flags (the gate, the torch path).
+    Over 3 batch sizes across the kernel's 16-env blocks and its parallel threshold."""
+    for n in (5, 64, 4099):
+        wrapped = SafetyWrapper(Toy2DAvoidanceVecEnv(n, scene=scene, seed=n),
+                                DualBarrierCBF(native=native))
+        obs, _ = wrapped.reset(seed=n)
+        gen = torch.Generator().manual_seed(n)
+        intervened = fallback = 0
+        for step in range(30):
+            toward = obs[:, 6:8] if step % 2 else torch.rand(n, 2, generator=gen) * 4 - 2
+            obs, _reward, _terminated, _truncated, info = wrapped.step(toward)
+            intervened += int(info["safety"]["intervened"].sum())
+            fallback += int(info["safety"]["fallback"].sum())
+        metrics = wrapped.safety_metrics()
+        assert metrics["filter_calls"] == 30 * n
+        assert (metrics["interventions"], metrics["fallbacks"]) == (intervened, fallback)
+        assert intervened > 0
+
+
 def test_single_wrapper_filters_and_reports() -> None:
     env = Toy2DAvoidanceEnv(scene="single", seed=0)
     wrapped = SafetyWrapper(env, DualBarrierCBF())
