@@ -107,6 +107,12 @@ def as_action(action: Any, world: World, finite: bool = True) -> Tensor:
     raises ``ValueError`` naming the action. A non-finite entry becomes 0 (no acceleration):
     an actuator cannot execute it (``finite=False``: left for the world's step, where it
     does that itself: ``world.zeroes_nonfinite_actions``)."""
+    expected = (world.num_envs, world.dim)
+    if (isinstance(action, Tensor) and action.dtype == world.dtype
+            and action.shape == expected and action.device == world.device):
+        # already the command (the filter's action): nothing to convert
+        return action if not finite else torch.nan_to_num(action, nan=0.0, posinf=0.0,
+                                                          neginf=0.0)
     dtype = getattr(action, "dtype", None)
     if dtype is not None and not _is_real(dtype):
         raise ValueError(f"action must hold real numbers, got dtype {dtype}")
@@ -114,7 +120,6 @@ def as_action(action: Any, world: World, finite: bool = True) -> Tensor:
         tensor = torch.as_tensor(action, dtype=world.dtype, device=world.device)
     except (TypeError, ValueError, RuntimeError) as err:
         raise ValueError(f"action must be a numeric array, got {type(action).__name__}") from err
-    expected = (world.num_envs, world.dim)
     if tuple(tensor.shape) != expected and tensor.numel() == world.num_envs * world.dim:
         tensor = tensor.reshape(expected)
     if tuple(tensor.shape) != expected:

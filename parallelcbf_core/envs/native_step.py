@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import ctypes
 import threading
-from collections.abc import Callable
 from typing import NamedTuple
 
 import torch
@@ -133,9 +132,6 @@ def _threads(n: int) -> int:
     return threads if threads > 1 and native.openmp_team() else 1
 
 
-Empty = Callable[..., Tensor]
-
-
 #: the kernel's output tensors, reused once no one holds them (the filter's kernel shares it)
 Recycler = native.Recycler
 
@@ -164,12 +160,12 @@ def physics(position: Tensor, velocity: Tensor, goal: Tensor, obstacle_position:
             obstacle_velocity: Tensor, obstacle_radius: Tensor, obstacle_mask: Tensor,
             t: Tensor, action: Tensor, arena_low: Tensor, arena_high: Tensor,
             robot_radius: float, dt: float, accel_limit: float, max_steps: int,
-            goal_radius: float, empty: Empty | None = None, observe: bool = False,
+            goal_radius: float, recycler: Recycler | None = None, observe: bool = False,
             flags: bool = False, observe_twice: bool = False, idle: Tensor | None = None,
             h_min: bool = True) -> Step:
     """``toy2d.physics_step`` in the kernel (same arguments, the module's constants passed in;
     a non-finite action entry counts as 0, as ``batched.as_action`` makes it), its output
-    tensors from ``empty`` (a ``Recycler``'s; default ``torch.empty``); with ``observe``,
+    tensors from ``recycler`` (default: fresh ones); with ``observe``,
     also ``toy2d.observe`` of the next state (true obstacles; with ``observe_twice`` into a
     second tensor too), with ``flags`` the flags of the reasons, in the same pass, and always
     the smallest ``h_hard`` of the envs not ``idle`` ((N,) bool; ``h_min=False``: without
@@ -182,10 +178,11 @@ def physics(position: Tensor, velocity: Tensor, goal: Tensor, obstacle_position:
     inputs = [x.contiguous() for x in (position, velocity, goal, obstacle_position,
                                        obstacle_velocity, obstacle_radius, obstacle_mask, t,
                                        action, arena_low, arena_high)]
-    empty = empty or torch.empty
+    empty, rows = (torch.empty, native.fresh_rows) if recycler is None else (recycler.empty,
+                                                                             recycler.rows)
     # tensors of one shape and dtype come as rows of one (the fewer buffers to recycle)
-    robots, obstacles = empty(2, n, d).unbind(), empty(2, n, m, d).unbind()
-    bools = empty(5 if flags else 2, n, dtype=torch.bool).unbind()
+    robots, obstacles = rows(2, n, d), rows(2, n, m, d)
+    bools = rows(5 if flags else 2, n, dtype=torch.bool)
     outputs = (robots[0], robots[1], obstacles[0], obstacles[1],
                empty(n, dtype=torch.int32), empty(n), empty(n, dtype=torch.long), bools[0],
                bools[1], empty(n) if h_min else None)
@@ -218,17 +215,17 @@ def physics(position: Tensor, velocity: Tensor, goal: Tensor, obstacle_position:
 def observe(position: Tensor, velocity: Tensor, goal: Tensor, obstacle_position: Tensor,
             obstacle_velocity: Tensor, obstacle_radius: Tensor, obstacle_mask: Tensor,
             robot_radius: float, rows: Tensor | None = None, out: Tensor | None = None,
-            out_rows: Tensor | None = None, empty: Empty | None = None) -> Tensor:
+            out_rows: Tensor | None = None, recycler: Recycler | None = None) -> Tensor:
     """``toy2d.observe`` in the kernel: of every env, or of the envs ``rows`` (int64); into
-    ``out`` (rows ``out_rows``, or in order) when given, else a fresh (N or len(rows),
-    obs_dim) tensor."""
+    ``out`` (rows ``out_rows``, or in order) when given, else an (N or len(rows), obs_dim)
+    tensor from ``recycler`` (default: a fresh one)."""
     lib = native._loaded()
     n, d = position.shape
     m = obstacle_position.shape[1]
     count = n if rows is None else int(rows.numel())
     width = 3 * d + (2 * d + 2) * m
     if out is None:
-        out = (empty or torch.empty)(count, width)
+        out = (torch.empty if recycler is None else recycler.empty)(count, width)
     elif (out.dtype != torch.float32 or out.dim() != 2 or out.shape[1] != width
           or not out.is_contiguous() or (out_rows is None and out.shape[0] < count)):
         raise ValueError(f"out must be a contiguous float32 (*, {width}) tensor, got "
@@ -245,10 +242,11 @@ def observe(position: Tensor, velocity: Tensor, goal: Tensor, obstacle_position:
     return out
 
 
-def horizon(t: Tensor, max_steps: int, empty: Empty | None = None) -> Tensor:
+def horizon(t: Tensor, max_steps: int, recycler: Recycler | None = None) -> Tensor:
     """``max_steps - t`` of the (N,) int32 step counts ``t`` in the kernel (the same int32
-    values as torch's, overflow included), into a tensor from ``empty``."""
-    out = (empty or torch.empty)(t.shape[0], dtype=torch.int32)
+    values as torch's, overflow included), into a tensor from ``recycler`` (default: a
+    fresh one)."""
+    out = (torch.empty if recycler is None else recycler.empty)(t.shape[0], dtype=torch.int32)
     native._loaded().toy2d_horizon_i32(t.shape[0], max_steps, t.contiguous().data_ptr(),
                                        out.data_ptr())
     return out

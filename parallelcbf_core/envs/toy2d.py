@@ -473,7 +473,7 @@ class Toy2DWorld:
         fused = None
         if self._native_step:  # physics, flags and (without noise) the observation at once
             step = native_step.physics(*state, DT, ACCEL_LIMIT, MAX_STEPS, GOAL_RADIUS,
-                                       empty=self._recycler.empty,
+                                       recycler=self._recycler,
                                        observe=not self.perception.active, flags=True,
                                        observe_twice=self.observation_copies, idle=idle,
                                        h_min=False)
@@ -524,11 +524,11 @@ class Toy2DWorld:
         return fused.flags if fused is not None and fused.reason is reason else None
 
     def _observed_versions(self) -> tuple[int, ...]:
-        return tuple(x._version for x in self._observed())
-
-    def _observed(self) -> tuple[Tensor, ...]:
-        return (self.position, self.velocity, self.goal, self.obstacle_position,
-                self.obstacle_velocity, self.obstacle_radius, self.obstacle_mask)
+        """The version counters of the tensors an observation reads (spelled out: read every
+        step, and a generator over them costs more than the reads)."""
+        return (self.position._version, self.velocity._version, self.goal._version,
+                self.obstacle_position._version, self.obstacle_velocity._version,
+                self.obstacle_radius._version, self.obstacle_mask._version)
 
     def observation(self, idx: Tensor | None = None) -> Tensor:
         """The (N, obs_dim) observation (layout: module doc), or its rows ``idx`` (eager:
@@ -546,7 +546,7 @@ class Toy2DWorld:
                  obstacle_velocity, self.obstacle_radius, self.obstacle_mask)
         if self._native_step:
             return native_step.observe(*state, self.config.robot_radius, rows=idx,
-                                       empty=self._recycler.empty if idx is None else None)
+                                       recycler=self._recycler if idx is None else None)
         if idx is None:
             full: Tensor = self._observe(*state, self.config.robot_radius)
             return full
@@ -643,7 +643,7 @@ class Toy2DWorld:
             dt=DT,
             obstacle_low=low,
             obstacle_high=high,
-            horizon=(native_step.horizon(self.t, MAX_STEPS, self._recycler.empty)
+            horizon=(native_step.horizon(self.t, MAX_STEPS, self._recycler)
                      if self.native and self.t.dtype == torch.int32
                      else MAX_STEPS - self.t),
         )

@@ -442,7 +442,7 @@ class DualBarrierCBF(SafetyFilter):
             st.position, st.velocity, st.obstacle_position, st.obstacle_velocity,
             st.obstacle_radius, st.obstacle_mask, st.arena_low, st.arena_high, nominal,
             st.accel_limit, st.dt, self.gamma, self.refinements, FEAS_TOL[torch.float32],
-            obstacle_planar=st.obstacle_planar, empty=self._answers.empty,
+            obstacle_planar=st.obstacle_planar, recycler=self._answers,
         )
         if out.invalid_envs:
             validate_values(st)  # raises, naming the field

@@ -321,6 +321,8 @@ class Recycler:
         self.depth = depth
         #: per (shape, dtype): [tensor, its storage object, the storage's handle]
         self._held: dict[tuple[tuple[int, ...], torch.dtype], list[list[Any]]] = {}
+        #: per (count, shape, dtype): [buffer, its rows, its storage object, its handle]
+        self._rows: dict[tuple[int, tuple[int, ...], torch.dtype], list[list[Any]]] = {}
 
     def empty(self, *shape: int, dtype: torch.dtype = torch.float32) -> Tensor:
         key = (shape, dtype)
@@ -344,6 +346,31 @@ class Recycler:
             storage = tensor.untyped_storage()
             held.append([tensor, storage, storage._cdata])
         return tensor
+
+    def rows(self, count: int, *shape: int, dtype: torch.dtype = torch.float32
+             ) -> tuple[Tensor, ...]:
+        """``empty(count, *shape).unbind()``: ``count`` tensors of ``shape``, the rows of one
+        buffer (the fewer to recycle), handed out again together, as the same tensors, once
+        nothing but the recycler holds any of them or the buffer (making the views afresh
+        costs more than the check)."""
+        key = (count, shape, dtype)
+        held = self._rows.get(key)
+        if held is None:
+            held = self._rows[key] = []
+        baseline = _rows_baseline(count)
+        if baseline is not None:
+            for entry in held:
+                if tuple(_rows_reading(entry)) == baseline:
+                    _increment_version(entry[1])
+                    return entry[1]  # type: ignore[no-any-return]
+        base = torch.empty((count, *shape), dtype=dtype)
+        views = base.unbind()
+        if baseline is not None:
+            if len(held) >= self.depth:
+                held.pop(0)
+            storage = base.untyped_storage()
+            held.append([base, views, storage, storage._cdata])
+        return views
 
 
 def _kept_baseline() -> tuple[int, int, int, int] | None:
@@ -379,6 +406,39 @@ _increment_version: Callable[[Sequence[Tensor]], None] = getattr(
 _KEPT = _kept_baseline()
 
 
+def fresh_rows(count: int, *shape: int, dtype: torch.dtype = torch.float32
+               ) -> tuple[Tensor, ...]:
+    """``Recycler.rows`` without a recycler: the rows of a new buffer."""
+    return torch.empty((count, *shape), dtype=dtype).unbind()
+
+
+def _rows_reading(entry: list[Any]) -> list[int]:
+    """What ``Recycler.rows`` reads of a kept entry (``[buffer, rows, storage, handle]``):
+    the Python references and uses of the buffer, its storage object and storage, and of
+    each row."""
+    base, views, storage, handle = entry
+    reading = [sys.getrefcount(base), base._use_count(), sys.getrefcount(storage),
+               _storage_use_count(handle)]
+    for view in views:
+        reading.append(sys.getrefcount(view))
+        reading.append(view._use_count())
+    return reading
+
+
+@functools.cache
+def _rows_baseline(count: int) -> tuple[int, ...] | None:
+    """``_rows_reading`` of an entry of ``count`` rows that nothing else holds; None where
+    this torch cannot tell (then nothing is recycled)."""
+    if _KEPT is None:  # pragma: no cover (another torch)
+        return None
+    base = torch.empty(count, 1)
+    views = base.unbind()
+    storage = base.untyped_storage()
+    held = [[base, views, storage, storage._cdata]]
+    del base, views, storage
+    return tuple(_rows_reading(held[0]))
+
+
 def dual_barrier_filter(
     position: Tensor,
     velocity: Tensor,
@@ -395,11 +455,11 @@ def dual_barrier_filter(
     refinements: int,
     feas_tol: float,
     obstacle_planar: Tensor | None = None,
-    empty: Callable[..., Tensor] | None = None,
+    recycler: Recycler | None = None,
 ) -> NativeResult:
     """Run the kernel on a float32 CPU batch (shapes as ``SafetyState``; arena bounds (D,) or
     (N, D); ``nominal`` (N, D) float32; ``obstacle_planar`` (N, M) bool or None); the answer's
-    tensors from ``empty`` (a ``Recycler``'s; default ``torch.empty``)."""
+    tensors from ``recycler`` (default: fresh ones)."""
     lib = library()
     if lib is None:
         raise RuntimeError(f"the native filter kernel is unavailable: {_reason}")
@@ -414,11 +474,12 @@ def dual_barrier_filter(
     if inputs[7].dim() != inputs[6].dim():
         inputs[6], inputs[7] = (x.expand(n, d).contiguous() for x in inputs[6:8])
         arena_stride = d
-    empty = empty or torch.empty
+    empty, rows = (torch.empty, fresh_rows) if recycler is None else (recycler.empty,
+                                                                      recycler.rows)
     action = empty(n, d, dtype=torch.float32)
     # the two flags and the two barriers as rows of one buffer each (fewer to recycle)
-    intervened, fallback = empty(2, n, dtype=torch.bool).unbind()
-    h_hard, h_soft = empty(2, n, dtype=torch.float32).unbind()
+    intervened, fallback = rows(2, n, dtype=torch.bool)
+    h_hard, h_soft = rows(2, n, dtype=torch.float32)
     pointers: list[int | None] = [t.data_ptr() for t in inputs[:8]]
     if obstacle_planar is not None:
         planar = obstacle_planar.contiguous()  # kept alive beside the call

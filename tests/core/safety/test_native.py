@@ -435,10 +435,17 @@ def test_answers_held_are_never_overwritten() -> None:
             kept.append((result.barriers["h_hard"][5:9], result.barriers["h_hard"][5:9].clone()))
             array = result.intervened.numpy()
             kept.append((torch.from_numpy(array), torch.from_numpy(array.copy())))
+        if k % 4 == 1:  # the buffer whose rows the barriers are
+            buffer = result.barriers["h_soft"]._base
+            assert buffer is not None
+            kept.append((buffer, buffer.clone()))
+        if k % 4 == 2:  # one row of the pair
+            kept.append((result.fallback, result.fallback.clone()))
     for tensor, copy in kept:
         assert torch.equal(tensor, copy)
     for _ in range(3):  # held by no one: a tensor made before, overwritten (version bumped)
         again = f.filter_action(None, torch.zeros(64, 2), state)
     assert again.action._version > 0
+    assert again.barriers["h_hard"]._version > 0 and again.intervened._version > 0
     assert torch.equal(again.action, DualBarrierCBF(native=True).filter_action(
         None, torch.zeros(64, 2), state).action)
