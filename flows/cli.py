@@ -14,10 +14,9 @@ from flows.errors import EXIT_HALTED, cli_errors, err_console, set_debug
 from flows.ledger_cli import ledger_app
 from flows.report_cli import report
 from flows.run_cli import run_app
-from parallelcbf_core.envs.scenes import SCENES
-from parallelcbf_core.evaluation import POLICIES, filtered_rollout
-from parallelcbf_core.ops.prereg import PreRegistration, SpecError, SpecMismatchError
-from parallelcbf_core.ops.safety_spec import build_filter, filter_settings
+
+# The commands import the library (and with it torch, ~2 s) where they need it: `--help`,
+# `ledger` and `report` start in well under a second.
 
 app = typer.Typer(
     help="ParallelCBF: provably safe batched CBF filters and an audited pipeline.",
@@ -82,6 +81,8 @@ def prereg_verify(
     """Check that SPEC's content still hashes to SHA256: exit 0 if it does, 1 if the spec was
     edited after commit (naming every changed field when RUNS_DIR holds the committed
     artifact), 2 if it cannot be read or is invalid."""
+    from parallelcbf_core.ops.prereg import PreRegistration, SpecMismatchError
+
     with cli_errors():
         try:
             spec_model = PreRegistration.verify(spec, sha256)
@@ -109,7 +110,7 @@ def prereg_migrate(
     environment's name to `environment.name`. Comments are not carried over."""
     import yaml
 
-    from parallelcbf_core.ops.prereg import migrate_layout, old_layout
+    from parallelcbf_core.ops.prereg import PreRegistration, SpecError, migrate_layout, old_layout
 
     with cli_errors():
         try:
@@ -138,6 +139,11 @@ def demo(
 ) -> None:
     """Filtered rollouts of naive nominal policies in every scene: collisions, exits,
     interventions and fallbacks of the campaign's safety filter (its spec's safety section)."""
+    from parallelcbf_core.envs.scenes import SCENES
+    from parallelcbf_core.evaluation import POLICIES, filtered_rollout
+    from parallelcbf_core.ops.prereg import PreRegistration
+    from parallelcbf_core.ops.safety_spec import build_filter, filter_settings
+
     with cli_errors():
         section = PreRegistration.from_yaml(campaign).safety
     settings = ", ".join(f"{k}={v}" for k, v in filter_settings(section).model_dump().items())

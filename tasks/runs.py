@@ -7,11 +7,13 @@ import subprocess
 from collections.abc import Iterator, Mapping
 from contextlib import contextmanager
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 from ledger import Ledger
-from parallelcbf_core.ops.prereg import PreRegistration
 from parallelcbf_core.settings import plain
+
+if TYPE_CHECKING:  # (the spec pulls in torch: the CLI's torch-free commands import this)
+    from parallelcbf_core.ops.prereg import PreRegistration
 
 
 class RunsDirError(ValueError):

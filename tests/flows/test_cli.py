@@ -36,6 +36,18 @@ def test_demo_runs_the_campaigns_filter(tmp_path: Path) -> None:
     assert missing.exit_code == 2 and "no such campaign spec file" in missing.output
 
 
+def test_the_command_line_starts_without_torch() -> None:
+    """`--help`, `ledger` and `report` answer without importing torch (~2 s of a start-up):
+    the commands import the library where they need it."""
+    probe = ("import sys, flows.cli; from typer.main import get_command; "
+             "get_command(flows.cli.app); "
+             "print(sorted(m for m in ('torch', 'prefect', 'parallelcbf_core.ops.prereg') "
+             "if m in sys.modules))")
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True,
+                         check=True, env={**os.environ, "PYTHONPATH": os.getcwd()})
+    assert out.stdout.strip() == "[]", out.stdout
+
+
 def test_help_explains_options() -> None:
     result = CliRunner().invoke(app, ["demo", "--help"])
     assert result.exit_code == 0
