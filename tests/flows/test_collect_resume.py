@@ -33,13 +33,27 @@ def _recorded_shards(runs: Path) -> int:
     return int(table.column("n")[0].as_py())
 
 
+@pytest.fixture(scope="module")
+def reference_hashes(prefect_harness: None, tmp_path_factory: pytest.TempPathFactory
+                     ) -> dict[str, str]:
+    """The shard hashes of one uninterrupted collection of the tiny spec on threads (the
+    default workers): what every other way of collecting it must write, whatever its workers
+    or runner."""
+    from flows.collect import collect_flow
+
+    tmp = tmp_path_factory.mktemp("reference")
+    collect_flow(str(tiny_spec(tmp)), runs_dir=str(tmp / "runs"))
+    hashes = shard_hashes(tmp / "runs")
+    assert len(hashes) == 5
+    return hashes
+
+
 @pytest.mark.slow
-def test_killed_campaign_resumes_to_the_same_shards(tmp_path: Path) -> None:
+def test_killed_campaign_resumes_to_the_same_shards(tmp_path: Path,
+                                                    reference_hashes: dict[str, str]) -> None:
     from flows.collect import collect_flow
 
     spec = tiny_spec(tmp_path)
-    reference = tmp_path / "reference"
-    collect_flow(str(spec), runs_dir=str(reference))
 
     runs = tmp_path / "runs"
     env = {**os.environ, "PREFECT_HOME": str(tmp_path / "prefect-home")}
@@ -65,7 +79,7 @@ def test_killed_campaign_resumes_to_the_same_shards(tmp_path: Path) -> None:
 
     summary = collect_flow(str(spec), runs_dir=str(runs))
     assert summary["reused_shards"] == recorded_before
-    assert shard_hashes(runs) == shard_hashes(reference)
+    assert shard_hashes(runs) == reference_hashes
     assert summary["audit_passed"]  # no episode duplicated or lost
     ledger = Ledger.in_runs_dir(runs)
     assert ledger.verify().ok
@@ -74,37 +88,35 @@ def test_killed_campaign_resumes_to_the_same_shards(tmp_path: Path) -> None:
 
 
 @pytest.mark.slow
-def test_dask_and_threads_write_identical_shards(tmp_path: Path) -> None:
+def test_dask_and_threads_write_identical_shards(tmp_path: Path,
+                                                reference_hashes: dict[str, str]) -> None:
     from flows.collect import collect_flow
     from flows.runners import make_task_runner
 
     spec = tiny_spec(tmp_path)
-    threads, dask = tmp_path / "threads", tmp_path / "dask"
-    collect_flow.with_options(task_runner=make_task_runner("threads", 2))(
-        str(spec), runs_dir=str(threads))
+    dask = tmp_path / "dask"
     summary = collect_flow.with_options(task_runner=make_task_runner("dask", 2))(
         str(spec), runs_dir=str(dask))
-    assert shard_hashes(dask) == shard_hashes(threads)
+    assert shard_hashes(dask) == reference_hashes
     pids = {shard["pid"] for shard in summary["shards"]}
     assert os.getpid() not in pids  # really collected in the Dask worker processes
 
 
 @pytest.mark.slow
-def test_existing_dask_cluster_by_address(tmp_path: Path) -> None:
+def test_existing_dask_cluster_by_address(tmp_path: Path,
+                                          reference_hashes: dict[str, str]) -> None:
     from distributed import LocalCluster
 
     from flows.collect import collect_flow
     from flows.runners import make_task_runner
 
     spec = tiny_spec(tmp_path)
-    threads, dask = tmp_path / "threads", tmp_path / "dask"
-    collect_flow.with_options(task_runner=make_task_runner("threads", 1))(
-        str(spec), runs_dir=str(threads))
+    dask = tmp_path / "dask"
     with LocalCluster(n_workers=2, threads_per_worker=1, processes=True,
                       dashboard_address=None) as cluster:
         runner = make_task_runner("dask", dask_address=cluster.scheduler_address)
         collect_flow.with_options(task_runner=runner)(str(spec), runs_dir=str(dask))
-    assert shard_hashes(dask) == shard_hashes(threads)
+    assert shard_hashes(dask) == reference_hashes
 
 
 runner = CliRunner()
