@@ -41,8 +41,35 @@ def make_task_runner(
 
         if dask_address:
             return DaskTaskRunner(address=dask_address)
-        return DaskTaskRunner(
+        return _local_dask_runner(DaskTaskRunner)(
             cluster_kwargs={"n_workers": workers, "threads_per_worker": 1, "processes": True,
-                            "dashboard_address": None}
+                            "dashboard_address": None, "preload": ["flows.dask_worker"]}
         )
     raise ValueError(f"task runner must be 'threads' or 'dask', got {name!r}")
+
+
+def _local_dask_runner(base: type[Any]) -> type[Any]:
+    """``DaskTaskRunner`` whose local cluster's workers report to this process's Prefect
+    API. A run without ``PREFECT_API_URL`` talks to an ephemeral server that only this
+    process knows of; without being told its address, every worker process started an
+    ephemeral server of its own (seconds to start, and a stray \"Aborted!\" from each on
+    Ctrl-C)."""
+
+    class LocalDaskTaskRunner(base):  # type: ignore[misc]
+        def __enter__(self) -> Any:
+            url = _api_url()
+            if url:
+                self.cluster_kwargs["env"] = {**(self.cluster_kwargs.get("env") or {}),
+                                              "PREFECT_API_URL": url}
+            return super().__enter__()
+
+    return LocalDaskTaskRunner
+
+
+def _api_url() -> str | None:
+    """The Prefect API this process's runs report to (the ephemeral server's address when no
+    ``PREFECT_API_URL`` is set)."""
+    from prefect.client.orchestration import get_client
+
+    with get_client(sync_client=True) as client:
+        return str(client.api_url).rstrip("/") or None

@@ -119,6 +119,30 @@ def test_existing_dask_cluster_by_address(tmp_path: Path,
     assert shard_hashes(dask) == reference_hashes
 
 
+def _worker_setup() -> tuple[str | None, str]:
+    import os as os_
+    import signal as signal_
+
+    handler = signal_.getsignal(signal_.SIGINT)
+    return os_.environ.get("PREFECT_API_URL"), getattr(handler, "__qualname__", str(handler))
+
+
+def test_local_dask_workers_use_the_runs_api_and_leave_ctrl_c_to_it() -> None:
+    """The local cluster's workers report to the run's own Prefect API (without its address
+    each started an ephemeral server of its own: seconds each, and an "Aborted!" on Ctrl-C)
+    and end quietly on SIGINT (no KeyboardInterrupt traceback per worker)."""
+    from prefect.settings import PREFECT_API_URL
+
+    from flows.runners import make_task_runner
+
+    with make_task_runner("dask", 2) as runner:
+        answers = runner.client.run(_worker_setup)
+    assert len(answers) == 2
+    for url, handler in answers.values():
+        assert url == str(PREFECT_API_URL.value()).rstrip("/")
+        assert handler == "_leave"
+
+
 runner = CliRunner()
 
 
