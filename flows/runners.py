@@ -7,6 +7,7 @@ byte for byte. With several shards in flight each gets one torch thread: two tas
 
 from __future__ import annotations
 
+import functools
 import os
 from typing import Any, Literal
 
@@ -48,6 +49,7 @@ def make_task_runner(
     raise ValueError(f"task runner must be 'threads' or 'dask', got {name!r}")
 
 
+@functools.cache
 def _local_dask_runner(base: type[Any]) -> type[Any]:
     """``DaskTaskRunner`` whose local cluster's workers report to this process's Prefect
     API. A run without ``PREFECT_API_URL`` talks to an ephemeral server that only this
