@@ -13,8 +13,7 @@ import signal
 from types import FrameType
 from typing import Any
 
-#: the exit status of a process ended by SIGINT (128 + 2), as the shell reports it
-EXIT_SIGINT = 130
+from flows.errors import EXIT_SIGINT
 
 
 def _leave(signum: int, frame: FrameType | None) -> None:

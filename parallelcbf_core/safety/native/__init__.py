@@ -88,8 +88,9 @@ class NativeResult(NamedTuple):
     h_hard: Tensor
     h_soft: Tensor
     invalid_envs: int
-    #: how many envs intervened and how many fell back (the kernel counts them as it filters)
-    flag_counts: tuple[int, int] = (0, 0)
+    #: how many envs intervened and how many fell back, as the kernel counted them while it
+    #: filtered (None where they were not counted)
+    flag_counts: tuple[int, int] | None = None
 
 
 def supports(num_obstacles: int, dim: int) -> bool:
